@@ -1,0 +1,107 @@
+"""Shared plumbing of the torch-facing ops: input validation and Warp launches.
+
+Every op validates its tensors here *before* a launch, so a wrong dtype,
+shape, device or layout raises a clear :class:`~prenom_warp.errors.InputTypeError`
+or :class:`~prenom_warp.errors.InputValueError` naming the argument instead of
+crashing inside a kernel. Launches run on the device of the inputs and, on
+CUDA, on torch's current stream, so Warp kernels order correctly with the
+surrounding torch work.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence, Union
+
+import torch
+
+from ..errors import InputTypeError, InputValueError
+
+# A dimension in a shape spec: an exact size, None for "any size", or a name
+# whose size must agree across all tensors checked with the same `sizes` dict.
+Dim = Union[int, str, None]
+
+_warp = None
+
+
+def warp():
+    """Import Warp lazily and quietly (importing prenom_warp compiles nothing)."""
+    global _warp
+    if _warp is None:
+        import warp as wp
+
+        wp.config.quiet = True
+        _warp = wp
+    return _warp
+
+
+def check_tensor(
+    name: str,
+    value,
+    *,
+    dtype: torch.dtype,
+    shape: Sequence[Dim],
+    sizes: Optional[dict] = None,
+    device: Optional[torch.device] = None,
+) -> torch.Tensor:
+    """Validate one tensor argument and return it.
+
+    Args:
+        name: the argument's name, used in error messages.
+        value: the object to check.
+        dtype: required dtype (no silent casts: a float64 tensor for a float32
+            argument is an error, so precision is never lost unnoticed).
+        shape: required shape; each entry an int, None (any), or a name whose
+            size is recorded in ``sizes`` and must match wherever it reappears.
+        sizes: dict shared between the checks of one call, name -> size.
+        device: required device; None accepts any.
+    """
+    if not isinstance(value, torch.Tensor):
+        raise InputTypeError(f"{name}: expected a torch.Tensor, got {type(value).__name__}")
+    if value.dtype != dtype:
+        raise InputTypeError(f"{name}: expected dtype {dtype}, got {value.dtype}")
+    if value.ndim != len(shape):
+        raise InputValueError(
+            f"{name}: expected {len(shape)} dimensions {_shape_str(shape)}, got shape {tuple(value.shape)}"
+        )
+    for axis, (want, got) in enumerate(zip(shape, value.shape)):
+        if want is None:
+            continue
+        if isinstance(want, str):
+            if sizes is None:
+                continue
+            if want in sizes and sizes[want] != got:
+                raise InputValueError(
+                    f"{name}: dimension {axis} ({want}) is {got}, but another argument gives {want} = {sizes[want]}"
+                )
+            sizes.setdefault(want, got)
+        elif want != got:
+            raise InputValueError(f"{name}: expected shape {_shape_str(shape)}, got {tuple(value.shape)}")
+    if device is not None and value.device != device:
+        raise InputTypeError(f"{name}: expected a tensor on {device}, got one on {value.device}")
+    if value.device.type not in ("cpu", "cuda"):
+        raise InputTypeError(f"{name}: only CPU and CUDA tensors are supported, got {value.device}")
+    if not value.is_contiguous():
+        raise InputTypeError(f"{name}: expected a contiguous tensor (call .contiguous() first)")
+    return value
+
+
+def _shape_str(shape: Sequence[Dim]) -> str:
+    return "(" + ", ".join("*" if d is None else str(d) for d in shape) + ")"
+
+
+def warp_array(tensor: torch.Tensor, dtype=None):
+    """A zero-copy Warp view of a validated, contiguous torch tensor."""
+    wp = warp()
+    return wp.from_torch(tensor.detach(), dtype=dtype, requires_grad=False)
+
+
+def launch(kernel, dim, inputs: list, device: torch.device) -> None:
+    """Launch ``kernel`` over ``dim`` threads on ``device`` (torch's current stream on CUDA)."""
+    wp = warp()
+    if (isinstance(dim, int) and dim == 0) or (not isinstance(dim, int) and 0 in tuple(dim)):
+        return  # empty batch: nothing to do, and no kernel launch on an empty grid
+    wp_device = wp.device_from_torch(device)
+    stream = None
+    if device.type == "cuda":
+        stream = wp.stream_from_torch(torch.cuda.current_stream(device))
+    wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device, stream=stream)
