@@ -1,0 +1,146 @@
+"""The frame vocabulary shared by datasets, the renderer, the trainer and the mapper.
+
+Conventions (docs/design.md): OpenCV camera axes, camera-to-world poses
+``T_world_camera`` (4x4), camera-z depth in metres (0 = invalid), RGB float32
+in [0, 1], instance masks int32 with 0 = no instance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from .errors import InputValueError
+
+__all__ = ["CameraIntrinsics", "Detection", "RGBDFrame", "ObjectAnnotation", "check_rigid_transform"]
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics in pixels; the centre of pixel (u, v) is at (u, v)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def __post_init__(self):
+        for name in ("fx", "fy", "cx", "cy"):
+            value = getattr(self, name)
+            if not np.isfinite(value):
+                raise InputValueError(f"intrinsics.{name}: expected a finite number, got {value}")
+        if self.fx <= 0 or self.fy <= 0:
+            raise InputValueError(f"intrinsics: focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+        if self.width <= 0 or self.height <= 0:
+            raise InputValueError(f"intrinsics: image size must be positive, got {self.width}x{self.height}")
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) float64 camera matrix."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def scaled(self, factor: float) -> "CameraIntrinsics":
+        """Intrinsics of the image resized by ``factor`` (pixel centres at integers)."""
+        return CameraIntrinsics(
+            self.fx * factor,
+            self.fy * factor,
+            (self.cx + 0.5) * factor - 0.5,
+            (self.cy + 0.5) * factor - 0.5,
+            int(round(self.width * factor)),
+            int(round(self.height * factor)),
+        )
+
+
+@dataclass
+class Detection:
+    """One instance detected in one frame.
+
+    ``instance_id`` is the value of this instance's pixels in the frame's
+    ``instance_mask``; it is *not* assumed consistent across frames.
+    ``box`` is (x_min, y_min, x_max, y_max) in pixels, max exclusive.
+    """
+
+    instance_id: int
+    label: str
+    box: tuple[int, int, int, int]
+    score: float = 1.0
+
+
+@dataclass
+class RGBDFrame:
+    """One RGB-D frame with its pose and detections.
+
+    Attributes:
+        rgb: (H, W, 3) float32 in [0, 1].
+        depth: (H, W) float32, camera-z depth in metres, 0 where invalid.
+        T_world_camera: (4, 4) float64 camera-to-world pose (OpenCV axes).
+        intrinsics: the colour/depth camera (the two are registered).
+        instance_mask: (H, W) int32 instance ids, 0 = none; None if no masks.
+        detections: one entry per instance id present in ``instance_mask``.
+        index: position of the frame in its sequence; timestamp in seconds.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    T_world_camera: np.ndarray
+    intrinsics: CameraIntrinsics
+    instance_mask: Optional[np.ndarray] = None
+    detections: list[Detection] = field(default_factory=list)
+    index: int = 0
+    timestamp: float = 0.0
+
+    def validate(self, source: str = "frame") -> "RGBDFrame":
+        """Check shapes, dtypes and the pose; raise InputValueError naming ``source``."""
+        h, w = self.intrinsics.height, self.intrinsics.width
+        if self.rgb.shape != (h, w, 3) or self.rgb.dtype != np.float32:
+            raise InputValueError(f"{source}: rgb must be float32 ({h}, {w}, 3), got {self.rgb.dtype} {self.rgb.shape}")
+        if self.depth.shape != (h, w) or self.depth.dtype != np.float32:
+            raise InputValueError(f"{source}: depth must be float32 ({h}, {w}), got {self.depth.dtype} {self.depth.shape}")
+        if not np.all(np.isfinite(self.depth)) or np.any(self.depth < 0):
+            raise InputValueError(f"{source}: depth must be finite and >= 0 metres (0 = invalid)")
+        if self.instance_mask is not None and (self.instance_mask.shape != (h, w) or self.instance_mask.dtype != np.int32):
+            raise InputValueError(
+                f"{source}: instance_mask must be int32 ({h}, {w}), got {self.instance_mask.dtype} {self.instance_mask.shape}"
+            )
+        check_rigid_transform(self.T_world_camera, f"{source}: T_world_camera")
+        return self
+
+
+@dataclass
+class ObjectAnnotation:
+    """Ground truth of one object (datasets that have it).
+
+    ``T_world_object``: (4, 4) object-to-world; ``size``: (3,) full extents in
+    metres along the object axes; ``mesh_path``: optional mesh in the object
+    frame.
+    """
+
+    name: str
+    category: str
+    T_world_object: np.ndarray
+    size: np.ndarray
+    instance_id: Optional[int] = None
+    mesh_path: Optional[str] = None
+
+
+def check_rigid_transform(T, name: str = "pose", tol: float = 1e-3) -> np.ndarray:
+    """Return ``T`` as a (4, 4) float64 array if it is a finite rigid transform.
+
+    ``tol`` bounds |R^T R - I| and |det R - 1|: loose enough for poses stored
+    in float32 files, tight enough to reject scaled or sheared matrices.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise InputValueError(f"{name}: expected a 4x4 matrix, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise InputValueError(f"{name}: contains NaN or inf")
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > tol or abs(np.linalg.det(R) - 1.0) > tol:
+        raise InputValueError(f"{name}: the rotation part is not orthonormal with det +1 (not a rigid transform)")
+    if np.abs(T[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > tol:
+        raise InputValueError(f"{name}: the last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    return T
