@@ -1,0 +1,253 @@
+"""Time every kernel op against its pure-torch twin, forward and backward.
+
+Sizes: 4096 x 32 and 65536 x 32 samples (rays x samples per ray); the hash
+encoding with tables 2^15 and 2^19 (16 levels x 2 features). Each figure is a
+median over repeats after warm-up, with the device synchronised around every
+repeat. Writes JSON and prints a table.
+
+    python benchmarks/bench_kernels.py --device cuda --out build/bench
+    python benchmarks/bench_kernels.py --device cpu --quick      # CPU: small sizes
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _timing import environment, time_median_ms, write_json  # noqa: E402
+
+from prenom_warp import ops, reference  # noqa: E402,F401
+from prenom_warp.ops import density_grid as grid_ops  # noqa: E402
+from prenom_warp.ops import hash_encoding as hash_ops  # noqa: E402
+from prenom_warp.ops import sampling as sampling_ops  # noqa: E402
+from prenom_warp.ops import volume_rendering as render_ops  # noqa: E402
+from prenom_warp.reference import density_grid as grid_ref  # noqa: E402
+from prenom_warp.reference import hash_encoding as hash_ref  # noqa: E402
+from prenom_warp.reference import sampling as sampling_ref  # noqa: E402
+from prenom_warp.reference import volume_rendering as render_ref  # noqa: E402
+
+
+def _rays(n_rays: int, device: torch.device, generator: torch.Generator):
+    """Rays from outside the unit cube aimed at random points inside it."""
+    target = torch.rand(n_rays, 3, generator=generator, device=device)
+    direction = torch.nn.functional.normalize(torch.randn(n_rays, 3, generator=generator, device=device), dim=-1)
+    origin = target - 2.0 * direction
+    return origin.contiguous(), direction.contiguous()
+
+
+def _blob_grid(resolution: int, device: torch.device) -> torch.Tensor:
+    axis = torch.linspace(0.0, 1.0, resolution, device=device)
+    x, y, z = torch.meshgrid(axis, axis, axis, indexing="ij")
+    r2 = (x - 0.5) ** 2 + (y - 0.45) ** 2 + (z - 0.55) ** 2
+    return (50.0 * torch.exp(-r2 / 0.02)).contiguous()
+
+
+class Bench:
+    def __init__(self, device: torch.device, warmup: int, repeats: int):
+        self.device, self.warmup, self.repeats = device, warmup, repeats
+        self.rows: list[dict] = []
+
+    def compare(self, op: str, size: str, n_items: int, unit: str, make_fns, skip_reference: bool = False):
+        """Time the Warp and reference callables that ``make_fns(impl)`` returns."""
+        medians = {}
+        for impl in ("warp", "torch"):
+            if impl == "torch" and skip_reference:
+                continue
+            fn = make_fns(impl)
+            medians[impl] = time_median_ms(fn, self.device, self.warmup, self.repeats)
+        row = {
+            "op": op,
+            "size": size,
+            "n_items": n_items,
+            "unit": unit,
+            "warp_ms": medians["warp"],
+            "torch_ms": medians.get("torch"),
+            "warp_items_per_s": n_items / (medians["warp"] * 1e-3),
+            "speedup": (medians["torch"] / medians["warp"]) if "torch" in medians else None,
+        }
+        self.rows.append(row)
+        print(
+            f"{op:28s} {size:18s} warp {row['warp_ms']:9.3f} ms"
+            + (f"  torch {row['torch_ms']:9.3f} ms  x{row['speedup']:7.1f}" if row["torch_ms"] else "")
+            + f"  {row['warp_items_per_s'] / 1e9:7.3f} G {unit}/s",
+            flush=True,
+        )
+
+
+def bench_hash_encoding(bench: Bench, n_points: int, log2_table: int, size: str):
+    device = bench.device
+    config = hash_ops.HashGridConfig(n_levels=16, n_features_per_level=2, log2_hashmap_size=log2_table)
+    g = torch.Generator(device=device).manual_seed(0)
+    points = torch.rand(n_points, 3, generator=g, device=device)
+    params = hash_ops.init_hash_grid_params(config, device=device).requires_grad_(True)
+    cotangent = torch.randn(n_points, config.n_output_dims, generator=g, device=device)
+    encoders = {"warp": hash_ops.hash_grid_encode, "torch": hash_ref.hash_grid_encode}
+
+    def forward(impl):
+        def run():
+            with torch.no_grad():
+                return encoders[impl](points, params, config)
+
+        return run
+
+    def backward(impl):
+        out = encoders[impl](points, params, config)
+
+        def run():
+            return torch.autograd.grad(out, params, cotangent, retain_graph=True)
+
+        return run
+
+    label = f"{size} T=2^{log2_table}"
+    bench.compare("hash_encoding.forward", label, n_points, "points", forward)
+    bench.compare("hash_encoding.backward", label, n_points, "points", backward)
+
+
+def bench_volume_rendering(bench: Bench, n_rays: int, n_samples: int, size: str):
+    device = bench.device
+    g = torch.Generator(device=device).manual_seed(1)
+    t = torch.sort(torch.rand(n_rays, n_samples, generator=g, device=device), dim=1).values.contiguous()
+    delta = torch.full((n_rays, n_samples), 1.0 / n_samples, device=device)
+    sigma = (10.0 * torch.rand(n_rays, n_samples, generator=g, device=device)).requires_grad_(True)
+    rgb = torch.rand(n_rays, n_samples, 3, generator=g, device=device).requires_grad_(True)
+    bg = torch.rand(n_rays, 3, generator=g, device=device)
+    cot = [torch.randn(n_rays, 3, generator=g, device=device), torch.randn(n_rays, generator=g, device=device),
+           torch.randn(n_rays, generator=g, device=device)]
+    renderers = {"warp": render_ops.render_rays, "torch": render_ref.render_rays}
+
+    def forward(impl):
+        def run():
+            with torch.no_grad():
+                return renderers[impl](t, delta, sigma, rgb, bg)
+
+        return run
+
+    def backward(impl):
+        colour, depth, opacity, _ = renderers[impl](t, delta, sigma, rgb, bg)
+
+        def run():
+            return torch.autograd.grad((colour, depth, opacity), (sigma, rgb), cot, retain_graph=True)
+
+        return run
+
+    bench.compare("volume_rendering.forward", size, n_rays * n_samples, "samples", forward)
+    bench.compare("volume_rendering.backward", size, n_rays * n_samples, "samples", backward)
+
+
+def bench_sampling(bench: Bench, n_rays: int, n_samples: int, size: str):
+    device = bench.device
+    g = torch.Generator(device=device).manual_seed(2)
+    rays_o, rays_d = _rays(n_rays, device, g)
+    grid = _blob_grid(64, device)
+    mods = {"warp": sampling_ops, "torch": sampling_ref}
+
+    def box_and_stratified(impl):
+        mod = mods[impl]
+
+        def run():
+            t_near, t_far, hit = mod.ray_box_intersect(rays_o, rays_d)
+            return mod.stratified_samples(rays_o, rays_d, t_near, t_far, hit, n_samples, 0)
+
+        return run
+
+    t_near, t_far, hit = sampling_ops.ray_box_intersect(rays_o, rays_d)
+
+    def cdf(impl):
+        mod = mods[impl]
+
+        def run():
+            return mod.cdf_samples(rays_o, rays_d, t_near, t_far, hit, grid, n_samples, n_samples, 0)
+
+        return run
+
+    bench.compare("ray_box+stratified", size, n_rays * n_samples, "samples", box_and_stratified)
+    bench.compare("cdf_samples", size, n_rays * n_samples, "samples", cdf)
+
+
+def bench_density_grid(bench: Bench, n_points: int, size: str):
+    device = bench.device
+    g = torch.Generator(device=device).manual_seed(3)
+    points = torch.rand(n_points, 3, generator=g, device=device)
+    grid = _blob_grid(64, device).requires_grad_(True)
+    cot = torch.randn(n_points, generator=g, device=device)
+    mods = {"warp": grid_ops, "torch": grid_ref}
+
+    def forward(impl):
+        def run():
+            with torch.no_grad():
+                return mods[impl].query_density_grid(points, grid)
+
+        return run
+
+    def backward(impl):
+        out = mods[impl].query_density_grid(points, grid)
+
+        def run():
+            return torch.autograd.grad(out, grid, cot, retain_graph=True)
+
+        return run
+
+    bench.compare("density_grid.query", size, n_points, "points", forward)
+    bench.compare("density_grid.query.backward", size, n_points, "points", backward)
+
+
+def bench_yaw_sweep(bench: Bench, n_points: int):
+    device = bench.device
+    g = torch.Generator(device=device).manual_seed(4)
+    points = torch.rand(n_points, 3, generator=g, device=device) * torch.tensor([0.3, 0.2, 0.1], device=device)
+    grid = _blob_grid(64, device)
+    yaws = torch.linspace(0.0, 2.0 * math.pi, 181, device=device)[:-1].contiguous()
+    mods = {"warp": grid_ops, "torch": grid_ref}
+
+    def run_fn(impl):
+        def run():
+            return mods[impl].yaw_sweep_scores(points, grid, yaws)
+
+        return run
+
+    bench.compare("yaw_sweep (K=180)", f"{n_points} points", n_points * yaws.numel(), "point-yaws", run_fn)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="auto", help="cpu, cuda, all or auto (cuda if present, else cpu)")
+    parser.add_argument("--out", default="build/bench", help="output folder for kernels_<device>.json")
+    parser.add_argument("--repeats", type=int, default=None, help="timed repeats (default 50 on CUDA, 3 on CPU)")
+    parser.add_argument("--quick", action="store_true", help="4096 x 32 only, table 2^15 only (CPU-friendly)")
+    args = parser.parse_args(argv)
+
+    if args.device == "auto":
+        devices = ["cuda" if torch.cuda.is_available() else "cpu"]
+    elif args.device == "all":
+        devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    else:
+        devices = [args.device]
+
+    sizes = [(4096, 32)] if args.quick else [(4096, 32), (65536, 32)]
+    tables = [15] if args.quick else [15, 19]
+    for name in devices:
+        device = torch.device(name)
+        repeats = args.repeats or (50 if device.type == "cuda" else 3)
+        bench = Bench(device, warmup=3 if device.type == "cuda" else 1, repeats=repeats)
+        print(f"== {environment(device)['device_name']} ({name}), median of {repeats} ==", flush=True)
+        for n_rays, n_samples in sizes:
+            size = f"{n_rays}x{n_samples}"
+            for log2_table in tables:
+                bench_hash_encoding(bench, n_rays * n_samples, log2_table, size)
+            bench_volume_rendering(bench, n_rays, n_samples, size)
+            bench_sampling(bench, n_rays, n_samples, size)
+            bench_density_grid(bench, n_rays * n_samples, size)
+        bench_yaw_sweep(bench, 4096 if args.quick else 65536)
+        path = os.path.join(args.out, f"kernels_{name}.json")
+        write_json(path, {"environment": environment(device), "repeats": repeats, "rows": bench.rows})
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
