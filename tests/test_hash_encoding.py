@@ -1,0 +1,313 @@
+"""Hash encoding: Warp op vs torch twin, tiny-cuda-nn formulas, edge cases, validation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from prenom_warp.errors import InputTypeError, InputValueError
+from prenom_warp.ops.hash_encoding import (
+    HashGridConfig,
+    HashGridEncoding,
+    hash_grid_encode,
+    init_hash_grid_params,
+)
+from prenom_warp.reference import hash_encoding as reference
+
+# Level 2 has 16^3 = 4096 = 2^12 vertices (dense, exactly the table size),
+# level 3 has 32^3 > 2^12 (hashed): the dense/hashed boundary.
+BOUNDARY = HashGridConfig(n_levels=6, log2_hashmap_size=12, base_resolution=4, per_level_scale=2.0)
+# Non-integer scales, 4 features per level.
+FRACTIONAL = HashGridConfig(n_levels=5, n_features_per_level=4, log2_hashmap_size=10, base_resolution=3, per_level_scale=1.7)
+# Resolutions 2048 and 4096: res^3 >= 2^33 overflows uint32, so tcnn hashes.
+HIGH_RES = HashGridConfig(n_levels=2, n_features_per_level=1, log2_hashmap_size=12, base_resolution=2048)
+TINY = HashGridConfig(n_levels=2, log2_hashmap_size=6, base_resolution=2, per_level_scale=2.0)
+CONFIGS = {
+    "default": HashGridConfig(),
+    "boundary": BOUNDARY,
+    "fractional": FRACTIONAL,
+    "high_res": HIGH_RES,
+    "f8": HashGridConfig(n_levels=3, n_features_per_level=8, log2_hashmap_size=9, base_resolution=5, per_level_scale=3.0),
+}
+
+# Forward: each feature is a float32 sum of 8 products of weights and table
+# values in [-1, 1]; the op and the twin add them in different orders (and
+# CUDA contracts into fmas), so they agree to a few float32 ulps of 1.
+FWD_TOL = dict(rtol=1e-5, atol=1e-6)
+# Backward: a table entry sums up to n_points contributions (atomics in
+# arbitrary order vs torch's index_put); with n_points <= 1000 cotangents of
+# size ~1 the float32 round-off stays well below 1e-4.
+BWD_TOL = dict(rtol=1e-5, atol=1e-4)
+
+
+def _points(n: int, device, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(n, 3, generator=g).to(device)
+
+
+def _params(config: HashGridConfig, device, seed: int = 1) -> torch.Tensor:
+    # Values of size ~1 (not tcnn's 1e-4 init) so the tolerances mean something.
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(config.n_params, generator=g) * 2 - 1).to(device).requires_grad_()
+
+
+def _both(points, params, config, cotangent):
+    """(features, grad_params) from the op and from the twin."""
+    results = []
+    for encode in (hash_grid_encode, reference.hash_grid_encode):
+        out = encode(points, params, config)
+        (grad,) = torch.autograd.grad(out, params, cotangent)
+        results.append((out.detach(), grad))
+    return results
+
+
+# --- layout (tiny-cuda-nn formulas) -------------------------------------------
+
+
+def test_default_layout_matches_tcnn():
+    config = HashGridConfig()
+    layout = config.layout
+    assert layout.resolutions == tuple(16 * 2**l for l in range(16))
+    assert layout.scales[:3] == (15.0, 31.0, 63.0)
+    # 16^3, 32^3, 64^3 fit 2^19 entries; 128^3 does not.
+    assert layout.dense == (True,) * 3 + (False,) * 13
+    assert layout.n_entries == (4096, 32768, 262144) + (2**19,) * 13
+    assert layout.offsets[:4] == (0, 4096, 36864, 299008)
+    assert config.n_params == 2 * (299008 + 13 * 2**19) == 14229504
+    assert config.n_output_dims == 32
+
+
+def test_layout_fractional_scale():
+    # Instant-NGP's usual 16 -> 2048 growth; none of these scales is within
+    # 1e-3 of an integer, so the float64 formula gives the same ceil.
+    config = HashGridConfig(per_level_scale=1.3819)
+    scales64 = [16 * 1.3819**l - 1 for l in range(16)]
+    assert all(abs(s - round(s)) > 1e-3 for s in scales64[1:])
+    assert config.layout.resolutions == tuple(math.ceil(s) + 1 for s in scales64)
+    for l, scale in enumerate(config.layout.scales):
+        # tcnn's float32 arithmetic: exp2f(l * log2f(s)) * base - 1.
+        f32 = np.float32
+        assert scale == np.exp2(f32(l) * np.log2(f32(1.3819))) * f32(16) - f32(1)
+
+
+def test_dense_hashed_boundary_layout():
+    layout = BOUNDARY.layout
+    assert layout.resolutions == (4, 8, 16, 32, 64, 128)
+    assert layout.dense == (True, True, True, False, False, False)
+    assert layout.n_entries == (64, 512, 4096, 4096, 4096, 4096)
+    # Padding to a multiple of 8: 3^3 = 27 vertices take 32 entries.
+    assert HashGridConfig(n_levels=1, base_resolution=3).layout.n_entries == (32,)
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(n_levels=0), "n_levels"),
+        (dict(n_features_per_level=3), "n_features_per_level"),
+        (dict(log2_hashmap_size=2), "log2_hashmap_size"),
+        (dict(log2_hashmap_size=19.0), "log2_hashmap_size"),
+        (dict(base_resolution=0), "base_resolution"),
+        (dict(per_level_scale=0.5), "per_level_scale"),
+        (dict(per_level_scale=float("nan")), "per_level_scale"),
+        (dict(n_levels=40, per_level_scale=2.0), "per_level_scale"),
+        (dict(log2_hashmap_size=28, n_features_per_level=8), "log2_hashmap_size"),
+    ],
+)
+def test_config_validation(kwargs, name):
+    with pytest.raises(InputValueError, match=name):
+        HashGridConfig(**kwargs)
+
+
+def test_init_params_range_and_generator():
+    config = BOUNDARY
+    a = init_hash_grid_params(config, generator=torch.Generator().manual_seed(3))
+    b = init_hash_grid_params(config, generator=torch.Generator().manual_seed(3))
+    assert a.shape == (config.n_params,) and a.dtype == torch.float32
+    assert a.abs().max() <= 1e-4 and a.abs().max() > 5e-5
+    assert torch.equal(a, b)
+
+
+# --- op vs twin ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_op_matches_twin(device, name):
+    config = CONFIGS[name]
+    points = _points(500, device)
+    params = _params(config, device)
+    cotangent = torch.randn(500, config.n_output_dims, generator=torch.Generator().manual_seed(2)).to(device)
+    (out, grad), (out_ref, grad_ref) = _both(points, params, config, cotangent)
+    assert out.shape == (500, config.n_output_dims)
+    torch.testing.assert_close(out, out_ref, **FWD_TOL)
+    torch.testing.assert_close(grad, grad_ref, **BWD_TOL)
+
+
+def test_gradient_matches_finite_differences(device):
+    # The twin's autograd against float64 finite differences, then the op's
+    # gradient against the twin's float64 one.
+    config = TINY
+    points = _points(6, "cpu", seed=4)
+    params64 = _params(config, "cpu").detach().double().requires_grad_()
+    assert torch.autograd.gradcheck(lambda p: reference.hash_grid_encode(points.double(), p, config), (params64,))
+    cotangent = torch.randn(6, config.n_output_dims, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    (grad64,) = torch.autograd.grad(reference.hash_grid_encode(points.double(), params64, config), params64, cotangent)
+    params = params64.detach().float().to(device).requires_grad_()
+    out = hash_grid_encode(points.to(device), params, config)
+    (grad,) = torch.autograd.grad(out, params, cotangent.float().to(device))
+    # The gradient is sum of weight * cotangent over 6 points: float32 round-off ~1e-7.
+    torch.testing.assert_close(grad.double().cpu(), grad64, rtol=1e-5, atol=1e-6)
+
+
+# --- corner indices against python ints (tcnn's grid_index) --------------------
+
+_FACE_POINTS = [(0.0, 0.0, 0.0), (1.0, 1.0, 1.0), (1.0, 0.0, 0.5), (0.37, 1.0, 0.0), (0.123, 0.456, 0.789)]
+
+
+def _expected_entries(x, config: HashGridConfig, level: int) -> dict:
+    """{entry: weight} of the 8 corners, python ints (tcnn's grid_index, fmaf positions)."""
+    layout = config.layout
+    pos = [float(np.float32(float(np.float32(xi)) * layout.scales[level] + 0.5)) for xi in x]
+    cell = [math.floor(p) for p in pos]
+    frac = [p - c for p, c in zip(pos, cell)]
+    res, weights = layout.resolutions[level], {}
+    for corner in range(8):
+        bits = [(corner >> axis) & 1 for axis in range(3)]
+        cx, cy, cz = [(c + b) % 2**32 for c, b in zip(cell, bits)]
+        if layout.dense[level]:
+            index = (cx + cy * res + cz * res * res) % 2**32
+        else:
+            index = cx ^ (cy * 2654435761 % 2**32) ^ (cz * 805459861 % 2**32)
+        weight = math.prod(f if b else 1 - f for f, b in zip(frac, bits))
+        entry = layout.offsets[level] + index % layout.n_entries[level]
+        if weight != 0:
+            weights[entry] = weights.get(entry, 0.0) + weight
+    return weights
+
+
+@pytest.mark.parametrize("config, level", [(BOUNDARY, 2), (BOUNDARY, 3), (HIGH_RES, 0), (HIGH_RES, 1)])
+def test_corner_indices_match_tcnn_formula(device, config, level):
+    # A one-hot cotangent makes the op's gradient the (entry, weight) list of
+    # one point's corners at one level.
+    F = config.n_features_per_level
+    points = torch.tensor(_FACE_POINTS, dtype=torch.float32, device=device)
+    params = torch.zeros(config.n_params, device=device, requires_grad=True)
+    out = hash_grid_encode(points, params, config)
+    for i, x in enumerate(_FACE_POINTS):
+        cotangent = torch.zeros_like(out)
+        cotangent[i, level * F] = 1.0
+        (grad,) = torch.autograd.grad(out, params, cotangent, retain_graph=True)
+        grad = grad.view(-1, F)[:, 0].cpu()
+        got = {int(e): float(grad[e]) for e in torch.nonzero(grad).flatten()}
+        expected = _expected_entries(x, config, level)
+        assert got.keys() == expected.keys(), x
+        # Weights are float32 products of three fractions.
+        assert np.allclose([got[e] for e in expected], list(expected.values()), rtol=1e-6, atol=1e-7)
+
+
+def test_points_on_faces_and_outside_match_twin(device):
+    config = BOUNDARY
+    coords = torch.tensor([0.0, 1.0, -0.25, 1.5, -3.0, 17.2])
+    points = torch.cartesian_prod(coords, coords, coords).to(device)
+    params = _params(config, device)
+    cotangent = torch.ones(points.shape[0], config.n_output_dims, device=device)
+    (out, grad), (out_ref, grad_ref) = _both(points, params, config, cotangent)
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out, out_ref, **FWD_TOL)
+    torch.testing.assert_close(grad, grad_ref, **BWD_TOL)
+
+
+def test_non_finite_points_give_zero_features(device):
+    config = BOUNDARY
+    bad = [[float("nan"), 0.5, 0.5], [0.5, float("inf"), 0.5], [0.5, 0.5, -float("inf")]]
+    finite = _points(4, "cpu").tolist()
+    points = torch.tensor(bad + finite, device=device)
+    params = _params(config, device)
+    cotangent = torch.ones(points.shape[0], config.n_output_dims, device=device)
+    (out, grad), (out_ref, grad_ref) = _both(points, params, config, cotangent)
+    assert torch.equal(out[:3], torch.zeros_like(out[:3]))
+    torch.testing.assert_close(out, out_ref, **FWD_TOL)
+    torch.testing.assert_close(grad, grad_ref, **BWD_TOL)
+    # The bad points add nothing: same gradient as the finite points alone.
+    out_finite = hash_grid_encode(points[3:], params, config)
+    (grad_finite,) = torch.autograd.grad(out_finite, params, cotangent[3:])
+    torch.testing.assert_close(out[3:], out_finite.detach(), rtol=0, atol=0)
+    torch.testing.assert_close(grad, grad_finite, **BWD_TOL)
+
+
+def test_huge_points_zero_beyond_int32(device):
+    # x * scale_l + 0.5 >= 2^31 cannot become an int32 cell: zero features at
+    # that level (here every level: scale >= 3), finite elsewhere.
+    config = BOUNDARY
+    points = torch.tensor([[1e9, 0.5, 0.5], [0.5, -2e8, 0.5], [1e6, 1e6, 1e6]], device=device)
+    params = _params(config, device)
+    out = hash_grid_encode(points, params, config)
+    F = config.n_features_per_level
+    scales = torch.tensor(config.layout.scales)
+    beyond = (points.abs().max(dim=1).values.cpu()[:, None] * scales + 0.5) >= 2**31
+    assert torch.equal(out.view(3, -1, F).abs().sum(-1).cpu() == 0, beyond)
+    torch.testing.assert_close(out, reference.hash_grid_encode(points, params, config), **FWD_TOL)
+
+
+def test_empty_batch(device):
+    config = BOUNDARY
+    params = _params(config, device)
+    points = torch.zeros(0, 3, device=device)
+    for encode in (hash_grid_encode, reference.hash_grid_encode):
+        out = encode(points, params, config)
+        assert out.shape == (0, config.n_output_dims)
+        (grad,) = torch.autograd.grad(out.sum(), params)
+        assert torch.equal(grad, torch.zeros_like(params))
+
+
+# --- validation ---------------------------------------------------------------
+
+
+def test_bad_inputs(device):
+    config = BOUNDARY
+    params = _params(config, device)
+    points = _points(8, device)
+    cases = [
+        (points.double(), params, InputTypeError, "points"),
+        (points, params.detach().double(), InputTypeError, "params"),
+        (points[:, :2].contiguous(), params, InputValueError, "points"),
+        (points.t().contiguous().t(), params, InputTypeError, "points"),
+        (points, params[:-2], InputValueError, "params"),
+        (points.tolist(), params, InputTypeError, "points"),
+        (points.clone().requires_grad_(), params, InputValueError, "points"),
+    ]
+    for bad_points, bad_params, error, name in cases:
+        for encode in (hash_grid_encode, reference.hash_grid_encode):
+            with pytest.raises(error, match=name):
+                encode(bad_points, bad_params, config)
+    with pytest.raises(InputTypeError, match="config"):
+        hash_grid_encode(points, params, {"n_levels": 6})
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_mismatched_devices():
+    config = BOUNDARY
+    params = _params(config, "cuda")
+    with pytest.raises(InputTypeError, match="points"):
+        hash_grid_encode(_points(8, "cpu"), params, config)
+
+
+# --- module -------------------------------------------------------------------
+
+
+def test_module_op_and_reference_agree(device):
+    config = BOUNDARY
+    encoding = HashGridEncoding(config, device=device, generator=torch.Generator().manual_seed(0))
+    assert isinstance(encoding.params, torch.nn.Parameter)
+    assert encoding.params.shape == (config.n_params,)
+    assert encoding.n_output_dims == config.n_output_dims
+    points = _points(64, device)
+    out = encoding(points)
+    encoding.use_reference = True
+    out_ref = encoding(points)
+    # tcnn-sized values (1e-4): the same ulp budget scaled down.
+    torch.testing.assert_close(out, out_ref, rtol=1e-5, atol=1e-10)
+    out.sum().backward()
+    assert encoding.params.grad is not None and encoding.params.grad.abs().sum() > 0
