@@ -1,0 +1,228 @@
+"""Ray samplers in the normalised object frame: ray/unit-cube intersection,
+stratified samples, and the paper's prior-guided CDF samples ("Probabilistic
+Ray Sampling").
+
+Conventions (docs/design.md, "Depth, rays and samples"): rays ``o + t d`` with
+``t`` the camera-z depth; samples ``t`` sorted along each ray; intervals
+``delta_j = (t_{j+1} - t_j) |d|`` and ``delta_last = (t_far - t_last) |d|``;
+rays that miss get ``t = delta = 0``. One thread per ray everywhere.
+
+Random numbers: ``uniform01(seed, r * n_samples + j)`` for sample ``j`` of ray
+``r`` (kernels/random.py). Floating-point contraction is off in this module
+(``fuse_fp``) so the kernels round like the torch twins in
+:mod:`prenom_warp.reference.sampling`; every division by a sample count is a
+multiplication by the float32 reciprocal passed in from the host (``inv_n``),
+which the twins use too (torch turns a CUDA tensor divided by a scalar into
+such a multiplication anyway, so this is the form both can reproduce).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .density_grid import grid_trilinear
+from .random import uniform01
+
+wp.set_module_options({"fuse_fp": False, "enable_backward": False})
+
+
+@wp.func
+def slab(o: float, d: float):
+    """Entry and exit parameters of the line o + t d through the slab [0, 1], and whether it crosses it.
+
+    A direction component of exactly 0 (a ray parallel to the faces) never
+    divides: inside the closed slab the axis does not bound t (-inf, +inf),
+    outside the ray misses. This avoids 0 * inf = NaN.
+    """
+    if d == 0.0:
+        if o >= 0.0 and o <= 1.0:
+            return -wp.inf, wp.inf, True
+        return 0.0, 0.0, False
+    t0 = (0.0 - o) / d
+    t1 = (1.0 - o) / d
+    return wp.min(t0, t1), wp.max(t0, t1), True
+
+
+@wp.func
+def ray_norm(d: wp.vec3) -> float:
+    """|d|, summed x, y, z in that order (the twin's order)."""
+    return wp.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+
+
+@wp.kernel
+def ray_box_kernel(
+    rays_o: wp.array(dtype=wp.vec3),
+    rays_d: wp.array(dtype=wp.vec3),
+    t_min: float,
+    t_near: wp.array(dtype=float),
+    t_far: wp.array(dtype=float),
+    hit: wp.array(dtype=wp.bool),
+):
+    """Slab test of each ray against the unit cube; t_near clamped to t_min, misses 0."""
+    r = wp.tid()
+    o = rays_o[r]
+    d = rays_d[r]
+    entry = t_min
+    t_exit = wp.inf
+    crosses = True
+    for a in range(3):
+        lo, hi, ok = slab(o[a], d[a])
+        entry = wp.max(entry, lo)
+        t_exit = wp.min(t_exit, hi)
+        crosses = crosses and ok
+    if crosses and t_exit > entry:
+        t_near[r] = entry
+        t_far[r] = t_exit
+        hit[r] = True
+    else:
+        t_near[r] = 0.0
+        t_far[r] = 0.0
+        hit[r] = False
+
+
+@wp.func
+def zero_ray(r: int, t: wp.array2d(dtype=float), delta: wp.array2d(dtype=float)):
+    """A missed ray: every sample at t = 0 with delta = 0 (contributes nothing)."""
+    for j in range(t.shape[1]):
+        t[r, j] = 0.0
+        delta[r, j] = 0.0
+
+
+@wp.func
+def fill_deltas(r: int, tf: float, d_norm: float, t: wp.array2d(dtype=float), delta: wp.array2d(dtype=float)):
+    """delta_j = (t_{j+1} - t_j) |d|, the last one (t_far - t_last) |d| (design note)."""
+    n = t.shape[1]
+    for j in range(n - 1):
+        delta[r, j] = (t[r, j + 1] - t[r, j]) * d_norm
+    delta[r, n - 1] = (tf - t[r, n - 1]) * d_norm
+
+
+@wp.func
+def stratified_ray(
+    r: int,
+    tn: float,
+    tf: float,
+    d_norm: float,
+    inv_n: float,
+    seed: wp.uint32,
+    t: wp.array2d(dtype=float),
+    delta: wp.array2d(dtype=float),
+):
+    """One jittered sample per equal bin of [tn, tf]: t_j = tn + (j + u_j) (tf - tn) / n."""
+    n = t.shape[1]
+    step = (tf - tn) * inv_n
+    base = wp.uint32(r) * wp.uint32(n)
+    for j in range(n):
+        u = uniform01(seed, base + wp.uint32(j))
+        t[r, j] = tn + (wp.float32(j) + u) * step
+    fill_deltas(r, tf, d_norm, t, delta)
+
+
+@wp.kernel
+def stratified_kernel(
+    rays_d: wp.array(dtype=wp.vec3),
+    t_near: wp.array(dtype=float),
+    t_far: wp.array(dtype=float),
+    hit: wp.array(dtype=wp.bool),
+    inv_n: float,
+    seed: wp.uint32,
+    t: wp.array2d(dtype=float),
+    delta: wp.array2d(dtype=float),
+):
+    """Stratified samples of each ray (n_samples = t.shape[1])."""
+    r = wp.tid()
+    if not hit[r]:
+        zero_ray(r, t, delta)
+        return
+    stratified_ray(r, t_near[r], t_far[r], ray_norm(rays_d[r]), inv_n, seed, t, delta)
+
+
+@wp.func
+def coarse_bin_weight(
+    grid: wp.array3d(dtype=float),
+    o: wp.vec3,
+    d: wp.vec3,
+    tn: float,
+    bin_t: float,
+    bin_len: float,
+    i: int,
+    transmittance: float,
+):
+    """Termination weight of coarse bin i and the transmittance after it.
+
+    sigma_i = max(grid(x_i), 0) at the bin centre x_i (a density is never
+    negative; the clamp keeps the CDF monotone for grids with interpolation
+    undershoot), rho_occ = 1 - exp(-sigma_i h) with h the bin length in the
+    normalised frame, rho_term = rho_occ * prod_{j<i} (1 - rho_occ_j).
+    """
+    tc = tn + (wp.float32(i) + 0.5) * bin_t
+    sigma = wp.max(grid_trilinear(grid, o + tc * d), 0.0)
+    occ = 1.0 - wp.exp(-(sigma * bin_len))
+    return occ * transmittance, transmittance * (1.0 - occ)
+
+
+@wp.kernel
+def cdf_kernel(
+    rays_o: wp.array(dtype=wp.vec3),
+    rays_d: wp.array(dtype=wp.vec3),
+    t_near: wp.array(dtype=float),
+    t_far: wp.array(dtype=float),
+    hit: wp.array(dtype=wp.bool),
+    grid: wp.array3d(dtype=float),
+    n_coarse: int,
+    inv_n_coarse: float,
+    inv_n: float,
+    seed: wp.uint32,
+    eps: float,
+    t: wp.array2d(dtype=float),
+    delta: wp.array2d(dtype=float),
+):
+    """Inverse-transform samples of the prior's termination CDF over n_coarse equal bins.
+
+    Two passes over the bins and no per-thread array: pass 1 sums the
+    termination weights; pass 2 walks the bins again (same arithmetic, so the
+    same running sums) alongside the sorted targets u_k * total. A target picks
+    the first bin with a positive weight whose cumulative sum reaches it, and is
+    placed linearly inside that bin. Escaped rays (total < eps) take the
+    stratified samples instead.
+    """
+    r = wp.tid()
+    if not hit[r]:
+        zero_ray(r, t, delta)
+        return
+    o = rays_o[r]
+    d = rays_d[r]
+    tn = t_near[r]
+    tf = t_far[r]
+    d_norm = ray_norm(d)
+    bin_t = (tf - tn) * inv_n_coarse
+    bin_len = bin_t * d_norm
+
+    total = float(0.0)
+    trans = float(1.0)
+    for i in range(n_coarse):
+        w, trans = coarse_bin_weight(grid, o, d, tn, bin_t, bin_len, i, trans)
+        total = total + w
+    if total < eps:
+        stratified_ray(r, tn, tf, d_norm, inv_n, seed, t, delta)
+        return
+
+    n = t.shape[1]
+    base = wp.uint32(r) * wp.uint32(n)
+    i = int(0)
+    w, trans_next = coarse_bin_weight(grid, o, d, tn, bin_t, bin_len, 0, 1.0)
+    cum_lo = float(0.0)
+    cum_hi = w
+    for k in range(n):
+        u = (wp.float32(k) + uniform01(seed, base + wp.uint32(k))) * inv_n
+        target = u * total
+        while i < n_coarse - 1 and (target > cum_hi or w <= 0.0):
+            i += 1
+            w, trans_next = coarse_bin_weight(grid, o, d, tn, bin_t, bin_len, i, trans_next)
+            cum_lo = cum_hi
+            cum_hi = cum_hi + w
+        frac = float(0.0)
+        if w > 0.0:
+            frac = wp.clamp((target - cum_lo) / w, 0.0, 1.0)
+        t[r, k] = tn + (wp.float32(i) + frac) * bin_t
+    fill_deltas(r, tf, d_norm, t, delta)

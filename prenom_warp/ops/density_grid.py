@@ -1,0 +1,156 @@
+"""Density-grid ops: trilinear queries (differentiable w.r.t. the grid), the yaw
+sweep of object-state canonicalisation, and the grid's vertex positions.
+
+Grid convention: docs/design.md, "Grids" (``(R, R, R)`` float32 ``[ix, iy, iz]``,
+vertex-aligned over the unit cube, 0 outside). Kernels: ``kernels/density_grid.py``;
+pure-torch twins: :mod:`prenom_warp.reference.density_grid`.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..errors import InputTypeError, InputValueError
+from ._common import check_tensor, launch, warp, warp_array
+
+__all__ = ["query_density_grid", "yaw_sweep_scores", "density_grid_points", "check_grid"]
+
+
+def _kernels():
+    # Configure Warp (quiet) and initialise its runtime (from_torch needs it)
+    # before the kernel module first imports it.
+    warp().init()
+    from ..kernels import density_grid
+
+    return density_grid
+
+
+def check_grid(name: str, grid, device: torch.device | None = None) -> torch.Tensor:
+    """Validate a density grid: float32, (R, R, R) with R >= 2, contiguous, on ``device``."""
+    check_tensor(name, grid, dtype=torch.float32, shape=(None, None, None), device=device)
+    res = grid.shape[0]
+    if grid.shape[1] != res or grid.shape[2] != res:
+        raise InputValueError(f"{name}: expected a cubic grid (R, R, R), got shape {tuple(grid.shape)}")
+    if res < 2:
+        raise InputValueError(f"{name}: a vertex-aligned grid needs R >= 2 vertices per axis, got R = {res}")
+    return grid
+
+
+class _QueryDensityGrid(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, points: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+        k = _kernels()
+        wp = warp()
+        out = torch.empty(points.shape[0], dtype=torch.float32, device=points.device)
+        launch(
+            k.query_kernel,
+            points.shape[0],
+            [warp_array(points, wp.vec3), warp_array(grid), warp_array(out)],
+            points.device,
+        )
+        ctx.save_for_backward(points)
+        ctx.grid_shape = grid.shape
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        if not ctx.needs_input_grad[1]:
+            return None, None
+        k = _kernels()
+        wp = warp()
+        (points,) = ctx.saved_tensors
+        grad_out = grad_out.contiguous()
+        grad_grid = torch.zeros(ctx.grid_shape, dtype=torch.float32, device=points.device)
+        launch(
+            k.query_backward_kernel,
+            points.shape[0],
+            [warp_array(points, wp.vec3), warp_array(grad_out), warp_array(grad_grid)],
+            points.device,
+        )
+        return None, grad_grid
+
+
+def query_density_grid(points: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Trilinear density of ``grid`` at ``points``; 0 outside [0, 1]^3 and for non-finite points.
+
+    Args:
+        points: (n_points, 3) float32, normalised object frame.
+        grid: (R, R, R) float32 raw densities (per unit length of the
+            normalised frame), vertex-aligned, R >= 2.
+
+    Returns:
+        (n_points,) float32. Differentiable w.r.t. ``grid`` (the backward
+        scatters with atomic adds, so its float sums depend on thread order);
+        ``points`` get no gradient.
+    """
+    check_tensor("points", points, dtype=torch.float32, shape=(None, 3))
+    check_grid("grid", grid, device=points.device)
+    return _QueryDensityGrid.apply(points, grid)
+
+
+def yaw_sweep_scores(points: torch.Tensor, grid: torch.Tensor, yaws: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Accumulated prior density of the cloud normalised under each candidate yaw.
+
+    For yaw g: ``P_g = Rz(g) P`` with ``Rz = [[cos, -sin, 0], [sin, cos, 0], [0, 0, 1]]``,
+    extents ``S_g = max - min`` per axis of ``P_g``, normalised points
+    ``(P_g - centre_g) / max(S_g, 1e-9) + 1/2`` (``centre_g`` the middle of the
+    bounds; the floor keeps a flat axis at 1/2 instead of NaN), and
+    ``scores[g]`` = sum of :func:`query_density_grid` over them (paper, Eq.
+    canonical: the canonical yaw is the argmax).
+
+    Args:
+        points: (n_points, 3) float32, finite, gravity-aligned frame (+z up),
+            e.g. metres.
+        grid: (R, R, R) float32 prior density grid.
+        yaws: (K,) float32 radians.
+
+    Returns:
+        scores: (K,) float32, summed with float atomics (order-dependent in
+            the last bits). extents: (K, 3) float32 raw ``max - min`` in the
+            points' units (zeros when there are no points). No gradient.
+    """
+    check_tensor("points", points, dtype=torch.float32, shape=(None, 3))
+    check_grid("grid", grid, device=points.device)
+    check_tensor("yaws", yaws, dtype=torch.float32, shape=(None,), device=points.device)
+    if not bool(torch.isfinite(points).all()):
+        raise InputValueError("points: contains NaN or infinite coordinates")
+    n_yaws, n_points = yaws.shape[0], points.shape[0]
+    device = points.device
+    scores = torch.zeros(n_yaws, dtype=torch.float32, device=device)
+    if n_points == 0 or n_yaws == 0:
+        return scores, torch.zeros(n_yaws, 3, dtype=torch.float32, device=device)
+    k = _kernels()
+    wp = warp()
+    # cos/sin by torch, shared with the twin, so the rotated points match it exactly.
+    cos_yaw = torch.cos(yaws).contiguous()
+    sin_yaw = torch.sin(yaws).contiguous()
+    lo = torch.full((n_yaws, 3), float("inf"), dtype=torch.float32, device=device)
+    hi = torch.full((n_yaws, 3), float("-inf"), dtype=torch.float32, device=device)
+    wp_points = warp_array(points, wp.vec3)
+    trig = [warp_array(cos_yaw), warp_array(sin_yaw)]
+    with torch.no_grad():
+        launch(k.yaw_bounds_kernel, (n_yaws, n_points), [wp_points, *trig, warp_array(lo), warp_array(hi)], device)
+        launch(
+            k.yaw_scores_kernel,
+            (n_yaws, n_points),
+            [wp_points, *trig, warp_array(lo, wp.vec3), warp_array(hi, wp.vec3), warp_array(grid), warp_array(scores)],
+            device,
+        )
+    return scores, hi - lo
+
+
+def density_grid_points(resolution: int, device) -> torch.Tensor:
+    """Vertex positions of an (R, R, R) grid in the normalised object frame.
+
+    Returns:
+        (R^3, 3) float32, row ``ix * R^2 + iy * R + iz`` holding
+        ``(ix, iy, iz) / (R - 1)``, i.e. the order of ``grid.reshape(-1)``:
+        evaluate the network here and reshape to (R, R, R) to build a grid.
+    """
+    if isinstance(resolution, bool) or not isinstance(resolution, int):
+        raise InputTypeError(f"resolution: expected an int, got {type(resolution).__name__}")
+    if resolution < 2:
+        raise InputValueError(f"resolution: a vertex-aligned grid needs R >= 2, got {resolution}")
+    axis = torch.arange(resolution, dtype=torch.float32, device=device) / (resolution - 1)
+    ix, iy, iz = torch.meshgrid(axis, axis, axis, indexing="ij")
+    return torch.stack([ix, iy, iz], dim=-1).reshape(-1, 3)

@@ -1,0 +1,222 @@
+"""Ray samplers in the normalised object frame (nerfacc's vocabulary): the
+ray/unit-cube intersection, stratified samples, and the paper's prior-guided
+CDF samples ("Probabilistic Ray Sampling").
+
+Conventions: docs/design.md, "Depth, rays and samples" (t is camera-z depth,
+delta_j = (t_{j+1} - t_j) |rays_d|, the last (t_far - t_last) |rays_d|, misses
+t = delta = 0). Random numbers: ``uniform01(seed, r * n_samples + j)``
+(kernels/random.py), so an op and its twin in :mod:`prenom_warp.reference.sampling`
+draw the same numbers. Kernels: ``kernels/sampling.py``. No gradients: the
+samples are positions to evaluate the field at, not a function of its weights.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..errors import InputTypeError, InputValueError
+from ._common import check_tensor, launch, warp, warp_array
+from .density_grid import check_grid
+
+__all__ = ["ray_box_intersect", "stratified_samples", "cdf_samples"]
+
+
+def _kernels():
+    # Configure Warp (quiet) and initialise its runtime (from_torch needs it)
+    # before the kernel module first imports it.
+    warp().init()
+    from ..kernels import sampling
+
+    return sampling
+
+
+def _check_rays(rays_o, rays_d, sizes: dict) -> torch.device:
+    check_tensor("rays_o", rays_o, dtype=torch.float32, shape=("n_rays", 3), sizes=sizes)
+    check_tensor("rays_d", rays_d, dtype=torch.float32, shape=("n_rays", 3), sizes=sizes, device=rays_o.device)
+    return rays_o.device
+
+
+def _check_rays_values(rays_o: torch.Tensor, rays_d: torch.Tensor) -> None:
+    """Finite origins and directions, no zero-length direction: one host sync on the good path."""
+    finite_o = torch.isfinite(rays_o).all()
+    finite_d = torch.isfinite(rays_d).all()
+    nonzero_d = (rays_d != 0).any(dim=1).all()
+    if bool(finite_o & finite_d & nonzero_d):
+        return
+    if not bool(finite_o):
+        raise InputValueError("rays_o: contains NaN or infinite coordinates")
+    if not bool(finite_d):
+        raise InputValueError("rays_d: contains NaN or infinite components")
+    first = int(torch.nonzero(~(rays_d != 0).any(dim=1))[0, 0])
+    raise InputValueError(f"rays_d: ray {first} has a zero-length direction")
+
+
+def _check_interval(t_near, t_far, hit, sizes: dict, device: torch.device) -> None:
+    check_tensor("t_near", t_near, dtype=torch.float32, shape=("n_rays",), sizes=sizes, device=device)
+    check_tensor("t_far", t_far, dtype=torch.float32, shape=("n_rays",), sizes=sizes, device=device)
+    check_tensor("hit", hit, dtype=torch.bool, shape=("n_rays",), sizes=sizes, device=device)
+
+
+def _check_count(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InputTypeError(f"{name}: expected an int, got {type(value).__name__}")
+    if value < 1:
+        raise InputValueError(f"{name}: expected at least 1, got {value}")
+    return value
+
+
+def _check_seed(seed) -> int:
+    """The seed as a uint32 (any Python int is accepted and taken mod 2^32)."""
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise InputTypeError(f"seed: expected an int, got {type(seed).__name__}")
+    return seed & 0xFFFFFFFF
+
+
+def _check_float(name: str, value, minimum: float | None = None) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputTypeError(f"{name}: expected a float, got {type(value).__name__}")
+    if not math.isfinite(value) or (minimum is not None and value < minimum):
+        raise InputValueError(f"{name}: expected a finite number >= {minimum}, got {value}")
+    return float(value)
+
+
+def ray_box_intersect(
+    rays_o: torch.Tensor, rays_d: torch.Tensor, t_min: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Intersect rays with the unit cube [0, 1]^3 (slab method).
+
+    Rays parallel to a pair of faces (a direction component exactly 0) are
+    unbounded on that axis inside the slab and miss outside it (no 0 * inf).
+
+    Args:
+        rays_o: (n_rays, 3) float32 origins, normalised object frame.
+        rays_d: (n_rays, 3) float32 directions, finite and non-zero (any length).
+        t_min: lower bound of t (0: nothing behind the camera).
+
+    Returns:
+        t_near: (n_rays,) float32, max(entry, t_min); t_far: (n_rays,) float32
+        exit; hit: (n_rays,) bool, t_far > t_near. Misses have t_near = t_far = 0.
+
+    Raises:
+        InputValueError: non-finite rays or a zero-length direction.
+    """
+    sizes: dict = {}
+    device = _check_rays(rays_o, rays_d, sizes)
+    t_min = _check_float("t_min", t_min)
+    _check_rays_values(rays_o, rays_d)
+    k = _kernels()
+    wp = warp()
+    n_rays = rays_o.shape[0]
+    t_near = torch.empty(n_rays, dtype=torch.float32, device=device)
+    t_far = torch.empty_like(t_near)
+    hit = torch.empty(n_rays, dtype=torch.bool, device=device)
+    inputs = [warp_array(rays_o, wp.vec3), warp_array(rays_d, wp.vec3), t_min]
+    launch(k.ray_box_kernel, n_rays, [*inputs, warp_array(t_near), warp_array(t_far), warp_array(hit)], device)
+    return t_near, t_far, hit
+
+
+def _empty_samples(n_rays: int, n_samples: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    t = torch.empty(n_rays, n_samples, dtype=torch.float32, device=device)
+    return t, torch.empty_like(t)
+
+
+def stratified_samples(
+    rays_o: torch.Tensor,
+    rays_d: torch.Tensor,
+    t_near: torch.Tensor,
+    t_far: torch.Tensor,
+    hit: torch.Tensor,
+    n_samples: int,
+    seed: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One jittered sample in each of ``n_samples`` equal bins of [t_near, t_far].
+
+    Sample j of ray r is ``t_near + (j + u) (t_far - t_near) / n_samples`` with
+    ``u = uniform01(seed, r * n_samples + j)``.
+
+    Args:
+        rays_o, rays_d: (n_rays, 3) float32, normalised object frame.
+        t_near, t_far: (n_rays,) float32 with t_far > t_near where hit
+            (ray_box_intersect's output). hit: (n_rays,) bool.
+        n_samples: samples per ray, >= 1. seed: any int (used mod 2^32).
+
+    Returns:
+        t: (n_rays, n_samples) float32 sorted; delta: (n_rays, n_samples)
+        float32 normalised-frame intervals (design note); zeros for misses.
+    """
+    sizes: dict = {}
+    device = _check_rays(rays_o, rays_d, sizes)
+    _check_interval(t_near, t_far, hit, sizes, device)
+    n_samples = _check_count("n_samples", n_samples)
+    seed = _check_seed(seed)
+    k = _kernels()
+    wp = warp()
+    t, delta = _empty_samples(rays_o.shape[0], n_samples, device)
+    inputs = [warp_array(rays_d, wp.vec3), warp_array(t_near), warp_array(t_far), warp_array(hit)]
+    launch(
+        k.stratified_kernel,
+        rays_o.shape[0],
+        [*inputs, 1.0 / n_samples, wp.uint32(seed), warp_array(t), warp_array(delta)],
+        device,
+    )
+    return t, delta
+
+
+def cdf_samples(
+    rays_o: torch.Tensor,
+    rays_d: torch.Tensor,
+    t_near: torch.Tensor,
+    t_far: torch.Tensor,
+    hit: torch.Tensor,
+    density_grid: torch.Tensor,
+    n_coarse: int,
+    n_samples: int,
+    seed: int,
+    eps: float = 1e-4,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The paper's probabilistic ray sampling, steered by a prior density grid.
+
+    ``n_coarse`` equal bins of [t_near, t_far]; at each bin centre x_i,
+    sigma_i = max(grid(x_i), 0) (trilinear, 0 outside the cube),
+    rho_occ_i = 1 - exp(-sigma_i h) with h the bin length times |rays_d|,
+    rho_term_i = rho_occ_i prod_{j<i} (1 - rho_occ_j); then ``n_samples``
+    sorted samples by inverse transform of the discrete CDF with stratified
+    u_k = (k + uniform01(seed, r * n_samples + k)) / n_samples, uniform inside
+    the chosen bin. Rays whose total weight is below ``eps`` ("escaped") get
+    :func:`stratified_samples`' result for the same seed, exactly.
+
+    Args:
+        rays_o, rays_d, t_near, t_far, hit: as :func:`stratified_samples`.
+        density_grid: (R, R, R) float32 prior grid (raw densities per unit
+            length of the normalised frame), R >= 2.
+        n_coarse: coarse bins per ray (N_c, paper: 32), >= 1; any size (two
+            passes over the bins, no per-thread array).
+        n_samples: samples per ray (N_r, paper: 32), >= 1.
+        seed: any int (used mod 2^32). eps: escape threshold (paper: 1e-4).
+
+    Returns:
+        t, delta: (n_rays, n_samples) float32 as :func:`stratified_samples`.
+    """
+    sizes: dict = {}
+    device = _check_rays(rays_o, rays_d, sizes)
+    _check_interval(t_near, t_far, hit, sizes, device)
+    check_grid("density_grid", density_grid, device=device)
+    n_coarse = _check_count("n_coarse", n_coarse)
+    n_samples = _check_count("n_samples", n_samples)
+    seed = _check_seed(seed)
+    eps = _check_float("eps", eps, minimum=0.0)
+    k = _kernels()
+    wp = warp()
+    t, delta = _empty_samples(rays_o.shape[0], n_samples, device)
+    rays = [warp_array(rays_o, wp.vec3), warp_array(rays_d, wp.vec3)]
+    interval = [warp_array(t_near), warp_array(t_far), warp_array(hit)]
+    counts = [n_coarse, 1.0 / n_coarse, 1.0 / n_samples, wp.uint32(seed), eps]
+    launch(
+        k.cdf_kernel,
+        rays_o.shape[0],
+        [*rays, *interval, warp_array(density_grid), *counts, warp_array(t), warp_array(delta)],
+        device,
+    )
+    return t, delta
