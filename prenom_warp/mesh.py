@@ -1,0 +1,127 @@
+"""Density grids of a field and marching-cubes meshes (paper, "Normalized mesh generation").
+
+The grid follows docs/design.md ("Grids"): ``(R, R, R)`` float32 raw densities
+(per unit length of the normalised frame) indexed ``[ix, iy, iz]``, value
+``grid[i, j, k]`` at ``(i, j, k) / (R - 1)``. The same grid serves as the
+sampling grid of CDF sampling, the prior density grid, and the input of
+marching cubes (default threshold 2.0 on raw density, the authors' value).
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .errors import InputTypeError, InputValueError
+from .field import ObjectField
+from .rays import ObjectState, normalised_to_object, object_to_world
+
+__all__ = ["field_density_grid", "extract_mesh", "DEFAULT_MESH_THRESHOLD"]
+
+# Marching-cubes level on raw density (authors' code: about 2.0).
+DEFAULT_MESH_THRESHOLD = 2.0
+
+
+def _check_field(field) -> None:
+    if not isinstance(field, ObjectField):
+        raise InputTypeError(f"field: expected an ObjectField, got {type(field).__name__}")
+
+
+def _check_resolution(resolution) -> int:
+    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 2:
+        raise InputValueError(f"resolution: expected an integer >= 2, got {resolution!r}")
+    return int(resolution)
+
+
+@torch.no_grad()
+def _evaluate_chunked(fn, points: torch.Tensor, chunk: int) -> list[torch.Tensor]:
+    return [fn(points[i : i + chunk]) for i in range(0, points.shape[0], chunk)]
+
+
+@torch.no_grad()
+def field_density_grid(field: ObjectField, resolution: int = 64, chunk: int = 1 << 18) -> torch.Tensor:
+    """The field's density at the vertices of a vertex-aligned grid over [0, 1]^3.
+
+    Args:
+        field: the network.
+        resolution: R, vertices per axis (paper: 64 for the prior grid).
+        chunk: points per evaluation (bounds the memory of the encoding).
+
+    Returns:
+        (R, R, R) float32 raw densities on the field's device, ``[ix, iy, iz]``.
+    """
+    _check_field(field)
+    resolution = _check_resolution(resolution)
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise InputValueError(f"chunk: expected an integer >= 1, got {chunk!r}")
+    if field.use_reference:
+        from .reference.density_grid import density_grid_points
+    else:
+        from .ops.density_grid import density_grid_points
+    points = density_grid_points(resolution, field.device)
+    values = torch.cat(_evaluate_chunked(field.density, points, chunk))
+    return values.reshape(resolution, resolution, resolution).contiguous()
+
+
+@torch.no_grad()
+def extract_mesh(
+    field: ObjectField,
+    resolution: int = 128,
+    threshold: float = DEFAULT_MESH_THRESHOLD,
+    state: Optional[ObjectState] = None,
+    world: bool = False,
+    chunk: int = 1 << 18,
+):
+    """Marching cubes on the field's density grid, vertex colours from the field.
+
+    Args:
+        field: the network.
+        resolution: R of the grid marching cubes runs on.
+        threshold: iso-level on raw density (per unit normalised length).
+        state: None returns the mesh in the normalised frame ([0, 1]^3);
+            given, the object frame in metres (``(x_n - 1/2) * size``), or the
+            world frame when ``world`` is True.
+        world: map the vertices to the world frame (needs ``state``).
+        chunk: points per field evaluation.
+
+    Returns:
+        trimesh.Trimesh with per-vertex RGBA colours (uint8), faces wound so
+        the normals point out of the dense region.
+
+    Raises:
+        InputValueError: the density never crosses ``threshold`` on the grid
+            (an empty or a completely full box: no surface to extract).
+    """
+    import trimesh
+    from skimage.measure import marching_cubes
+
+    _check_field(field)
+    resolution = _check_resolution(resolution)
+    if world and state is None:
+        raise InputValueError("world=True needs the object's state")
+    if state is not None and not isinstance(state, ObjectState):
+        raise InputTypeError(f"state: expected an ObjectState, got {type(state).__name__}")
+    threshold = float(threshold)
+    grid = field_density_grid(field, resolution, chunk).cpu().numpy()
+    low, high = float(grid.min()), float(grid.max())
+    if not low < threshold < high:
+        raise InputValueError(
+            f"extract_mesh: the density on the {resolution}^3 grid spans [{low:.4g}, {high:.4g}] and never"
+            f" crosses the threshold {threshold:g}: there is no surface (untrained or empty field?)"
+        )
+    spacing = 1.0 / (resolution - 1)
+    # Density grows into the object: "ascent" is the winding whose normals point
+    # outwards here (positive trimesh volume; checked in tests/test_mesh.py).
+    vertices, faces, _, _ = marching_cubes(grid, level=threshold, spacing=(spacing,) * 3, gradient_direction="ascent")
+    vertices = np.clip(vertices, 0.0, 1.0)  # float round-off at the grid's faces
+    points = torch.as_tensor(vertices, dtype=torch.float32, device=field.device).contiguous()
+    rgb = torch.cat(_evaluate_chunked(lambda p: field(p)[0], points, chunk)).cpu().numpy()
+    colours = np.concatenate([np.round(rgb * 255.0), np.full((len(rgb), 1), 255.0)], axis=1).astype(np.uint8)
+    vertices = vertices.astype(np.float64)
+    if state is not None:
+        vertices = normalised_to_object(vertices, state.size)
+        if world:
+            vertices = object_to_world(vertices, state.T_world_object)
+    return trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=colours, process=False)

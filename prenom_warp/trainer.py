@@ -1,0 +1,497 @@
+"""Training one object's NeRF from RGB-D views (paper, "Object-level NeRFs",
+"Probabilistic Ray Sampling", "Volume Rendering").
+
+A step: draw rays in the object's 2D boxes, move them to the normalised
+object frame, intersect them with the unit box, sample (uniform or CDF from
+the density grid), encode and evaluate the field, volume-render over a random
+background colour per ray, compute the losses, backward, Adam. Everything in
+the step runs on the training device with no host synchronisation: the rays
+are drawn as indices into per-view pixel pools built once, every mask is a
+multiplication instead of a boolean selection, and the losses come back as
+0-d tensors.
+
+Ray set (authors' code, where the paper is silent):
+- Pixels are drawn uniformly inside each view's 2D box of the object (views
+  uniformly too). Pixels of *another* instance are never drawn (occlusion):
+  they are left out of the pools.
+- Object rays (mask == the object's id in that view) are supervised with the
+  image colour and, where the depth is valid, the depth; background rays
+  (mask == 0 in the box) with their random background colour and a density
+  L1 on their samples.
+- Rays that miss the unit box render the background only (their samples have
+  ``delta = 0``) and are dropped from every loss, like the authors' code
+  keeps only in-box rays.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from .errors import InputTypeError, InputValueError
+from .field import ObjectField
+from .frames import CameraIntrinsics, Detection, RGBDFrame, check_rigid_transform
+from .rays import ObjectState, camera_to_normalised
+
+__all__ = ["TrainingView", "TrainerConfig", "PixelPool", "build_pixel_pool", "ObjectTrainer"]
+
+_SAMPLINGS = ("uniform", "cdf")
+
+
+@dataclasses.dataclass
+class TrainingView:
+    """One RGB-D view of one object.
+
+    Attributes:
+        rgb: (H, W, 3) float32 in [0, 1].
+        depth: (H, W) float32 camera-z depth in metres, 0 = invalid.
+        instance_mask: (H, W) int32 instance ids, 0 = no instance.
+        object_id: this object's instance id in *this* view's mask.
+        intrinsics: the camera.
+        T_world_camera: (4, 4) float64 camera-to-world (OpenCV axes).
+        box: (x_min, y_min, x_max, y_max) pixels, max exclusive, the object's
+            2D box in this view; None derives the tight box of the object's
+            mask pixels. Clipped to the image.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    instance_mask: np.ndarray
+    object_id: int
+    intrinsics: CameraIntrinsics
+    T_world_camera: np.ndarray
+    box: Optional[tuple[int, int, int, int]] = None
+
+    def __post_init__(self):
+        h, w = self.intrinsics.height, self.intrinsics.width
+        if not isinstance(self.rgb, np.ndarray) or self.rgb.shape != (h, w, 3) or self.rgb.dtype != np.float32:
+            raise InputValueError(f"view.rgb: expected float32 ({h}, {w}, 3), got {_describe(self.rgb)}")
+        if not isinstance(self.depth, np.ndarray) or self.depth.shape != (h, w) or self.depth.dtype != np.float32:
+            raise InputValueError(f"view.depth: expected float32 ({h}, {w}), got {_describe(self.depth)}")
+        if not np.all(np.isfinite(self.depth)) or np.any(self.depth < 0):
+            raise InputValueError("view.depth: must be finite and >= 0 metres (0 = invalid)")
+        mask = self.instance_mask
+        if not isinstance(mask, np.ndarray) or mask.shape != (h, w) or mask.dtype != np.int32:
+            raise InputValueError(f"view.instance_mask: expected int32 ({h}, {w}), got {_describe(mask)}")
+        if isinstance(self.object_id, bool) or not isinstance(self.object_id, (int, np.integer)) or self.object_id <= 0:
+            raise InputValueError(f"view.object_id: expected a positive instance id, got {self.object_id!r}")
+        self.object_id = int(self.object_id)
+        self.T_world_camera = check_rigid_transform(self.T_world_camera, "view.T_world_camera")
+        self.box = self._checked_box() if self.box is not None else self._mask_box()
+
+    def _mask_box(self) -> tuple[int, int, int, int]:
+        rows, cols = np.nonzero(self.instance_mask == self.object_id)
+        if rows.size == 0:
+            raise InputValueError(
+                f"view: object_id {self.object_id} has no pixel in the instance mask and no box was given"
+            )
+        return int(cols.min()), int(rows.min()), int(cols.max()) + 1, int(rows.max()) + 1
+
+    def _checked_box(self) -> tuple[int, int, int, int]:
+        if len(self.box) != 4:
+            raise InputValueError(f"view.box: expected (x_min, y_min, x_max, y_max), got {self.box!r}")
+        x0, y0, x1, y1 = (int(round(float(c))) for c in self.box)
+        w, h = self.intrinsics.width, self.intrinsics.height
+        x0, x1 = max(0, x0), min(w, x1)
+        y0, y1 = max(0, y0), min(h, y1)
+        if x1 <= x0 or y1 <= y0:
+            raise InputValueError(f"view.box: {self.box!r} is empty inside the {w}x{h} image")
+        return x0, y0, x1, y1
+
+    @classmethod
+    def from_frame(cls, frame: RGBDFrame, detection: Detection) -> "TrainingView":
+        """The view of ``detection``'s instance in ``frame`` (its box and instance id)."""
+        if frame.instance_mask is None:
+            raise InputValueError("frame: training needs an instance mask")
+        return cls(
+            rgb=frame.rgb,
+            depth=frame.depth,
+            instance_mask=frame.instance_mask,
+            object_id=detection.instance_id,
+            intrinsics=frame.intrinsics,
+            T_world_camera=frame.T_world_camera,
+            box=tuple(detection.box),
+        )
+
+
+def _describe(value) -> str:
+    if isinstance(value, np.ndarray):
+        return f"{value.dtype} {value.shape}"
+    return type(value).__name__
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainerConfig:
+    """Training settings of one object NeRF; defaults are the paper's (IV-A).
+
+    Attributes:
+        n_rays: rays per iteration (paper: 4096).
+        n_samples: samples per ray N_r (paper: 32).
+        n_coarse: density-grid samples per ray N_c that build the CDF (paper: 32).
+        sampling: "cdf" (the paper's probabilistic sampling from the density
+            grid) or "uniform" (stratified samples between the box bounds).
+        grid_resolution: R of the sampling density grid (paper: 64).
+        grid_refresh_every: m, iterations between refreshes of the sampling
+            grid from the network's own density (paper: 50); 0 never refreshes.
+        cdf_eps: escape threshold epsilon of CDF sampling (paper: 1e-4).
+        seed: seed of ray, background and sample draws.
+        adam_betas, adam_eps: Adam's (authors' code: (0.9, 0.99), 1e-15).
+        learning_rate, lambda_depth, lambda_density: None takes the value of
+            the field's NeRFArchitecture (the searched hyper-parameters).
+    """
+
+    n_rays: int = 4096
+    n_samples: int = 32
+    n_coarse: int = 32
+    sampling: str = "cdf"
+    grid_resolution: int = 64
+    grid_refresh_every: int = 50
+    cdf_eps: float = 1e-4
+    seed: int = 0
+    adam_betas: tuple = (0.9, 0.99)
+    adam_eps: float = 1e-15
+    learning_rate: Optional[float] = None
+    lambda_depth: Optional[float] = None
+    lambda_density: Optional[float] = None
+
+    def __post_init__(self):
+        for name, low in (("n_rays", 1), ("n_samples", 1), ("n_coarse", 1), ("grid_resolution", 2), ("grid_refresh_every", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise InputValueError(f"{name}: expected an integer >= {low}, got {value!r}")
+        if self.sampling not in _SAMPLINGS:
+            raise InputValueError(f"sampling: expected one of {_SAMPLINGS}, got {self.sampling!r}")
+        if not (isinstance(self.seed, int) and not isinstance(self.seed, bool)):
+            raise InputValueError(f"seed: expected an integer, got {self.seed!r}")
+        betas = tuple(self.adam_betas)
+        if len(betas) != 2 or not all(0.0 <= float(b) < 1.0 for b in betas):
+            raise InputValueError(f"adam_betas: expected two numbers in [0, 1), got {self.adam_betas!r}")
+        object.__setattr__(self, "adam_betas", (float(betas[0]), float(betas[1])))
+        if not 0.0 < float(self.adam_eps) < 1.0 or not 0.0 <= float(self.cdf_eps) < 1.0:
+            raise InputValueError("adam_eps must be in (0, 1) and cdf_eps in [0, 1)")
+        for name in ("learning_rate", "lambda_depth", "lambda_density"):
+            value = getattr(self, name)
+            if value is not None and (not np.isfinite(value) or value < 0 or (name == "learning_rate" and value == 0)):
+                raise InputValueError(f"{name}: expected None or a finite number >= 0 (> 0 for the rate), got {value!r}")
+
+    def to_dict(self) -> dict:
+        data = dataclasses.asdict(self)
+        data["adam_betas"] = list(self.adam_betas)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "TrainerConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InputValueError(f"trainer config: unknown keys {unknown}")
+        data = dict(data)
+        if "adam_betas" in data:
+            data["adam_betas"] = tuple(data["adam_betas"])
+        return cls(**data)
+
+
+@dataclasses.dataclass
+class PixelPool:
+    """The drawable pixels of all views, concatenated view after view, on one device.
+
+    Attributes (n_pixels = sum of the views' pool sizes):
+        uv: (n_pixels, 2) float32 pixel coordinates (column, row).
+        rgb: (n_pixels, 3) float32 image colour.
+        depth: (n_pixels,) float32 camera-z depth, metres (0 = invalid).
+        is_object: (n_pixels,) float32, 1 on the object's pixels, 0 on
+            background pixels (mask == 0).
+        view: (n_pixels,) int64 index of the pixel's view.
+        offsets, counts: (n_views,) int64 first pool index and pool size of
+            each view.
+    """
+
+    uv: torch.Tensor
+    rgb: torch.Tensor
+    depth: torch.Tensor
+    is_object: torch.Tensor
+    view: torch.Tensor
+    offsets: torch.Tensor
+    counts: torch.Tensor
+
+
+def _view_pixels(view: TrainingView) -> dict:
+    """Host arrays of one view's drawable pixels: inside the box, object or no instance."""
+    x0, y0, x1, y1 = view.box
+    mask = view.instance_mask[y0:y1, x0:x1]
+    is_object = mask == view.object_id
+    keep = is_object | (mask == 0)  # another instance's pixel: occluded, never drawn
+    rows, cols = np.nonzero(keep)
+    rows_img, cols_img = rows + y0, cols + x0
+    return {
+        "uv": np.stack([cols_img, rows_img], axis=1).astype(np.float32),
+        "rgb": view.rgb[rows_img, cols_img],
+        "depth": view.depth[rows_img, cols_img],
+        "is_object": is_object[rows, cols].astype(np.float32),
+    }
+
+
+def build_pixel_pool(views: Sequence[TrainingView], device: torch.device) -> PixelPool:
+    """The pixel pools of ``views`` on ``device``; raises if a view has no drawable pixel."""
+    parts = []
+    for i, view in enumerate(views):
+        part = _view_pixels(view)
+        if part["uv"].shape[0] == 0:
+            raise InputValueError(f"views[{i}]: no drawable pixel in the box (all occluded by other instances)")
+        parts.append(part)
+    counts = np.array([p["uv"].shape[0] for p in parts], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    cat = lambda key: torch.from_numpy(np.ascontiguousarray(np.concatenate([p[key] for p in parts]))).to(device)  # noqa: E731
+    return PixelPool(
+        uv=cat("uv"),
+        rgb=cat("rgb"),
+        depth=cat("depth"),
+        is_object=cat("is_object"),
+        view=torch.from_numpy(np.repeat(np.arange(len(parts), dtype=np.int64), counts)).to(device),
+        offsets=torch.from_numpy(offsets).to(device),
+        counts=torch.from_numpy(counts).to(device),
+    )
+
+
+class _Ops:
+    """The sampling, rendering and grid ops: the Warp ops or their torch twins."""
+
+    def __init__(self, use_reference: bool):
+        if use_reference:
+            from .reference import density_grid, sampling, volume_rendering
+        else:
+            from .ops import density_grid, sampling, volume_rendering
+        self.ray_box_intersect = sampling.ray_box_intersect
+        self.stratified_samples = sampling.stratified_samples
+        self.cdf_samples = sampling.cdf_samples
+        self.render_rays = volume_rendering.render_rays
+        self.density_grid_points = density_grid.density_grid_points
+
+
+def ops_for(use_reference: bool) -> _Ops:
+    return _Ops(bool(use_reference))
+
+
+class ObjectTrainer:
+    """Trains one ObjectField from its views (paper, "Object-level NeRFs").
+
+    Args:
+        field: the network (its device is the training device; its
+            ``use_reference`` switch also selects the twin samplers and
+            renderer).
+        views: the object's TrainingViews.
+        state: the object's pose and box size (rays go to its normalised frame).
+        config: TrainerConfig.
+        density_grid: (R, R, R) float32 sampling grid to start from (e.g. the
+            prior's); None computes it from the field when sampling is "cdf".
+    """
+
+    def __init__(
+        self,
+        field: ObjectField,
+        views: Sequence[TrainingView],
+        state: ObjectState,
+        config: TrainerConfig = TrainerConfig(),
+        density_grid: Optional[torch.Tensor] = None,
+    ):
+        if not isinstance(field, ObjectField):
+            raise InputTypeError(f"field: expected an ObjectField, got {type(field).__name__}")
+        if not isinstance(state, ObjectState):
+            raise InputTypeError(f"state: expected an ObjectState, got {type(state).__name__}")
+        if not isinstance(config, TrainerConfig):
+            raise InputTypeError(f"config: expected a TrainerConfig, got {type(config).__name__}")
+        views = list(views)
+        if not views or not all(isinstance(v, TrainingView) for v in views):
+            raise InputValueError("views: expected a non-empty sequence of TrainingView")
+        self.field = field
+        self.config = config
+        self.device = field.device
+        arch = field.architecture
+        self.learning_rate = arch.learning_rate if config.learning_rate is None else float(config.learning_rate)
+        self.lambda_depth = arch.lambda_depth if config.lambda_depth is None else float(config.lambda_depth)
+        self.lambda_density = arch.lambda_density if config.lambda_density is None else float(config.lambda_density)
+        self.optimizer = torch.optim.Adam(
+            field.parameters(), lr=self.learning_rate, betas=config.adam_betas, eps=config.adam_eps
+        )
+        self.generator = torch.Generator(device=self.device).manual_seed(config.seed)
+        self.iteration = 0
+        self.views: list[TrainingView] = []
+        self.pool: Optional[PixelPool] = None
+        self.state = state
+        self.add_views(views)
+        self.density_grid = self._initial_grid(density_grid)
+
+    # ---- data -------------------------------------------------------------
+
+    def add_views(self, views: Sequence[TrainingView]) -> None:
+        """Add views (e.g. new keyframes) and rebuild the pixel pools."""
+        views = list(views)
+        if not all(isinstance(v, TrainingView) for v in views):
+            raise InputTypeError("views: expected TrainingView objects")
+        self.views.extend(views)
+        self.pool = build_pixel_pool(self.views, self.device)
+        self._update_view_maps()
+
+    def set_state(self, state: ObjectState) -> None:
+        """Move the object's box (e.g. after canonicalisation); the pools stay valid."""
+        if not isinstance(state, ObjectState):
+            raise InputTypeError(f"state: expected an ObjectState, got {type(state).__name__}")
+        self.state = state
+        self._update_view_maps()
+
+    def _update_view_maps(self) -> None:
+        """Per view, the pixel-to-ray map in the normalised frame: rays_d = M [u, v, 1], rays_o = o.
+
+        Composed in float64 on the host (metric poses far from the origin keep
+        their precision), then stored in float32 on the device.
+        """
+        linears, origins = [], []
+        for view in self.views:
+            affine = camera_to_normalised(view.T_world_camera, self.state)
+            linears.append(affine[:3, :3] @ np.linalg.inv(view.intrinsics.K))
+            origins.append(affine[:3, 3])
+        self._ray_linear = torch.as_tensor(np.stack(linears), dtype=torch.float32, device=self.device)
+        self._ray_origin = torch.as_tensor(np.stack(origins), dtype=torch.float32, device=self.device)
+
+    def _initial_grid(self, density_grid: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
+        if density_grid is not None:
+            if not isinstance(density_grid, torch.Tensor) or density_grid.dtype != torch.float32 or density_grid.ndim != 3:
+                raise InputTypeError("density_grid: expected a (R, R, R) float32 tensor")
+            if len(set(density_grid.shape)) != 1 or density_grid.shape[0] < 2:
+                raise InputValueError(f"density_grid: expected a cubic (R, R, R) grid, got {tuple(density_grid.shape)}")
+            return density_grid.detach().to(self.device).contiguous()
+        if self.config.sampling == "cdf":
+            return self.refresh_density_grid()
+        return None
+
+    # ---- one iteration ------------------------------------------------------
+
+    def draw_rays(self, n_rays: int) -> dict:
+        """Draw ``n_rays`` pool pixels (view uniform, then pixel uniform in its pool).
+
+        Returns a dict of device tensors: index (n_rays,) int64 into the pool,
+        rays_o, rays_d (n_rays, 3) normalised frame, rgb (n_rays, 3), depth
+        (n_rays,), is_object (n_rays,) float32.
+        """
+        pool, g = self.pool, self.generator
+        view = torch.randint(0, pool.counts.shape[0], (n_rays,), generator=g, device=self.device)
+        u = torch.rand(n_rays, generator=g, device=self.device)
+        counts = pool.counts[view]
+        # u < 1, but u * count can round up to count in float32: clamp.
+        local = torch.minimum((u * counts).long(), counts - 1)
+        index = pool.offsets[view] + local
+        uv1 = torch.cat([pool.uv[index], torch.ones_like(pool.uv[index, :1])], dim=1)
+        rays_d = torch.einsum("nij,nj->ni", self._ray_linear[view], uv1).contiguous()
+        rays_o = self._ray_origin[view].contiguous()
+        return {
+            "index": index,
+            "rays_o": rays_o,
+            "rays_d": rays_d,
+            "rgb": pool.rgb[index],
+            "depth": pool.depth[index],
+            "is_object": pool.is_object[index],
+        }
+
+    def _sample_seed(self) -> int:
+        # A fresh counter-based stream per iteration, reproducible from config.seed.
+        return (self.config.seed * 0x9E3779B1 + self.iteration) & 0x7FFFFFFF
+
+    def step(self) -> dict:
+        """One training iteration; returns the losses as detached 0-d device tensors
+        (``loss``, ``colour``, ``depth``, ``density``, and ``hit_fraction``)."""
+        cfg = self.config
+        ops = ops_for(self.field.use_reference)
+        batch = self.draw_rays(cfg.n_rays)
+        rays_o, rays_d = batch["rays_o"], batch["rays_d"]
+        t_near, t_far, hit = ops.ray_box_intersect(rays_o, rays_d)
+        seed = self._sample_seed()
+        if cfg.sampling == "cdf":
+            t, delta = ops.cdf_samples(
+                rays_o, rays_d, t_near, t_far, hit, self.density_grid, cfg.n_coarse, cfg.n_samples, seed, eps=cfg.cdf_eps
+            )
+        else:
+            t, delta = ops.stratified_samples(rays_o, rays_d, t_near, t_far, hit, cfg.n_samples, seed)
+        # Clamp: samples on the box faces may round a hair outside [0, 1]^3;
+        # missed rays (t = 0, delta = 0) evaluate the field at a harmless point.
+        points = (rays_o[:, None, :] + t[..., None] * rays_d[:, None, :]).clamp(0.0, 1.0)
+        rgb, sigma = self.field(points.reshape(-1, 3))
+        n_rays, n_samples = t.shape
+        background = torch.rand(n_rays, 3, generator=self.generator, device=self.device)
+        colour, depth, _, _ = ops.render_rays(
+            t, delta, sigma.view(n_rays, n_samples), rgb.view(n_rays, n_samples, 3), background
+        )
+        losses = self._losses(batch, hit, colour, depth, sigma.view(n_rays, n_samples), background)
+        self.optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        self.optimizer.step()
+        self.iteration += 1
+        if cfg.sampling == "cdf" and cfg.grid_refresh_every and self.iteration % cfg.grid_refresh_every == 0:
+            self.refresh_density_grid()
+        return {k: v.detach() for k, v in losses.items()}
+
+    def _losses(self, batch, hit, colour, depth, sigma, background) -> dict:
+        """The paper's L = L_c + lambda_d L_d + lambda_sigma L_sigma, as means.
+
+        The paper sums over rays; here each term's sum over rays is divided by
+        the number of in-box rays (the authors' code scales by 1 / n_rays the
+        same way), so the learning rate does not depend on the ray count while
+        the terms keep the paper's relative weights. Colour: squared error
+        averaged over r, g, b (authors' L2). Depth: L1 in metres on object
+        rays with valid depth. Density: L1 of every sample's sigma on
+        background rays, summed along the ray as in the paper.
+        """
+        inside = hit.to(torch.float32)
+        n_inside = inside.sum().clamp_min(1.0)
+        is_object = batch["is_object"] * inside
+        is_background = (1.0 - batch["is_object"]) * inside
+        target = torch.where(batch["is_object"][:, None] > 0, batch["rgb"], background)
+        colour_err = ((colour - target) ** 2).mean(dim=1)
+        has_depth = is_object * (batch["depth"] > 0).to(torch.float32)
+        colour_loss = (colour_err * inside).sum() / n_inside
+        depth_loss = ((depth - batch["depth"]).abs() * has_depth).sum() / n_inside
+        density_loss = (sigma.abs().sum(dim=1) * is_background).sum() / n_inside
+        loss = colour_loss + self.lambda_depth * depth_loss + self.lambda_density * density_loss
+        return {
+            "loss": loss,
+            "colour": colour_loss,
+            "depth": depth_loss,
+            "density": density_loss,
+            "hit_fraction": inside.mean(),
+        }
+
+    @torch.no_grad()
+    def refresh_density_grid(self) -> torch.Tensor:
+        """Recompute the sampling grid from the network's own density (paper: every m iterations)."""
+        from .mesh import field_density_grid
+
+        self.density_grid = field_density_grid(self.field, self.config.grid_resolution)
+        return self.density_grid
+
+    def train(self, iterations: Optional[int] = None, seconds: Optional[float] = None) -> dict:
+        """Run steps until ``iterations`` are done or ``seconds`` have passed (whichever first).
+
+        The time budget is checked between steps on the host clock; on CUDA
+        the device is synchronised at the end, so the returned ``seconds``
+        include the queued work. Returns the last step's losses as floats plus
+        ``iterations`` (steps run) and ``seconds``.
+        """
+        if iterations is None and seconds is None:
+            raise InputValueError("train: give iterations, seconds, or both")
+        if iterations is not None and (isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0):
+            raise InputValueError(f"iterations: expected an integer >= 0, got {iterations!r}")
+        if seconds is not None and not seconds >= 0:
+            raise InputValueError(f"seconds: expected a number >= 0, got {seconds!r}")
+        start = time.perf_counter()
+        done, last = 0, {}
+        while (iterations is None or done < iterations) and (seconds is None or time.perf_counter() - start < seconds):
+            last = self.step()
+            done += 1
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        result = {k: float(v) for k, v in last.items()}
+        result.update(iterations=done, seconds=time.perf_counter() - start)
+        return result

@@ -1,0 +1,109 @@
+"""field_density_grid and extract_mesh on a field fitted to an analytic ellipsoid."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from prenom_warp.errors import InputValueError
+from prenom_warp.field import NeRFArchitecture, ObjectField
+from prenom_warp.mesh import extract_mesh, field_density_grid
+from prenom_warp.rays import ObjectState
+
+ARCH = NeRFArchitecture(n_levels=8, log2_hashmap_size=12, base_resolution=8, per_level_scale=1.5, n_neurons=32)
+CENTRE_N = np.array([0.5, 0.45, 0.55])  # ellipsoid centre, normalised frame
+RADII_N = np.array([0.3, 0.25, 0.2])
+
+
+def _log_density_target(points: torch.Tensor) -> torch.Tensor:
+    """A smooth log-density: ~log(150) deep inside the ellipsoid, ~log(0.05) outside."""
+    q = (((points - torch.tensor(CENTRE_N, dtype=torch.float32)) / torch.tensor(RADII_N, dtype=torch.float32)) ** 2).sum(1)
+    return 2.0 + 3.0 * torch.tanh(8.0 * (1.0 - q))
+
+
+@pytest.fixture(scope="module")
+def fitted_field() -> ObjectField:
+    """A field regressed directly on the analytic log-density, colour = position."""
+    field = ObjectField(ARCH, seed=0)
+    opt = torch.optim.Adam(field.parameters(), lr=1e-2, betas=(0.9, 0.99), eps=1e-15)
+    g = torch.Generator().manual_seed(0)
+    # Adam's second moments of rarely touched hash entries go denormal, which
+    # slows the CPU several-fold; flushing them to zero changes nothing here.
+    torch.set_flush_denormal(True)
+    try:
+        for _ in range(300):
+            points = torch.rand(2048, 3, generator=g)
+            raw = field.raw_outputs(points)
+            target = _log_density_target(points)
+            loss = ((raw[:, 3] - target) ** 2).mean() + ((torch.sigmoid(raw[:, :3]) - points) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    finally:
+        torch.set_flush_denormal(False)  # torch's default
+    return field
+
+
+def _surface_level_points(n: int) -> np.ndarray:
+    """Points on the analytic surface where density = 2.0: 2 + 3 tanh(8 (1 - q)) = log 2."""
+    q = 1.0 - np.arctanh((np.log(2.0) - 2.0) / 3.0) / 8.0
+    p = np.random.default_rng(0).normal(size=(n, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    return CENTRE_N + np.sqrt(q) * RADII_N * p
+
+
+def _state() -> ObjectState:
+    c, s = np.cos(0.7), np.sin(0.7)
+    T = np.array([[c, -s, 0, 1.0], [s, c, 0, -2.0], [0, 0, 1, 0.3], [0, 0, 0, 1]])
+    return ObjectState(T, np.array([0.4, 0.3, 0.5]))
+
+
+def test_density_grid_is_vertex_aligned_ix_iy_iz(fitted_field):
+    R = 9
+    grid = field_density_grid(fitted_field, R, chunk=100)  # chunk < R^3: exercises chunking
+    assert grid.shape == (R, R, R) and grid.dtype == torch.float32
+    for i, j, k in [(0, 0, 0), (8, 0, 0), (0, 8, 0), (0, 0, 8), (2, 5, 7), (8, 8, 8)]:
+        point = torch.tensor([[i, j, k]], dtype=torch.float32) / (R - 1)
+        # Same network on the same point: equal up to batching-dependent rounding.
+        torch.testing.assert_close(grid[i, j, k], fitted_field.density(point)[0], rtol=1e-5, atol=1e-6)
+
+
+def test_extracted_mesh_matches_the_iso_surface(fitted_field):
+    mesh = extract_mesh(fitted_field, resolution=48, threshold=2.0)
+    v = np.asarray(mesh.vertices)
+    assert v.min() >= 0.0 and v.max() <= 1.0
+    assert mesh.volume > 0  # outward normals
+    samples = np.asarray(mesh.sample(4000))
+    truth = _surface_level_points(4000)
+    cd = 0.5 * (cKDTree(truth).query(samples)[0].mean() + cKDTree(samples).query(truth)[0].mean())
+    # Grid cell 1/47 ~ 0.021; fitted network error adds a little: well under a cell.
+    assert cd < 0.01, cd
+    colours = np.asarray(mesh.visual.vertex_colors)
+    assert colours.shape == (len(v), 4) and colours.dtype == np.uint8
+    # The field's colour was fitted to the position: vertex colours follow it.
+    assert np.abs(colours[:, :3] / 255.0 - v).mean() < 0.05
+
+
+def test_mesh_frames_are_the_normalised_mesh_mapped(fitted_field):
+    state = _state()
+    normalised = extract_mesh(fitted_field, resolution=24)
+    in_object = extract_mesh(fitted_field, resolution=24, state=state)
+    in_world = extract_mesh(fitted_field, resolution=24, state=state, world=True)
+    expected_object = (np.asarray(normalised.vertices) - 0.5) * state.size
+    np.testing.assert_allclose(in_object.vertices, expected_object, rtol=0, atol=1e-12)
+    R, t = state.T_world_object[:3, :3], state.T_world_object[:3, 3]
+    np.testing.assert_allclose(in_world.vertices, expected_object @ R.T + t, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(in_world.faces, normalised.faces)
+    assert in_world.volume > 0  # a rigid map keeps the winding
+
+
+def test_no_surface_is_a_clear_error():
+    fresh = ObjectField(ARCH, seed=0)  # density ~ exp(0) = 1 everywhere, below 2
+    with pytest.raises(InputValueError, match="never crosses"):
+        extract_mesh(fresh, resolution=16)
+    with pytest.raises(InputValueError, match="state"):
+        extract_mesh(fresh, resolution=16, world=True)
+    with pytest.raises(InputValueError, match="resolution"):
+        field_density_grid(fresh, 1)

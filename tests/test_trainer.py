@@ -1,0 +1,348 @@
+"""ObjectTrainer on a small analytic scene: a sphere seen by a ring of RGB-D
+cameras, one view partly occluded by a second instance, another view with a
+different instance id for the object. CPU-sized (64x48 images, tiny network)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from prenom_warp.errors import InputValueError
+from prenom_warp.field import NeRFArchitecture, ObjectField
+from prenom_warp.frames import CameraIntrinsics
+from prenom_warp.mesh import extract_mesh
+from prenom_warp.rays import ObjectState, pixel_rays
+from prenom_warp.trainer import ObjectTrainer, TrainerConfig, TrainingView, build_pixel_pool
+
+# ---- the analytic scene -------------------------------------------------------
+
+CENTRE = np.array([0.3, -0.2, 0.5])  # sphere centre, world metres
+RADIUS = 0.1
+# A yawed, anisotropic box around the sphere: exercises the full normalisation.
+YAW = np.deg2rad(30.0)
+SIZE = np.array([0.25, 0.29, 0.23])
+OCCLUDER_ID = 2
+INTRINSICS = CameraIntrinsics(fx=55.0, fy=55.0, cx=31.5, cy=23.5, width=64, height=48)
+TINY = NeRFArchitecture(
+    n_levels=8, n_features_per_level=2, log2_hashmap_size=12, base_resolution=8, per_level_scale=1.5,
+    n_neurons=32, n_hidden_layers=1, learning_rate=1e-2,
+)
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def object_state() -> ObjectState:
+    T = np.eye(4)
+    T[:3, :3] = _rot_z(YAW)
+    T[:3, 3] = CENTRE
+    return ObjectState(T, SIZE)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Camera-to-world pose (OpenCV axes: z forward, y down) at ``eye`` looking at ``target``."""
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.array([0.0, 0.0, 1.0]))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = eye
+    return T
+
+
+def _hit_sphere(origin, dirs, centre, radius):
+    """Ray parameter of the first sphere hit for rays origin + t dirs (inf: miss)."""
+    oc = origin - centre
+    a = np.einsum("ij,ij->i", dirs, dirs)
+    b = 2.0 * dirs @ oc
+    c = oc @ oc - radius**2
+    disc = b * b - 4 * a * c
+    t = np.full(len(dirs), np.inf)
+    ok = disc >= 0
+    t[ok] = (-b[ok] - np.sqrt(disc[ok])) / (2 * a[ok])
+    t[t <= 0] = np.inf
+    return t
+
+
+def render_view(T_world_camera, occluder=None, object_id=1):
+    """RGB, camera-z depth and instance mask of the sphere (and an optional occluder sphere)."""
+    K = INTRINSICS
+    v, u = np.mgrid[0 : K.height, 0 : K.width]
+    dirs_cam = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u, dtype=float)], -1).reshape(-1, 3)
+    dirs = dirs_cam @ T_world_camera[:3, :3].T  # camera z = 1: t is camera-z depth
+    eye = T_world_camera[:3, 3]
+    n = len(dirs)
+    rgb = np.full((n, 3), 0.35)
+    depth = np.full(n, 2.0)  # a far wall (never supervised: background rays)
+    mask = np.zeros(n, dtype=np.int32)
+    t = _hit_sphere(eye, dirs, CENTRE, RADIUS)
+    on = np.isfinite(t)
+    normal = (eye + t[on, None] * dirs[on] - CENTRE) / RADIUS
+    rgb[on] = 0.5 + 0.4 * normal
+    depth[on] = t[on]
+    mask[on] = object_id
+    if occluder is not None:
+        t_occ = _hit_sphere(eye, dirs, *occluder)
+        front = np.isfinite(t_occ) & (t_occ < t)
+        rgb[front] = (1.0, 0.0, 0.0)
+        depth[front] = t_occ[front]
+        mask[front] = OCCLUDER_ID
+    shape = (K.height, K.width)
+    return rgb.reshape(*shape, 3).astype(np.float32), depth.reshape(shape).astype(np.float32), mask.reshape(shape)
+
+
+def make_views(n_views: int = 10, margin: int = 5) -> list[TrainingView]:
+    """Cameras on two rings around the sphere; view 0 occluded, view 1 with instance id 7."""
+    views = []
+    for i in range(n_views):
+        azimuth = 2 * np.pi * i / n_views
+        elevation = np.deg2rad(25.0 if i % 2 == 0 else -10.0)
+        eye = CENTRE + 0.45 * np.array(
+            [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
+        )
+        T = look_at(eye, CENTRE)
+        occluder = None
+        if i == 0:  # a small sphere between camera and object, off-centre
+            occluder = (eye + 0.6 * (CENTRE - eye) + 0.03 * T[:3, 0], 0.03)
+        object_id = 7 if i == 1 else 1
+        rgb, depth, mask = render_view(T, occluder, object_id)
+        rows, cols = np.nonzero(mask == object_id)
+        box = (cols.min() - margin, rows.min() - margin, cols.max() + 1 + margin, rows.max() + 1 + margin)
+        views.append(TrainingView(rgb, depth, mask, object_id, INTRINSICS, T, box))
+    return views
+
+
+def sphere_surface_points(n: int, seed: int = 0) -> np.ndarray:
+    p = np.random.default_rng(seed).normal(size=(n, 3))
+    return CENTRE + RADIUS * p / np.linalg.norm(p, axis=1, keepdims=True)
+
+
+def chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    """Symmetric Chamfer distance: mean nearest-neighbour distance both ways, halved."""
+    return 0.5 * (cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean())
+
+
+def mesh_chamfer(field: ObjectField, state: ObjectState, n: int = 4000) -> float:
+    """Chamfer distance (m) from the world-frame mesh to the true sphere; inf without a surface."""
+    try:
+        mesh = extract_mesh(field, resolution=48, state=state, world=True)
+    except InputValueError:
+        return float("inf")
+    if len(mesh.faces) == 0:
+        return float("inf")
+    samples = np.asarray(mesh.sample(n, seed=0) if _sample_takes_seed() else mesh.sample(n))
+    return chamfer(samples, sphere_surface_points(n))
+
+
+def _sample_takes_seed() -> bool:
+    import inspect
+
+    import trimesh
+
+    return "seed" in inspect.signature(trimesh.Trimesh.sample).parameters
+
+
+def make_trainer(views=None, sampling="uniform", seed=0, n_rays=512, field_seed=0, **config) -> ObjectTrainer:
+    field = ObjectField(TINY, seed=field_seed)
+    cfg = TrainerConfig(n_rays=n_rays, n_samples=32, n_coarse=32, sampling=sampling, seed=seed, **config)
+    return ObjectTrainer(field, make_views() if views is None else views, object_state(), cfg)
+
+
+# ---- tests ----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def views():
+    return make_views()
+
+
+def test_scene_pixel_ray_depth_convention(views):
+    """The scene itself: back-projecting a pixel with its depth lands on the sphere."""
+    view = views[2]
+    v, u = np.argwhere(view.instance_mask == view.object_id)[10]
+    x_cam = view.depth[v, u] * np.linalg.inv(INTRINSICS.K) @ np.array([u, v, 1.0])
+    x_world = view.T_world_camera[:3, :3] @ x_cam + view.T_world_camera[:3, 3]
+    # float32 depth of a ~0.4 m distance: ~1e-7 relative, far below 1e-5 m.
+    assert abs(np.linalg.norm(x_world - CENTRE) - RADIUS) < 1e-5
+
+
+def test_pixel_ray_hits_the_back_projected_point():
+    """rays.pixel_rays: at t = depth the ray is at the pixel's back-projection (t is camera-z depth)."""
+    T = look_at(CENTRE + np.array([0.3, 0.35, 0.2]), CENTRE)
+    pixels = np.array([[10.0, 7.0], [31.5, 23.5], [60.0, 40.0]])
+    depths = np.array([0.4, 0.55, 1.3])
+    K_inv = np.linalg.inv(INTRINSICS.K)
+    x_cam = depths[:, None] * (np.c_[pixels, np.ones(3)] @ K_inv.T)
+    x_world = x_cam @ T[:3, :3].T + T[:3, 3]
+    rays_o, rays_d = pixel_rays(torch.tensor(pixels, dtype=torch.float32), INTRINSICS, T)
+    at_depth = (rays_o + torch.tensor(depths, dtype=torch.float32)[:, None] * rays_d).double().numpy()
+    # float32 rays: ~1e-7 relative of ~1 m coordinates.
+    np.testing.assert_allclose(at_depth, x_world, rtol=0, atol=2e-6)
+    # Camera-frame direction has z = 1 (not unit length).
+    d_cam = rays_d.double().numpy() @ T[:3, :3]
+    np.testing.assert_allclose(d_cam[:, 2], 1.0, atol=1e-6)
+    # Normalised frame: the same t, the point mapped by R^T (x - t) / size + 1/2.
+    state = object_state()
+    rays_o_n, rays_d_n = pixel_rays(torch.tensor(pixels, dtype=torch.float32), INTRINSICS, T, state)
+    at_depth_n = (rays_o_n + torch.tensor(depths, dtype=torch.float32)[:, None] * rays_d_n).double().numpy()
+    expected = (x_world - CENTRE) @ _rot_z(YAW) / SIZE + 0.5
+    np.testing.assert_allclose(at_depth_n, expected, rtol=0, atol=1e-5)
+
+
+def test_object_state_normalisation_and_validation():
+    state = object_state()
+    A = state.world_to_normalised()
+    corners = np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)]) * SIZE
+    world = corners @ _rot_z(YAW).T + CENTRE
+    mapped = world @ A[:3, :3].T + A[:3, 3]
+    np.testing.assert_allclose(mapped, corners / SIZE + 0.5, atol=1e-12)
+    with pytest.raises(InputValueError, match="size"):
+        ObjectState(np.eye(4), np.array([0.1, -0.2, 0.3]))
+    with pytest.raises(InputValueError, match="rigid"):
+        ObjectState(np.diag([2.0, 1.0, 1.0, 1.0]), SIZE)
+
+
+def test_pixel_pool_skips_occluded_pixels(views):
+    pool = build_pixel_pool(views, torch.device("cpu"))
+    occluded_total = 0
+    for i, view in enumerate(views):
+        x0, y0, x1, y1 = view.box
+        in_view = pool.view == i
+        uv = pool.uv[in_view].numpy().astype(int)
+        mask_values = view.instance_mask[uv[:, 1], uv[:, 0]]
+        # Only the object's or no instance's pixels, all inside the box ...
+        assert set(np.unique(mask_values)) <= {0, view.object_id}
+        assert uv[:, 0].min() >= x0 and uv[:, 0].max() < x1 and uv[:, 1].min() >= y0 and uv[:, 1].max() < y1
+        # ... and every such pixel of the box is in the pool exactly once.
+        box_mask = view.instance_mask[y0:y1, x0:x1]
+        assert int(in_view.sum()) == int(np.isin(box_mask, (0, view.object_id)).sum())
+        assert len({(a, b) for a, b in uv}) == len(uv)
+        occluded_total += int((box_mask == OCCLUDER_ID).sum())
+        np.testing.assert_array_equal(pool.is_object[in_view].numpy(), (mask_values == view.object_id).astype(np.float32))
+    assert occluded_total > 20, "the scene must actually contain occluded pixels"
+    # The occluder's red never reaches a target colour.
+    red = (pool.rgb[:, 0] == 1.0) & (pool.rgb[:, 1] == 0.0) & (pool.rgb[:, 2] == 0.0)
+    assert not bool(red.any())
+
+
+def test_drawn_rays_come_from_the_pool_and_cover_views(views):
+    trainer = make_trainer(views)
+    batch = trainer.draw_rays(4000)
+    pool = trainer.pool
+    index = batch["index"]
+    assert int(index.min()) >= 0 and int(index.max()) < pool.uv.shape[0]
+    drawn_views = pool.view[index]
+    counts = torch.bincount(drawn_views, minlength=len(views)).numpy()
+    # Views are drawn uniformly: 4000 / 10 = 400 each; 5 sigma of a binomial ~ 95.
+    assert np.all(np.abs(counts - 400) < 100)
+    # Ray geometry: the pool pixel's depth puts the point of an object ray on the sphere.
+    obj = batch["is_object"] > 0
+    t = batch["depth"][obj]
+    x_n = batch["rays_o"][obj] + t[:, None] * batch["rays_d"][obj]
+    x_world = ((x_n.double().numpy() - 0.5) * SIZE) @ _rot_z(YAW).T + CENTRE
+    # float32 rays in the unit box: ~1e-6 relative, times ~0.3 m.
+    np.testing.assert_allclose(np.linalg.norm(x_world - CENTRE, axis=1), RADIUS, atol=1e-5)
+
+
+def test_training_lowers_loss_and_recovers_the_sphere(views):
+    trainer = make_trainer(views, sampling="uniform", seed=1)
+    before = mesh_chamfer(trainer.field, trainer.state)
+    first = [float(trainer.step()["loss"]) for _ in range(10)]
+    trainer.train(iterations=290)
+    last = [float(trainer.step()["loss"]) for _ in range(10)]
+    # Random-colour targets keep a noise floor; a working trainer still cuts the loss several-fold.
+    assert np.mean(last) < 0.3 * np.mean(first)
+    cd = mesh_chamfer(trainer.field, trainer.state)
+    # 48^3 grid over a ~0.27 m box: ~6 mm cells; a recovered sphere sits within a few mm.
+    assert cd < CD_THRESHOLD, (before, cd)
+
+
+# Chamfer threshold (m): a trained field reaches ~3-4 mm; the shuffled-target
+# control below cannot get under it (it stays > 1.5 cm or has no surface).
+CD_THRESHOLD = 0.008
+
+
+def test_shuffled_targets_cannot_recover_the_sphere(views):
+    """Control for the Chamfer threshold: the same training with the targets
+    permuted across the pool (colour, depth and object flag together) must fail."""
+    trainer = make_trainer(views, sampling="uniform", seed=1)
+    generator = torch.Generator().manual_seed(0)
+    perm = torch.randperm(trainer.pool.uv.shape[0], generator=generator)
+    for name in ("rgb", "depth", "is_object"):
+        setattr(trainer.pool, name, getattr(trainer.pool, name)[perm].contiguous())
+    trainer.train(iterations=300)
+    assert mesh_chamfer(trainer.field, trainer.state) > CD_THRESHOLD
+
+
+def test_training_is_deterministic_on_cpu(views):
+    runs = []
+    for _ in range(2):
+        trainer = make_trainer(views, sampling="cdf", seed=3, grid_refresh_every=5, grid_resolution=24)
+        runs.append([float(trainer.step()["loss"]) for _ in range(12)])
+    assert runs[0] == runs[1]  # bit-identical: same seed, CPU, no atomics race
+    other = make_trainer(views, sampling="cdf", seed=4, grid_refresh_every=5, grid_resolution=24)
+    assert [float(other.step()["loss"]) for _ in range(12)] != runs[0]
+
+
+def test_cdf_sampling_refreshes_grid_every_m_steps(views):
+    trainer = make_trainer(views, sampling="cdf", grid_refresh_every=4, grid_resolution=16)
+    assert trainer.density_grid.shape == (16, 16, 16)
+    grids = [trainer.density_grid.clone()]
+    for _ in range(8):
+        losses = trainer.step()
+        grids.append(trainer.density_grid.clone())
+        assert torch.isfinite(losses["loss"])
+    changed = [not torch.equal(a, b) for a, b in zip(grids[:-1], grids[1:])]
+    # Refreshed after steps 4 and 8 only (iteration % m == 0).
+    assert changed == [False, False, False, True, False, False, False, True]
+    from prenom_warp.mesh import field_density_grid
+
+    torch.testing.assert_close(trainer.density_grid, field_density_grid(trainer.field, 16), rtol=0, atol=0)
+
+
+def test_given_density_grid_is_kept_without_refresh(views):
+    # A prior-like grid: dense only in a small ball at the box centre.
+    axis = torch.linspace(0, 1, 32)
+    x, y, z = torch.meshgrid(axis, axis, axis, indexing="ij")
+    grid = (200.0 * (((x - 0.5) ** 2 + (y - 0.5) ** 2 + (z - 0.5) ** 2) < 0.02)).float().contiguous()
+    trainer = ObjectTrainer(
+        ObjectField(TINY), views, object_state(), TrainerConfig(n_rays=256, sampling="cdf", grid_refresh_every=0), grid
+    )
+    assert trainer.density_grid is not grid and torch.equal(trainer.density_grid, grid)
+    trainer.step()
+    assert torch.equal(trainer.density_grid, grid)  # m = 0: never refreshed
+
+
+def test_missed_rays_drop_out_of_the_losses():
+    # A box far from where the cameras look: no ray hits it, every loss is exactly 0.
+    T = object_state().T_world_object.copy()
+    T[2, 3] += 5.0  # 5 m above the sphere, outside every camera's view
+    state = ObjectState(T, SIZE)
+    trainer = ObjectTrainer(ObjectField(TINY), make_views(4), state, TrainerConfig(n_rays=64, sampling="uniform"))
+    losses = trainer.step()
+    assert float(losses["hit_fraction"]) == 0.0
+    assert float(losses["loss"]) == 0.0
+
+
+def test_view_box_derived_from_mask_and_validation():
+    rgb, depth, mask = render_view(look_at(CENTRE + np.array([0.45, 0, 0.1]), CENTRE))
+    view = TrainingView(rgb, depth, mask, 1, INTRINSICS, look_at(CENTRE + np.array([0.45, 0, 0.1]), CENTRE))
+    rows, cols = np.nonzero(mask == 1)
+    assert view.box == (cols.min(), rows.min(), cols.max() + 1, rows.max() + 1)
+    with pytest.raises(InputValueError, match="no pixel"):
+        TrainingView(rgb, depth, mask, 9, INTRINSICS, view.T_world_camera)
+    with pytest.raises(InputValueError, match="depth"):
+        TrainingView(rgb, depth.astype(np.float64), mask, 1, INTRINSICS, view.T_world_camera)
+    with pytest.raises(InputValueError, match="sampling"):
+        TrainerConfig(sampling="importance")
+    cfg = TrainerConfig(n_rays=100, adam_betas=(0.8, 0.9))
+    assert TrainerConfig.from_dict(cfg.to_dict()) == cfg
+    assert dataclasses.asdict(TrainerConfig()) ["n_rays"] == 4096
