@@ -1,0 +1,255 @@
+"""Cube Diorama scenes: instant-ngp style ``transforms.json`` with depth and instance PNGs.
+
+Layout (docs/datasets.md has the details and the conversions)::
+
+    transforms.json          fl_x fl_y cx cy w h integer_depth_scale, frames[], objects[]
+    images/N.png             RGBA colour (frames[].file_path, ".png" implied)
+    images/N.depth.png       16-bit depth, value * integer_depth_scale = camera-z metres
+    images/N.instance.png    RGBA, the instance id in each channel, 0 = background
+
+Conversions applied once on load:
+- poses: ``transform_matrix`` is camera-to-world with OpenGL/Blender camera
+  axes; ``T_world_camera = transform_matrix @ diag(1, -1, -1, 1)``.
+- principal point: instant-ngp puts pixel centres at ``u + 0.5``; ours are at
+  ``u`` (docs/design.md), so ``cx = cx_file - 0.5``, ``cy = cy_file - 0.5``.
+- objects: ``X_WO`` is the Blender object origin (its translation is the
+  mesh origin, not the box centre), ``bound_box`` a loose world-axis-aligned
+  box. The ground-truth box takes X_WO's rotation, and its centre and size
+  either from explicit ``size`` (centred on ``bound_box``) or from the
+  object's depth points fused over the frames (fusion.fit_box).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import warnings
+from dataclasses import dataclass
+from typing import Optional, Union
+
+import numpy as np
+
+from ..errors import DatasetError
+from ..frames import CameraIntrinsics, ObjectAnnotation
+from . import fusion
+from ._io import read_depth_png, read_image, read_rgb, require_file, rigid_pose
+from .base import RawFrame, Sequence
+from .labels import CUBE_DIORAMA_LABELS, DatasetWarning
+
+__all__ = ["CubeDioramaSequence", "GL_TO_CV"]
+
+# OpenGL/Blender camera axes (x right, y up, z backward) -> OpenCV (x right, y down, z forward).
+GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+# How far (metres) the fitted box may stick out of ``bound_box`` before a
+# warning: the depth PNG quantises at 0.05 mm and bound_box is float32, so
+# 5 mm only flags a wrong frame, id or convention, not noise.
+_BOUND_BOX_TOLERANCE = 0.005
+
+
+@dataclass(frozen=True)
+class _FrameFiles:
+    rgb: pathlib.Path
+    depth: pathlib.Path
+    instance: pathlib.Path
+    T_world_camera: np.ndarray
+    number: int
+
+
+class CubeDioramaSequence(Sequence):
+    """Reader of a Cube Diorama scene (the real room or our synthetic scenes).
+
+    Args:
+        root: the scene folder, or its ``transforms.json``.
+        annotation_stride: use every n-th frame when fusing object points for
+            the ground-truth boxes of objects without an explicit ``size``.
+        voxel_size: metres, the fusion's voxel.
+        size_tail: fraction of fused points left out at each end of each axis
+            (fusion.fit_box). 0 by default: the rendered depth has no flying
+            pixels (isolated points are removed anyway), and a percentile cuts
+            real thin parts (the bluebell's leaves lose 8 mm at 0.1 %).
+        **options: Sequence options (stride, frame_range, label_map,
+            max_depth, edge_crop).
+
+    Attributes:
+        depth_scale: metres per depth PNG unit (``integer_depth_scale``).
+        objects: the raw ``objects[]`` entries of transforms.json.
+    """
+
+    format = "cube_diorama"
+    default_labels = CUBE_DIORAMA_LABELS
+
+    def __init__(
+        self,
+        root: Union[str, pathlib.Path],
+        *,
+        annotation_stride: int = 1,
+        voxel_size: float = 0.002,
+        size_tail: float = 0.0,
+        **options,
+    ):
+        root = pathlib.Path(root)
+        if root.name == "transforms.json":
+            root = root.parent
+        self.annotation_stride = int(annotation_stride)
+        self.voxel_size = float(voxel_size)
+        self.size_tail = float(size_tail)
+        super().__init__(root, **options)
+
+    # --- index and calibration ------------------------------------------------------
+
+    def _read_index(self) -> list[_FrameFiles]:
+        path = require_file(self.root / "transforms.json", "the scene description transforms.json")
+        try:
+            meta = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise DatasetError(f"{path}: not valid JSON ({error})") from error
+        missing = [k for k in ("fl_x", "fl_y", "cx", "cy", "w", "h", "integer_depth_scale", "frames") if k not in meta]
+        if missing:
+            raise DatasetError(f"{path}: missing keys {missing} (expected an instant-ngp transforms.json with depth)")
+        self._meta = meta
+        self.depth_scale = float(meta["integer_depth_scale"])
+        if not self.depth_scale > 0:
+            raise DatasetError(f"{path}: integer_depth_scale must be positive, got {self.depth_scale}")
+        self.objects = list(meta.get("objects", []))
+        return [self._frame_files(i, entry, path) for i, entry in enumerate(meta["frames"])]
+
+    def _frame_files(self, i: int, entry: dict, path: pathlib.Path) -> _FrameFiles:
+        for key in ("file_path", "depth_path", "transform_matrix"):
+            if key not in entry:
+                raise DatasetError(f"{path}: frames[{i}] has no {key!r}")
+        stem = self.root / entry["file_path"]
+        rgb = stem if stem.suffix == ".png" else stem.with_name(stem.name + ".png")
+        instance = rgb.with_name(rgb.name[: -len(".png")] + ".instance.png")
+        T_gl = np.asarray(entry["transform_matrix"], dtype=np.float64)
+        T = rigid_pose(T_gl, f"{path} frames[{i}].transform_matrix", "camera pose")
+        return _FrameFiles(rgb, self.root / entry["depth_path"], instance, T @ GL_TO_CV, i)
+
+    def _native_intrinsics(self) -> CameraIntrinsics:
+        m = self._meta
+        # instant-ngp's principal point counts pixel centres at u + 0.5; ours at u.
+        return CameraIntrinsics(float(m["fl_x"]), float(m["fl_y"]), float(m["cx"]) - 0.5, float(m["cy"]) - 0.5, int(m["w"]), int(m["h"]))
+
+    # --- frames ---------------------------------------------------------------------
+
+    def _load(self, files: _FrameFiles) -> RawFrame:
+        rgb = read_rgb(files.rgb, "an RGBA colour PNG")
+        depth, instance = self._load_geometry(files)
+        labels = {int(o["instance_id"]): str(o.get("name", "")) for o in self.objects if "instance_id" in o}
+        return RawFrame(rgb, depth, files.T_world_camera, instance, labels, {}, float(files.number), f"{files.rgb}")
+
+    def _load_geometry(self, files: _FrameFiles) -> tuple[np.ndarray, np.ndarray]:
+        depth = read_depth_png(files.depth, self.depth_scale)
+        return depth, _read_instance_png(files.instance)
+
+    # --- ground truth ---------------------------------------------------------------
+
+    def _read_annotations(self) -> list[ObjectAnnotation]:
+        need_fusion = [o for o in self.objects if "size" not in o]
+        fused = self._fuse_objects([int(o["instance_id"]) for o in need_fusion]) if need_fusion else {}
+        annotations = []
+        for obj in self.objects:
+            annotation = self._annotation(obj, fused)
+            if annotation is not None:
+                annotations.append(annotation)
+        return annotations
+
+    def _fuse_objects(self, instance_ids: list[int]) -> dict[int, np.ndarray]:
+        """World points of each instance, fused over every ``annotation_stride``-th frame."""
+        fusions = {i: fusion.PointFusion(self.voxel_size) for i in instance_ids}
+        intrinsics = self.native_intrinsics
+        for files in self._records[:: self.annotation_stride]:
+            depth, instance = self._load_geometry(files)
+            for instance_id, acc in fusions.items():
+                acc.add(fusion.backproject(depth, intrinsics, files.T_world_camera, instance == instance_id))
+        return {i: acc.points() for i, acc in fusions.items()}
+
+    def _annotation(self, obj: dict, fused: dict[int, np.ndarray]) -> Optional[ObjectAnnotation]:
+        where = f"{self.root / 'transforms.json'} object {obj.get('name')!r}"
+        for key in ("name", "X_WO", "instance_id"):
+            if key not in obj:
+                raise DatasetError(f"{where}: missing key {key!r}")
+        category = obj.get("category") or self.label_map(obj["name"])
+        if category is None:
+            return None
+        X_WO = np.asarray(obj["X_WO"], dtype=np.float64)
+        if X_WO.shape != (4, 4) or not np.all(np.isfinite(X_WO)):
+            raise DatasetError(f"{where}: X_WO must be a finite 4x4 matrix")
+        frame = np.eye(4)
+        frame[:3, :3] = _nearest_rotation(X_WO[:3, :3], where)
+        frame[:3, 3] = X_WO[:3, 3]
+        bound_box = _bound_box(obj, where)
+        if "size" in obj:
+            T, size = _explicit_box(frame, np.asarray(obj["size"], dtype=np.float64), bound_box, where)
+        else:
+            points = fused[int(obj["instance_id"])]
+            if len(points) < 10:
+                message = f"{where}: instance {obj['instance_id']} is not visible in the frames; no ground truth box"
+                warnings.warn(message, DatasetWarning, stacklevel=3)
+                return None
+            T, size = fusion.fit_box(points, frame, tail=self.size_tail, isolated_radius=3 * self.voxel_size)
+        if bound_box is not None:
+            _check_inside(T, size, bound_box, where)
+        mesh = obj.get("mesh")
+        return ObjectAnnotation(
+            name=str(obj["name"]),
+            category=str(category),
+            T_world_object=T,
+            size=size,
+            instance_id=int(obj["instance_id"]),
+            mesh_path=str(self.root / mesh) if mesh else None,
+        )
+
+
+def _read_instance_png(path: pathlib.Path) -> np.ndarray:
+    """(H, W) int32 instance ids from a PNG with the id in each of R, G, B."""
+    image = read_image(path, "an instance PNG (the id in each channel)")
+    if image.ndim == 2:
+        return image.astype(np.int32)
+    channels = image[:, :, :3]
+    if not (np.array_equal(channels[:, :, 0], channels[:, :, 1]) and np.array_equal(channels[:, :, 0], channels[:, :, 2])):
+        raise DatasetError(f"{path}: expected the instance id in each of R, G and B, but the channels differ")
+    return channels[:, :, 0].astype(np.int32)
+
+
+def _nearest_rotation(M: np.ndarray, where: str) -> np.ndarray:
+    """The rotation closest to M (polar decomposition): strips Blender object scale and float32 noise."""
+    U, s, Vt = np.linalg.svd(M)
+    if np.linalg.det(U @ Vt) < 0 or s.min() <= 1e-9:
+        raise DatasetError(f"{where}: X_WO's 3x3 part is not a (scaled) rotation")
+    return U @ Vt
+
+
+def _bound_box(obj: dict, where: str) -> Optional[np.ndarray]:
+    if "bound_box" not in obj:
+        return None
+    box = np.asarray(obj["bound_box"], dtype=np.float64)
+    if box.shape != (2, 3) or not np.all(box[1] >= box[0]):
+        raise DatasetError(f"{where}: bound_box must be [[min x, y, z], [max x, y, z]], got {obj['bound_box']}")
+    return box
+
+
+def _explicit_box(frame: np.ndarray, size: np.ndarray, bound_box: Optional[np.ndarray], where: str):
+    """Box of an object with a written ``size``: centred on bound_box (else on X_WO's origin).
+
+    A world-axis-aligned box around an oriented box shares its centre whatever
+    the rotation, so bound_box's centre is the box centre.
+    """
+    if size.shape != (3,) or not np.all(size > 0):
+        raise DatasetError(f"{where}: size must be three positive extents in metres, got {size.tolist()}")
+    T = frame.copy()
+    if bound_box is not None:
+        T[:3, 3] = bound_box.mean(axis=0)
+    return T, size
+
+
+def _box_corners(T: np.ndarray, size: np.ndarray) -> np.ndarray:
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+    return fusion.transform_points(T, signs * size / 2.0)
+
+
+def _check_inside(T: np.ndarray, size: np.ndarray, bound_box: np.ndarray, where: str) -> None:
+    corners = _box_corners(T, size)
+    excess = max((bound_box[0] - corners).max(), (corners - bound_box[1]).max())
+    if excess > _BOUND_BOX_TOLERANCE:
+        warnings.warn(f"{where}: the ground-truth box sticks {excess * 1000:.1f} mm out of bound_box", DatasetWarning, stacklevel=4)
