@@ -56,10 +56,9 @@ def field_density_grid(field: ObjectField, resolution: int = 64, chunk: int = 1 
     resolution = _check_resolution(resolution)
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise InputValueError(f"chunk: expected an integer >= 1, got {chunk!r}")
-    if field.use_reference:
-        from .reference.density_grid import density_grid_points
-    else:
-        from .ops.density_grid import density_grid_points
+    # Plain torch arithmetic, no kernel: the same on both paths.
+    from .ops.density_grid import density_grid_points
+
     points = density_grid_points(resolution, field.device)
     values = torch.cat(_evaluate_chunked(field.density, points, chunk))
     return values.reshape(resolution, resolution, resolution).contiguous()

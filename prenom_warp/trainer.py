@@ -258,18 +258,17 @@ def build_pixel_pool(views: Sequence[TrainingView], device: torch.device) -> Pix
 
 
 class _Ops:
-    """The sampling, rendering and grid ops: the Warp ops or their torch twins."""
+    """The sampling and rendering ops of a step: the Warp ops or their torch twins."""
 
     def __init__(self, use_reference: bool):
         if use_reference:
-            from .reference import density_grid, sampling, volume_rendering
+            from .reference import sampling, volume_rendering
         else:
-            from .ops import density_grid, sampling, volume_rendering
+            from .ops import sampling, volume_rendering
         self.ray_box_intersect = sampling.ray_box_intersect
         self.stratified_samples = sampling.stratified_samples
         self.cdf_samples = sampling.cdf_samples
         self.render_rays = volume_rendering.render_rays
-        self.density_grid_points = density_grid.density_grid_points
 
 
 def ops_for(use_reference: bool) -> _Ops:

@@ -265,8 +265,9 @@ def test_training_lowers_loss_and_recovers_the_sphere(views):
     assert cd < CD_THRESHOLD, (before, cd)
 
 
-# Chamfer threshold (m): a trained field reaches ~3-4 mm; the shuffled-target
-# control below cannot get under it (it stays > 1.5 cm or has no surface).
+# Chamfer threshold (m): 300 steps reach ~4-6 mm (measured over seeds); the
+# shuffled-target control below cannot get under it (its density never even
+# crosses the mesh threshold: no surface at all).
 CD_THRESHOLD = 0.008
 
 
@@ -322,14 +323,48 @@ def test_given_density_grid_is_kept_without_refresh(views):
 
 
 def test_missed_rays_drop_out_of_the_losses():
-    # A box far from where the cameras look: no ray hits it, every loss is exactly 0.
+    trainer = ObjectTrainer(ObjectField(TINY), make_views(4), object_state(), TrainerConfig(n_rays=64, sampling="uniform"))
+    assert float(trainer.step()["hit_fraction"]) > 0.5
+    # Move the box 5 m above the sphere, out of every camera's view: no ray
+    # hits it any more, and every loss is exactly 0 (no stray supervision).
     T = object_state().T_world_object.copy()
-    T[2, 3] += 5.0  # 5 m above the sphere, outside every camera's view
-    state = ObjectState(T, SIZE)
-    trainer = ObjectTrainer(ObjectField(TINY), make_views(4), state, TrainerConfig(n_rays=64, sampling="uniform"))
+    T[2, 3] += 5.0
+    trainer.set_state(ObjectState(T, SIZE))
     losses = trainer.step()
     assert float(losses["hit_fraction"]) == 0.0
     assert float(losses["loss"]) == 0.0
+
+
+@pytest.mark.parametrize("sampling", ["uniform", "cdf"])
+def test_all_twin_path_matches_the_warp_path(views, sampling):
+    """field.use_reference switches every op of the step to its torch twin;
+    with the same seeds both paths draw the same rays and samples."""
+    runs = {}
+    for use_reference in (False, True):
+        trainer = make_trainer(views, sampling=sampling, seed=5, n_rays=256, grid_resolution=16)
+        trainer.field.use_reference = use_reference
+        runs[use_reference] = [trainer.step() for _ in range(4)]
+    for warp_losses, twin_losses in zip(runs[False], runs[True]):
+        for key in warp_losses:
+            # Same float32 math in other summation orders: ~1e-7 relative,
+            # kept small through four Adam updates.
+            torch.testing.assert_close(warp_losses[key], twin_losses[key], rtol=1e-5, atol=1e-7)
+
+
+def test_train_budget_and_add_views(views):
+    trainer = make_trainer(views[:4], n_rays=64)
+    result = trainer.train(iterations=3)
+    assert result["iterations"] == 3 and trainer.iteration == 3 and np.isfinite(result["loss"])
+    assert trainer.train(seconds=0.0)["iterations"] == 0
+    assert trainer.train(iterations=100, seconds=0.0)["iterations"] == 0
+    with pytest.raises(InputValueError):
+        trainer.train()
+    n_before = trainer.pool.uv.shape[0]
+    trainer.add_views(views[4:6])
+    assert len(trainer.views) == 6 and trainer.pool.counts.shape == (6,)
+    assert trainer.pool.uv.shape[0] == n_before + int(build_pixel_pool(views[4:6], torch.device("cpu")).uv.shape[0])
+    drawn = trainer.pool.view[trainer.draw_rays(600)["index"]]
+    assert set(torch.unique(drawn).tolist()) == set(range(6))
 
 
 def test_view_box_derived_from_mask_and_validation():
@@ -345,4 +380,4 @@ def test_view_box_derived_from_mask_and_validation():
         TrainerConfig(sampling="importance")
     cfg = TrainerConfig(n_rays=100, adam_betas=(0.8, 0.9))
     assert TrainerConfig.from_dict(cfg.to_dict()) == cfg
-    assert dataclasses.asdict(TrainerConfig()) ["n_rays"] == 4096
+    assert dataclasses.asdict(TrainerConfig())["n_rays"] == 4096
