@@ -127,6 +127,34 @@ def corner_entry(level: HashLevel, cell: wp.vec3ui, corner: int) -> wp.int32:
     )
 
 
+# Atomic add of a feature vector: on sm_90+ one vector reduction per 2 or 4
+# floats (red.global.v2/v4.f32.add: half or a quarter of the atomic
+# transactions of per-float atomics), elsewhere Warp's per-component atomics.
+# The target entry must be aligned to its size (up to 16 bytes): the backward
+# pass adds into a freshly allocated gradient, so it is.
+@wp.func_native("""
+#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
+    float* p = reinterpret_cast<float*>(&wp::index(target, i));
+    constexpr int n = sizeof(value) / sizeof(float);
+    if constexpr (n % 4 == 0) {
+        for (int k = 0; k < n; k += 4)
+            asm volatile("red.global.v4.f32.add [%0], {%1, %2, %3, %4};"
+                         :: "l"(p + k), "f"(value.c[k]), "f"(value.c[k + 1]), "f"(value.c[k + 2]), "f"(value.c[k + 3])
+                         : "memory");
+    } else if constexpr (n == 2) {
+        asm volatile("red.global.v2.f32.add [%0], {%1, %2};" :: "l"(p), "f"(value.c[0]), "f"(value.c[1]) : "memory");
+    } else {
+        wp::atomic_add(target, i, value);
+    }
+#else
+    wp::atomic_add(target, i, value);
+#endif
+""")
+def atomic_add_features(target: wp.array(dtype=Any), i: int, value: Any):
+    """target[i] += value, atomically (per float), no return value."""
+    ...
+
+
 @wp.kernel
 def hash_grid_forward(
     points: wp.array(dtype=wp.vec3),
@@ -159,7 +187,7 @@ def hash_grid_backward(
     if valid:
         g = grad_out[i, l]
         for corner in range(8):
-            wp.atomic_add(grad_params, corner_entry(level, cell, corner), corner_weight(frac, corner) * g)
+            atomic_add_features(grad_params, corner_entry(level, cell, corner), corner_weight(frac, corner) * g)
 
 
 def feature_vector(n_features: int):

@@ -284,6 +284,7 @@ class _HashGridEncode(torch.autograd.Function):
         return out.view(points.shape[0], config.n_output_dims)
 
     @staticmethod
+    @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
         (points,) = ctx.saved_tensors
         config = ctx.config
