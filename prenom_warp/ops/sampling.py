@@ -77,8 +77,10 @@ def _check_seed(seed) -> int:
 def _check_float(name: str, value, minimum: float | None = None) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise InputTypeError(f"{name}: expected a float, got {type(value).__name__}")
-    if not math.isfinite(value) or (minimum is not None and value < minimum):
-        raise InputValueError(f"{name}: expected a finite number >= {minimum}, got {value}")
+    if not math.isfinite(value):
+        raise InputValueError(f"{name}: expected a finite number, got {value}")
+    if minimum is not None and value < minimum:
+        raise InputValueError(f"{name}: expected a number >= {minimum}, got {value}")
     return float(value)
 
 
