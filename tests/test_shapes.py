@@ -1,0 +1,236 @@
+"""Procedural shapes: watertight, varied, in size range, canonically oriented; sources and split."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+
+from prenom_warp.errors import DatasetError, InputValueError
+from prenom_warp.shapes import (
+    CATEGORIES,
+    CATEGORY_NAMES,
+    MeshFolderShapes,
+    ProceduralShapes,
+    canonical_rotation,
+    make_shape,
+    shape_parts,
+    split_instances,
+)
+from prenom_warp.shapes.sdf import mesh_parts
+
+SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(scope="module")
+def instances() -> dict:
+    """category -> [(parts, mesh)] for SEEDS (meshed once for the whole module)."""
+    out = {}
+    for c in CATEGORY_NAMES:
+        out[c] = []
+        for s in SEEDS:
+            parts, voxel = shape_parts(c, np.random.default_rng(s))
+            out[c].append((parts, mesh_parts(parts, voxel)))
+    return out
+
+
+def test_the_nine_categories_and_symmetry_flags():
+    assert CATEGORY_NAMES == ("display", "laptop", "chair", "mug", "ball", "keyboard", "mouse", "book", "plant")
+    assert {c for c, s in CATEGORIES.items() if s.rotationally_symmetric} == {"ball", "plant"}
+    assert [s.index for s in CATEGORIES.values()] == list(range(9))
+
+
+@pytest.mark.parametrize("category", CATEGORY_NAMES)
+def test_meshes_are_watertight_single_solids_with_colours(instances, category):
+    for _, mesh in instances[category]:
+        assert mesh.is_watertight and mesh.is_winding_consistent
+        assert mesh.volume > 0  # outward normals
+        # One closed 2-manifold: every part is attached (no floating pieces),
+        # and no hidden internal faces (the parts are unioned, not stacked).
+        assert len(mesh.split(only_watertight=False)) == 1
+        assert mesh.visual.kind == "face" and len(np.unique(mesh.visual.face_colors, axis=0)) >= 1
+        # Canonical frame: centred on its box (metres, exact up to float rounding).
+        np.testing.assert_allclose(mesh.bounds.mean(axis=0), 0.0, atol=1e-8)  # 10 nm: float rounding
+        # Stays watertight through PLY (the cache and scene format).
+        again = trimesh.load(trimesh.util.wrap_as_stream(mesh.export(file_type="ply")), file_type="ply")
+        assert again.is_watertight and again.visual.kind == "face"
+
+
+@pytest.mark.parametrize("category", CATEGORY_NAMES)
+def test_sizes_are_around_the_category_mean_and_instances_vary(instances, category):
+    mean = np.array(CATEGORIES[category].mean_size)
+    extents = np.array([mesh.extents for _, mesh in instances[category]])
+    # The families' spread: each dimension within 0.4-1.8x its mean (a book's
+    # thickness varies most), the box diagonal within -25%..+30% of the mean's.
+    assert np.all(extents > 0.4 * mean) and np.all(extents < 1.8 * mean), extents / mean
+    ratio = np.linalg.norm(extents, axis=1) / np.linalg.norm(mean)
+    assert np.all(ratio > 0.75) and np.all(ratio < 1.3), ratio
+    volumes = [mesh.volume for _, mesh in instances[category]]
+    for i in range(len(SEEDS)):
+        for j in range(i + 1, len(SEEDS)):
+            # Different seeds differ in shape (not only in colour): extents or volume.
+            rel = max(np.abs(extents[i] - extents[j]).max() / extents[i].max(), abs(volumes[i] - volumes[j]) / volumes[i])
+            assert rel > 0.01
+
+
+def _faces_of_color(mesh, color):
+    return np.all(mesh.visual.face_colors[:, :3] == np.asarray(color, np.uint8), axis=1)
+
+
+def _area_normal(mesh, faces) -> np.ndarray:
+    """Area-weighted mean normal of a face subset."""
+    return (mesh.face_normals[faces] * mesh.area_faces[faces, None]).sum(axis=0) / mesh.area_faces[faces].sum()
+
+
+def _decal_color(parts, k=-1):
+    decals = [p for p in parts if p.role == "decal"]
+    return decals[k].color
+
+
+def test_laptop_screen_faces_minus_x_and_the_lid_is_at_plus_x(instances):
+    for parts, mesh in instances["laptop"]:
+        screen = _faces_of_color(mesh, _decal_color(parts, -1))
+        assert screen.sum() > 100 and _area_normal(mesh, screen)[0] < -0.6
+        top = mesh.vertices[:, 2] > mesh.bounds[1, 2] - 0.3 * mesh.extents[2]
+        base = mesh.vertices[:, 2] < mesh.bounds[0, 2] + 0.05 * mesh.extents[2]
+        assert mesh.vertices[top, 0].mean() > mesh.vertices[base, 0].mean()  # lid behind the keyboard
+
+
+def test_display_screen_faces_minus_x(instances):
+    for parts, mesh in instances["display"]:
+        screen = _faces_of_color(mesh, _decal_color(parts, -1))
+        assert screen.sum() > 100 and _area_normal(mesh, screen)[0] < -0.9
+        assert mesh.extents[1] > mesh.extents[0] and mesh.extents[2] > mesh.extents[0]  # wide, tall, shallow
+
+
+def test_mug_handle_points_along_plus_x_and_cavity_is_real(instances):
+    for parts, mesh in instances["mug"]:
+        x_min, x_max = mesh.bounds[:, 0]
+        radius = mesh.extents[1] / 2  # the body is symmetric in y; the handle lies in y = 0
+        axis = x_min + radius
+        assert x_max - axis > radius + 0.015  # the handle sticks out along +x only
+        # Genus 1 (the handle's loop): Euler characteristic 0.
+        assert mesh.euler_number == 0
+        # A real cavity: the volume is much less than that of the solid hull.
+        hull = trimesh.creation.cylinder(radius=radius, height=mesh.extents[2]).volume
+        assert mesh.volume < 0.6 * hull
+
+
+def test_chair_backrest_at_plus_x_above_the_seat(instances):
+    for _, mesh in instances["chair"]:
+        high = mesh.vertices[:, 2] > mesh.bounds[0, 2] + 0.75 * mesh.extents[2]
+        assert mesh.vertices[high, 0].mean() > 0.1 * mesh.extents[0]
+        assert mesh.extents[2] > mesh.extents[:2].max()  # taller than wide
+
+
+def test_keyboard_mouse_book_axes(instances):
+    for _, mesh in instances["keyboard"]:
+        ex = mesh.extents
+        assert ex[1] > 2 * ex[0] > 4 * ex[2]  # long side along y, flat
+    for parts, mesh in instances["mouse"]:
+        assert mesh.extents[0] > mesh.extents[1] > mesh.extents[2]
+        wheel = _faces_of_color(mesh, (40, 40, 40))
+        assert wheel.any() and mesh.triangles_center[wheel, 0].mean() > 0  # buttons and wheel at +x
+    for parts, mesh in instances["book"]:
+        ex = mesh.extents
+        assert ex[1] > ex[0] > ex[2]  # lying flat, long side along y
+        pages = _faces_of_color(mesh, parts[1].color)
+        side = pages & (np.abs(mesh.face_normals[:, 0]) > 0.9)
+        # Pages show at the fore edge (+x), never at the spine (-x).
+        assert side.any() and np.all(mesh.face_normals[side, 0] > 0)
+
+
+def test_ball_and_plant_stand_symmetric_about_z(instances):
+    for _, mesh in instances["ball"]:
+        np.testing.assert_allclose(mesh.extents, mesh.extents[0], rtol=0.02)  # a sphere (2% = 1.5 voxels)
+    for _, mesh in instances["plant"]:
+        bottom = (mesh.face_normals[:, 2] < -0.99) & (mesh.triangles_center[:, 2] < mesh.bounds[0, 2] + 1e-3)
+        assert mesh.area_faces[bottom].sum() > 1e-3  # the pot's flat foot (>= 10 cm^2) is down
+
+
+def test_generation_is_deterministic_and_detail_controls_resolution():
+    a, b = make_shape("mouse", seed=[4, 2]), make_shape("mouse", seed=[4, 2])
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    coarse = make_shape("mouse", seed=[4, 2], detail=0.5)
+    assert len(coarse.faces) < 0.5 * len(a.faces)
+    with pytest.raises(InputValueError):
+        make_shape("teapot")
+
+
+def test_split_is_seeded_disjoint_and_95_5():
+    ids = [f"x{i:03d}" for i in range(200)]
+    train, test = split_instances(ids, seed=3)
+    assert len(test) == 10 and len(train) == 190
+    assert set(train).isdisjoint(test) and set(train) | set(test) == set(ids)
+    assert split_instances(ids, seed=3) == (train, test)
+    assert split_instances(ids, seed=4)[1] != test
+    assert len(split_instances(ids[:5], seed=0)[1]) == 1  # small collections keep one test shape
+    with pytest.raises(InputValueError):
+        split_instances(["a", "a"])
+
+
+def test_procedural_source_ids_split_and_copies():
+    src = ProceduralShapes("book", n_instances=40, seed=1)
+    assert len(src) == 40 and src.instance_ids[0] == "book_0000"
+    train, test = src.split("train"), src.split("test")
+    assert len(test) == 2 and set(train).isdisjoint(test) and len(train) + len(test) == 40
+    m = src.mesh(test[0])
+    m.apply_translation([1.0, 0, 0])
+    np.testing.assert_allclose(src.mesh(test[0]).bounds.mean(axis=0), 0.0, atol=1e-9)  # a copy was moved
+    with pytest.raises(InputValueError):
+        src.mesh("book_9999")
+
+
+def test_canonical_rotation():
+    R = canonical_rotation("+y", "-z")  # ShapeNetCore v2
+    np.testing.assert_allclose(R @ [0, 1, 0], [0, 0, 1])
+    np.testing.assert_allclose(R @ [0, 0, -1], [-1, 0, 0])
+    assert np.isclose(np.linalg.det(R), 1.0)
+    with pytest.raises(InputValueError):
+        canonical_rotation("+y", "-y")
+
+
+def test_mesh_folder_loader_shapenet_and_plain_layouts(tmp_path: pathlib.Path):
+    mug = make_shape("mug", seed=5, detail=0.5)
+    R = canonical_rotation("+y", "-z")
+    T = np.eye(4)
+    T[:3, :3] = R.T  # canonical -> ShapeNet axes
+    shapenet = mug.copy()
+    shapenet.apply_transform(T)
+    shapenet.apply_scale(1.0 / np.linalg.norm(shapenet.extents))  # ShapeNet: unit diagonal
+    model = tmp_path / "03797390" / "abc123" / "models"
+    model.mkdir(parents=True)
+    shapenet.export(model / "model_normalized.obj")
+    src = MeshFolderShapes(tmp_path, "mug")  # ShapeNetCore v2 axes by default
+    assert src.instance_ids == ["abc123"]
+    loaded = src.mesh("abc123")
+    # Back in the canonical frame at the category's mean size (OBJ keeps 6-7 digits).
+    diag = CATEGORIES["mug"].mean_diagonal
+    np.testing.assert_allclose(loaded.extents, mug.extents * diag / np.linalg.norm(mug.extents), rtol=1e-4)
+    assert loaded.visual.kind is not None
+    # A plain folder of files already in canonical axes and metres.
+    plain = tmp_path / "plain"
+    (plain / "mug" / "sub").mkdir(parents=True)
+    mug.export(plain / "mug" / "sub" / "a.ply")
+    metres = MeshFolderShapes(plain, "mug", up="+z", front="-x", scale=None)
+    assert metres.instance_ids == ["sub/a"]
+    np.testing.assert_allclose(metres.mesh("sub/a").vertices, mug.vertices, atol=1e-6)  # float32 PLY
+    with pytest.raises(DatasetError):
+        MeshFolderShapes(tmp_path, "chair")
+
+
+def test_importing_shapes_render_tasks_scenes_loads_no_warp_or_open3d(tmp_path: pathlib.Path):
+    code = (
+        "import sys, json\n"
+        "import prenom_warp.shapes, prenom_warp.render, prenom_warp.tasks, prenom_warp.scenes\n"
+        "print(json.dumps({m: m in sys.modules for m in ('warp', 'open3d', 'skimage')}))\n"
+    )
+    env = dict(os.environ, WARP_CACHE_PATH=str(tmp_path))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == {"warp": False, "open3d": False, "skimage": False}
