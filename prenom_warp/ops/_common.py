@@ -24,12 +24,23 @@ _warp = None
 
 
 def warp():
-    """Import Warp lazily and quietly (importing prenom_warp compiles nothing)."""
+    """Import and initialise Warp lazily and quietly.
+
+    Called by every op at its first launch, never at import time, so
+    ``import prenom_warp`` neither starts the Warp runtime nor compiles a
+    kernel. ``wp.from_torch`` needs an initialised runtime, hence ``init()``.
+    """
     global _warp
     if _warp is None:
         import warp as wp
 
+        # Warp 1.19 prints its banner and module loads at INFO level.
+        wp.config.log_level = getattr(wp, "LOG_WARNING", 30)
         wp.config.quiet = True
+        # Our kernels are differentiated by hand (explicit backward kernels);
+        # not generating Warp adjoints halves compile time.
+        wp.config.enable_backward = False
+        wp.init()
         _warp = wp
     return _warp
 
@@ -90,9 +101,15 @@ def _shape_str(shape: Sequence[Dim]) -> str:
 
 
 def warp_array(tensor: torch.Tensor, dtype=None):
-    """A zero-copy Warp view of a validated, contiguous torch tensor."""
+    """A zero-copy Warp launch argument viewing a validated, contiguous tensor.
+
+    Returns Warp's light ctypes descriptor (``return_ctype=True``), not a full
+    ``wp.array``: it is only ever passed to :func:`launch`, and building it
+    costs about a third of a full array, which matters at one launch per op
+    per training step.
+    """
     wp = warp()
-    return wp.from_torch(tensor.detach(), dtype=dtype, requires_grad=False)
+    return wp.from_torch(tensor.detach(), dtype=dtype, requires_grad=False, return_ctype=True)
 
 
 def launch(kernel, dim, inputs: list, device: torch.device) -> None:
