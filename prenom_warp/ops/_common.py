@@ -100,16 +100,16 @@ def _shape_str(shape: Sequence[Dim]) -> str:
     return "(" + ", ".join("*" if d is None else str(d) for d in shape) + ")"
 
 
-def warp_array(tensor: torch.Tensor, dtype=None):
-    """A zero-copy Warp launch argument viewing a validated, contiguous tensor.
+def warp_array(tensor: torch.Tensor, dtype=None, ctype: bool = False):
+    """A zero-copy Warp view of a validated, contiguous tensor, for :func:`launch`.
 
-    Returns Warp's light ctypes descriptor (``return_ctype=True``), not a full
-    ``wp.array``: it is only ever passed to :func:`launch`, and building it
-    costs about a third of a full array, which matters at one launch per op
-    per training step.
+    ``ctype=True`` returns Warp's light ctypes descriptor instead of a full
+    ``wp.array``: about a third of the cost, which matters at one launch per op
+    per training step, but only for kernels whose argument types are concrete
+    (generic kernels need full arrays to infer their overload).
     """
     wp = warp()
-    return wp.from_torch(tensor.detach(), dtype=dtype, requires_grad=False, return_ctype=True)
+    return wp.from_torch(tensor.detach(), dtype=dtype, requires_grad=False, return_ctype=ctype)
 
 
 def launch(kernel, dim, inputs: list, device: torch.device) -> None:
