@@ -52,8 +52,10 @@ class SceneConfig:
     Attributes:
         n_objects: inclusive range of objects per scene.
         n_frames: frames of the orbit (the real room has 100).
-        width, height, focal, cx, cy: camera (real room: 640x480, fl 888.89,
-            principal point (320, 240); written as used, pixel-centre convention).
+        width, height, focal, cx, cy: camera in our pixel-centre convention
+            (docs/design.md). The real room: 640x480, fl 888.89, principal
+            point (320, 240) in its file, which puts pixel centres at u + 0.5
+            (instant-ngp), i.e. (319.5, 239.5) here; the writer adds the 0.5.
         support_height: world z of the table top (metres; floor at z = 0).
         gap: minimum clearance between two objects' footprint circles (metres).
         orbit_height: camera height above the table as a fraction of the
@@ -72,11 +74,11 @@ class SceneConfig:
     width: int = 640
     height: int = 480
     focal: float = 888.888916015625
-    cx: float = 320.0
-    cy: float = 240.0
+    cx: float = 319.5
+    cy: float = 239.5
     support_height: float = 0.75
     gap: float = 0.03
-    orbit_height: tuple[float, float] = (0.3, 0.75)
+    orbit_height: tuple[float, float] = (0.3, 0.7)
     shape_instances: int = 200
     shape_seed: int = 0
     split_seed: int = 0
@@ -123,9 +125,15 @@ class SceneObject:
 
     @property
     def bound_box(self) -> np.ndarray:
-        """(2, 3) world axis-aligned box [min, max] of the mesh."""
-        v = np.asarray(self.mesh.vertices) @ self.T_world_object[:3, :3].T + self.T_world_object[:3, 3]
-        return np.stack([v.min(axis=0), v.max(axis=0)])
+        """(2, 3) world axis-aligned box [min, max] around the object's oriented box.
+
+        The box of the 8 corners (as Blender's object ``bound_box`` in world
+        coordinates): it encloses the mesh and is centred on the box centre
+        whatever the yaw, which is how readers recover the centre.
+        """
+        signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+        corners = (signs * self.size / 2.0) @ self.T_world_object[:3, :3].T + self.T_world_object[:3, 3]
+        return np.stack([corners.min(axis=0), corners.max(axis=0)])
 
 
 @dataclass
@@ -306,7 +314,7 @@ def generate_scene(
     ]
     layout = float(np.max(np.linalg.norm(centers, axis=1) + 0.5 * np.hypot(sizes[:, 0], sizes[:, 1])))
     # Far enough to see most of the layout in the 40 x 30 deg field of view most of the time.
-    radius = float(np.clip(2.6 * layout + 0.4, 0.8, 3.5))
+    radius = float(np.clip(2.3 * layout + 0.3, 0.8, 3.5))
     target = np.array([0.0, 0.0, config.support_height + 0.3 * sizes[:, 2].max()])
     poses = orbit_poses(target, radius, config.n_frames, config.orbit_height, config.support_height, rng)
     background = _background(layout, 1.15 * radius, config.support_height, rng, config.room)
@@ -335,9 +343,10 @@ def _write_png(path: pathlib.Path, image: np.ndarray):
 def write_cube_diorama(scene: SyntheticScene, out_dir) -> pathlib.Path:
     """Write ``scene`` in the Cube Diorama format (docs/shapes.md); returns ``out_dir``.
 
-    transforms.json (intrinsics, ``integer_depth_scale``, frames with
-    OpenGL-axes camera-to-world ``transform_matrix``, objects with ``X_WO``
-    at the bottom centre, world ``bound_box``, ``instance_id`` and our extra
+    transforms.json (intrinsics with the principal point in instant-ngp's
+    convention, ``integer_depth_scale``, frames with OpenGL-axes
+    camera-to-world ``transform_matrix``, objects with ``X_WO`` at the bottom
+    centre, world ``bound_box`` of the oriented box, ``instance_id`` and our extra
     keys ``category``, ``size``, ``mesh``, ``T_world_object``), images/N.png
     (RGBA), images/N.depth.png (uint16), images/N.instance.png (RGBA, the id
     in every channel), meshes/<name>.ply (object frame).
@@ -382,8 +391,9 @@ def write_cube_diorama(scene: SyntheticScene, out_dir) -> pathlib.Path:
     meta = {
         "fl_x": intr.fx,
         "fl_y": intr.fy,
-        "cx": intr.cx,
-        "cy": intr.cy,
+        # instant-ngp's convention in the file: pixel centres at u + 0.5.
+        "cx": intr.cx + 0.5,
+        "cy": intr.cy + 0.5,
         "w": intr.width,
         "h": intr.height,
         "integer_depth_scale": scale,
@@ -453,7 +463,7 @@ def main(argv=None):
     scale = args.width / 640.0
     config = SceneConfig(
         n_frames=args.frames, width=args.width, height=args.height,
-        focal=SceneConfig.focal * scale, cx=SceneConfig.cx * scale, cy=args.height / 2.0,
+        focal=SceneConfig.focal * scale, cx=(args.width - 1) / 2.0, cy=(args.height - 1) / 2.0,
     )
     for folder in generate_benchmark_suite(args.out_dir, args.seed, args.device, config):
         print(folder)

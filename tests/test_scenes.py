@@ -20,7 +20,7 @@ from prenom_warp.scenes import (
 )
 from prenom_warp.shapes import CATEGORY_NAMES, ProceduralShapes
 
-SMALL = SceneConfig(n_frames=3, width=96, height=72, focal=133.3, cx=48.0, cy=36.0, shape_instances=40)
+SMALL = SceneConfig(n_frames=3, width=96, height=72, focal=133.3, cx=47.5, cy=35.5, shape_instances=40)
 CATEGORIES = ["mug", "book", "chair", "mouse", "plant"]
 
 
@@ -102,7 +102,10 @@ def test_cube_diorama_writer_round_trip(scene, tmp_path: pathlib.Path):
     data = read_cube_diorama(out)
     meta = data["meta"]
     K = scene.intrinsics
-    assert (meta["fl_x"], meta["fl_y"], meta["cx"], meta["cy"], meta["w"], meta["h"]) == (K.fx, K.fy, K.cx, K.cy, K.width, K.height)
+    assert (meta["fl_x"], meta["fl_y"], meta["w"], meta["h"]) == (K.fx, K.fy, K.width, K.height)
+    # The file's principal point puts pixel centres at u + 0.5 (instant-ngp, like the real room).
+    assert (meta["cx"] - 0.5, meta["cy"] - 0.5) == (K.cx, K.cy)
+    assert (SceneConfig().cx + 0.5, SceneConfig().cy + 0.5) == (320.0, 240.0)
     assert len(data["frames"]) == len(scene.frames)
     scale = meta["integer_depth_scale"]
     for k, (ours, read) in enumerate(zip(scene.frames, data["frames"]), start=1):
@@ -128,7 +131,13 @@ def test_cube_diorama_writer_round_trip(scene, tmp_path: pathlib.Path):
         mesh = trimesh.load(out / entry["mesh"], force="mesh")
         np.testing.assert_allclose(mesh.extents, entry["size"], atol=1e-6)  # object frame, float32 PLY
         world = mesh.vertices @ obj.T_world_object[:3, :3].T + obj.T_world_object[:3, 3]
-        np.testing.assert_allclose(entry["bound_box"], [world.min(axis=0), world.max(axis=0)], atol=1e-6)
+        lo, hi = np.array(entry["bound_box"])
+        assert np.all(world >= lo - 1e-6) and np.all(world <= hi + 1e-6)  # encloses the mesh
+        # ... and is the world box of the oriented box's corners: centred on it.
+        np.testing.assert_allclose((lo + hi) / 2, obj.T_world_object[:3, 3], atol=1e-12)
+        c, s = abs(obj.T_world_object[0, 0]), abs(obj.T_world_object[1, 0])
+        sx, sy, sz = entry["size"]
+        np.testing.assert_allclose(hi - lo, [c * sx + s * sy, s * sx + c * sy, sz], atol=1e-12)
 
 
 def test_fused_depth_lies_in_the_bound_boxes(scene, tmp_path: pathlib.Path):
@@ -136,7 +145,8 @@ def test_fused_depth_lies_in_the_bound_boxes(scene, tmp_path: pathlib.Path):
     data = read_cube_diorama(write_cube_diorama(scene, tmp_path / "s"))
     meta = data["meta"]
     v, u = np.mgrid[0 : meta["h"], 0 : meta["w"]]
-    rays = np.stack([(u - meta["cx"]) / meta["fl_x"], (v - meta["cy"]) / meta["fl_y"], np.ones(u.shape)], axis=-1)
+    cx, cy = meta["cx"] - 0.5, meta["cy"] - 0.5
+    rays = np.stack([(u - cx) / meta["fl_x"], (v - cy) / meta["fl_y"], np.ones(u.shape)], axis=-1)
     for frame in data["frames"]:
         world = (rays * frame["depth"][..., None]) @ frame["T_world_camera"][:3, :3].T + frame["T_world_camera"][:3, 3]
         for entry in data["objects"]:
@@ -158,7 +168,7 @@ def test_real_room_parses_with_the_same_reader(cube_diorama_room):
 
 
 def test_benchmark_suite(tmp_path: pathlib.Path):
-    config = SceneConfig(n_frames=1, width=48, height=36, focal=66.7, cx=24.0, cy=18.0, shape_instances=100, room=False)
+    config = SceneConfig(n_frames=1, width=48, height=36, focal=66.7, cx=23.5, cy=17.5, shape_instances=100, room=False)
     folders = generate_benchmark_suite(tmp_path, seed=0, config=config, sources=_sources(0.35, n=100))
     assert [f.name for f in folders] == [f"s{k}" for k in range(6)]
     categories, shapes = set(), []
@@ -169,3 +179,15 @@ def test_benchmark_suite(tmp_path: pathlib.Path):
         shapes += [o["name"] for o in objects]
     assert categories == set(CATEGORY_NAMES)
     assert len(shapes) == len(set(shapes))  # no shape twice in the suite (5 test shapes per category here)
+
+
+def test_gallery_example_runs_small(tmp_path: pathlib.Path):
+    import importlib.util
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "examples" / "shapes_gallery.py"
+    spec = importlib.util.spec_from_file_location("shapes_gallery", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    written = module.Example(device="cpu", small=True, out_dir=tmp_path).run()
+    sheet, frame = (cv2.imread(str(p)) for p in written)
+    assert sheet.shape == (9 * 72, 2 * 96, 3) and frame.shape == (120, 3 * 160, 3)
