@@ -145,9 +145,10 @@ def test_cdf_matches_twin(device):
     grid = (torch.rand(12, 12, 12, generator=torch.Generator().manual_seed(2)) * 4 - 0.5).to(device)
     got = ops.cdf_samples(o, d, t_near, t_far, hit, grid, 32, 24, seed=11)
     want = ref.cdf_samples(o, d, t_near, t_far, hit, grid, 32, 24, seed=11)
-    # Only exp differs (Warp's expf vs torch's vectorised exp, an ulp or so), moving the
-    # bin weights by ~1e-7 relative; the inverse CDF turns that into ~1e-7 of a bin in t
-    # (measured <= 2e-7 on CPU). 2e-5 leaves room for low-weight bins, which amplify it.
+    # Only exp differs (Warp's expf vs torch's vectorised exp, an ulp or so). 1 - exp(-x)
+    # cancels for small x, turning that ulp into a relative weight error ~ 6e-8 / x; with
+    # these densities x = sigma h ~ 0.01 to 0.2 and the inverse CDF moves t by that
+    # fraction of a bin: measured <= 5e-6 on CPU for grids scaled 0.5 to 500.
     for g, w in zip(got, want):
         torch.testing.assert_close(g, w, rtol=0, atol=2e-5)
     _check_samples(*got, d, t_near, t_far, hit)
