@@ -135,7 +135,11 @@ class CubeDioramaSequence(Sequence):
     def _load(self, files: _FrameFiles) -> RawFrame:
         rgb = read_rgb(files.rgb, "an RGBA colour PNG")
         depth, instance = self._load_geometry(files)
-        labels = {int(o["instance_id"]): str(o.get("name", "")) for o in self.objects if "instance_id" in o}
+        # Our synthetic scenes name objects by shape id and give the category
+        # explicitly; the real room only has names (mapped by the label map).
+        labels = {
+            int(o["instance_id"]): str(o.get("category") or o.get("name", "")) for o in self.objects if "instance_id" in o
+        }
         return RawFrame(rgb, depth, files.T_world_camera, instance, labels, {}, float(files.number), f"{files.rgb}")
 
     def _load_geometry(self, files: _FrameFiles) -> tuple[np.ndarray, np.ndarray]:

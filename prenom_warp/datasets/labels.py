@@ -34,10 +34,11 @@ class DatasetWarning(UserWarning):
 # The categories PRENOM ships priors for (its README's table; YOLO ids in COCO_LABELS).
 PRENOM_CATEGORIES = ("ball", "mug", "chair", "plant", "display", "laptop", "mouse", "keyboard", "book")
 
-# Object names of the Cube Diorama room scene (../shared/datasets/cube_diorama/room).
+# Object names of the Cube Diorama room scene (../shared/datasets/cube_diorama/room),
+# plus every prior category mapped to itself: our synthetic scenes in the same
+# format label objects by category.
 CUBE_DIORAMA_LABELS: dict[str, Optional[str]] = {
-    "book": "book",
-    "laptop": "laptop",
+    **{category: category for category in PRENOM_CATEGORIES},
     "cup": "mug",
     "bluebell": "plant",
 }
