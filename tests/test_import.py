@@ -28,3 +28,20 @@ def test_kernels_subpackage_is_installed_under_prenom_warp():
     import prenom_warp.kernels as kernels
 
     assert pathlib.Path(kernels.__file__).parent.name == "kernels"
+
+
+def test_public_names_resolve():
+    import prenom_warp
+
+    missing = [name for name in prenom_warp.__all__ if not hasattr(prenom_warp, name)]
+    assert missing == []
+
+
+def test_every_op_has_a_twin_with_the_same_signature():
+    import inspect
+
+    from prenom_warp import ops, reference
+
+    for name in reference.__all__:
+        op, twin = getattr(ops, name), getattr(reference, name)
+        assert inspect.signature(op).parameters.keys() == inspect.signature(twin).parameters.keys(), name

@@ -1,5 +1,24 @@
 """Torch-facing ops backed by Warp kernels (validation, launch, autograd).
 
 Each op has a pure-torch twin of the same name and signature in
-:mod:`prenom_warp.reference`.
+:mod:`prenom_warp.reference`. Importing this package compiles no kernel.
 """
+
+from .density_grid import density_grid_points, query_density_grid, yaw_sweep_scores
+from .hash_encoding import HashGridConfig, HashGridEncoding, hash_grid_encode, init_hash_grid_params
+from .sampling import cdf_samples, ray_box_intersect, stratified_samples
+from .volume_rendering import render_rays
+
+__all__ = [
+    "HashGridConfig",
+    "HashGridEncoding",
+    "hash_grid_encode",
+    "init_hash_grid_params",
+    "render_rays",
+    "ray_box_intersect",
+    "stratified_samples",
+    "cdf_samples",
+    "query_density_grid",
+    "yaw_sweep_scores",
+    "density_grid_points",
+]

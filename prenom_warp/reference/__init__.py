@@ -2,3 +2,18 @@
 signatures, autograd by torch. They are the test oracle and the benchmark
 baseline, and they run wherever torch runs.
 """
+
+from .density_grid import query_density_grid, yaw_sweep_scores
+from .hash_encoding import hash_grid_encode
+from .sampling import cdf_samples, ray_box_intersect, stratified_samples
+from .volume_rendering import render_rays
+
+__all__ = [
+    "hash_grid_encode",
+    "render_rays",
+    "ray_box_intersect",
+    "stratified_samples",
+    "cdf_samples",
+    "query_density_grid",
+    "yaw_sweep_scores",
+]
