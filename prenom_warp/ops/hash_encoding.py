@@ -8,8 +8,8 @@ tiny-cuda-nn's spatial hash), interpolated trilinearly.
 
 Compatibility with tiny-cuda-nn's ``HashGrid`` (``Linear`` interpolation,
 ``HashType.CoherentPrime``): same configuration keys and defaults, same
-per-level scales and resolutions, same table sizes and offsets, same corner
-indices (uint32 arithmetic with wrap-around, then ``% n_entries``) and the
+per-level scales and resolutions, same table sizes and offsets, same grid
+positions (``fmaf(scale_l, x, 0.5)``, one rounding), same corner indices (uint32 arithmetic with wrap-around, then ``% n_entries``) and the
 same flat float32 parameter layout, so a table trained by one loads into the
 other (as float32; tiny-cuda-nn usually stores float16).
 
@@ -23,7 +23,8 @@ Domain:
   every level and passes no gradient. More generally, a point whose grid
   position ``x * scale_l + 0.5`` has magnitude >= 2^31 on some axis (it
   cannot be converted to an int32 cell index) gets zero features at that
-  level; for finite points that needs ``|x|`` in the millions at least.
+  level: ``|x| >= 2^31 / scale_l``, about 4096 at the default config's finest
+  level, far outside the unit cube.
 """
 
 from __future__ import annotations
