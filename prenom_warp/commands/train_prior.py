@@ -1,0 +1,152 @@
+"""``prenom train-prior``: meta-learn category priors with Reptile (paper, Sec. III-A).
+
+Settings are resolved in this order, each overriding the one before:
+the preset (``paper``: the authors' per-category values; ``cpu``: a small
+size for a CPU), the ``--config`` file (YAML or JSON; sections
+``architecture``, ``reptile``, ``trainer``, ``tasks`` and top-level keys of
+PriorRunConfig, plus per-category overrides under ``categories: {mug: {...}}``),
+then the command-line flags. See docs/priors.md.
+
+    prenom train-prior --category mug --device cuda --out priors/
+    prenom train-prior --all --device cuda --out prenom_warp/priors/data --work-dir build/prior-runs
+    prenom train-prior --category mug --preset cpu --out build/priors      # CPU-sized
+    prenom train-prior --category mug --preset cpu --out build/priors --resume   # after a crash
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import shlex
+import sys
+
+NAME = "train-prior"
+HELP = "meta-learn category priors (Reptile) and write one prior file per category"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--category", help="one category (display, laptop, chair, mug, ball, keyboard, mouse, book, plant)")
+    which.add_argument("--all", action="store_true", help="the nine categories, one after the other")
+    parser.add_argument("--preset", default="paper", choices=["paper", "cpu"],
+                        help="paper: authors' per-category settings at full size; cpu: small CPU-sized tasks")
+    parser.add_argument("--config", help="YAML/JSON file of settings (see docs/priors.md)")
+    parser.add_argument("--device", default=None, help="training device: cpu, cuda, cuda:1 (default: cuda if available)")
+    parser.add_argument("--out", default="priors", help="folder of the prior files <category>.safetensors")
+    parser.add_argument("--work-dir", default=None, help="checkpoints, curves, summaries (default: <out>/runs)")
+    parser.add_argument("--resume", action="store_true", help="continue from the work folder's checkpoints")
+    parser.add_argument("--seed", type=int, default=None, help="run seed (theta_0, task pool, task draws)")
+    group = parser.add_argument_group("Reptile (eqs. 1-2); default: the preset's")
+    group.add_argument("--meta-steps", type=int, default=None, help="N, meta steps")
+    group.add_argument("--inner-steps", type=int, default=None, help="q, Adam steps per task")
+    group.add_argument("--inner-lr", type=float, default=None, help="eta, the task learning rate")
+    group.add_argument("--beta", type=float, default=None, help="meta step size beta at step 0")
+    group.add_argument("--beta-decay", type=float, default=None, help="per-step factor of beta")
+    group = parser.add_argument_group("tasks and rays; default: the preset's")
+    group.add_argument("--n-tasks", type=int, default=None, help="training tasks in the pool")
+    group.add_argument("--n-instances", type=int, default=None, help="procedural shapes per category (95/5 split)")
+    group.add_argument("--shapes", default=None, help="a mesh folder (ShapeNet layout) instead of procedural shapes")
+    group.add_argument("--width", type=int, default=None, help="task image width (pixels)")
+    group.add_argument("--height", type=int, default=None, help="task image height (pixels)")
+    group.add_argument("--train-views", type=int, nargs=2, metavar=("MIN", "MAX"), default=None, help="training views per task")
+    group.add_argument("--n-rays", type=int, default=None, help="rays per inner step")
+    group.add_argument("--sampling", choices=["cdf", "uniform"], default=None, help="ray sampling of the inner loop")
+    group = parser.add_argument_group("prior file")
+    group.add_argument("--table-dtype", choices=["float16", "float32"], default=None,
+                       help="storage of the hash tables (default float16: half the size)")
+    group.add_argument("--mesh-threshold", type=float, default=None, help="marching-cubes level on raw density")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _read_config_file(path) -> dict:
+    from ..errors import InputValueError
+
+    path = pathlib.Path(path)
+    text = path.read_text()
+    try:
+        if path.suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text)
+    except Exception as exc:  # json / yaml raise their own error types
+        raise InputValueError(f"{path}: cannot parse the config ({exc})") from exc
+    if not isinstance(data, dict):
+        raise InputValueError(f"{path}: expected a mapping of settings")
+    return data
+
+
+def _flag_overrides(args) -> dict:
+    """The nested overrides given on the command line (flags left at None are not overrides)."""
+    pick = lambda **kv: {k: v for k, v in kv.items() if v is not None}  # noqa: E731
+    out = {
+        "architecture": pick(learning_rate=args.inner_lr),
+        "reptile": pick(meta_steps=args.meta_steps, inner_steps=args.inner_steps, beta=args.beta,
+                        beta_decay=args.beta_decay, seed=args.seed),
+        "trainer": pick(n_rays=args.n_rays, sampling=args.sampling),
+        "tasks": pick(width=args.width, height=args.height, n_train_views=args.train_views),
+        **pick(n_tasks=args.n_tasks, n_instances=args.n_instances, shapes=args.shapes,
+               table_dtype=args.table_dtype, mesh_threshold=args.mesh_threshold),
+    }
+    return {k: v for k, v in out.items() if v != {}}
+
+
+def _overrides_for(category: str, file_config: dict, flags: dict) -> dict:
+    """File settings, then the file's section for ``category``, then the flags (later wins, per key)."""
+    general = {k: v for k, v in file_config.items() if k != "categories"}
+    per_category = (file_config.get("categories") or {}).get(category, {})
+    merged: dict = {}
+    for layer in (general, per_category, flags):
+        for key, value in layer.items():
+            if isinstance(value, dict) and isinstance(merged.get(key), dict):
+                merged[key] = {**merged[key], **value}
+            else:
+                merged[key] = value
+    return merged
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from ..errors import PrenomError
+    from ..priors.training import run_config_for, train_prior
+    from ..shapes import CATEGORY_NAMES, category_spec
+
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if device.type == "cuda" and not torch.cuda.is_available():
+        from ..errors import InputValueError
+
+        raise InputValueError(f"--device {args.device}: CUDA is not available")
+    categories = list(CATEGORY_NAMES) if args.all else [category_spec(args.category).name]
+    file_config = _read_config_file(args.config) if args.config else {}
+    flags = _flag_overrides(args)
+    work_dir = pathlib.Path(args.work_dir) if args.work_dir else pathlib.Path(args.out) / "runs"
+    command = shlex.join(["prenom", *sys.argv[1:]]) if pathlib.Path(sys.argv[0]).name == "prenom" else shlex.join(sys.argv)
+    summaries, failures = [], []
+    for category in categories:
+        config = run_config_for(category, args.preset, _overrides_for(category, file_config, flags))
+        try:
+            summaries.append(train_prior(config, args.out, work_dir=work_dir, device=device, resume=args.resume,
+                                         progress=not args.no_progress, command=command))
+        except PrenomError as exc:
+            if not args.all:
+                raise
+            print(f"prenom train-prior: {category} failed: {exc}", file=sys.stderr)
+            failures.append(category)
+    if len(summaries) > 1:
+        _write_contact_sheet(summaries, work_dir / "contact_sheet.png", device)
+    (work_dir).mkdir(parents=True, exist_ok=True)
+    (work_dir / "train_prior_summary.json").write_text(json.dumps({"command": command, "runs": summaries,
+                                                                    "failed": failures}, indent=1))
+    return 1 if failures else 0
+
+
+def _write_contact_sheet(summaries, path, device) -> None:
+    from ..priors import contact_sheet, load_prior
+
+    priors = [load_prior(s["prior"]) for s in summaries]
+    warp_device = "cpu" if device.type == "cpu" else "cuda"
+    contact_sheet(priors, path, device=warp_device, title="prior meshes M_k")
+    print(f"wrote {path}")

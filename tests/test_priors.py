@@ -1,0 +1,300 @@
+"""Prior artefacts and the prior file: build, save/load bit-identical, validation, lookup order.
+
+Fields here are untrained (tiny architecture): their density is exp of a small
+random output around 1, so a threshold at the grid's median always crosses
+a (noisy) surface -- enough to exercise the artefacts and the file format.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import struct
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from prenom_warp.checkpoint import read_archive, write_archive
+from prenom_warp.errors import InputValueError, PriorFileError
+from prenom_warp.field import NeRFArchitecture, ObjectField
+from prenom_warp.mesh import field_density_grid
+from prenom_warp.priors import (
+    PRIOR_FORMAT,
+    PRIOR_FORMAT_VERSION,
+    CategoryPrior,
+    available_priors,
+    build_prior,
+    contact_sheet,
+    find_prior,
+    load_prior,
+    parameter_counts,
+    plot_curves,
+    save_prior,
+)
+from prenom_warp.priors import collection
+from prenom_warp.priors.prior import canonical_frame_of
+
+TINY = NeRFArchitecture(
+    n_levels=4, n_features_per_level=2, log2_hashmap_size=10, base_resolution=4, per_level_scale=2.0,
+    n_neurons=16, n_hidden_layers=1,
+)
+R = 16  # a small prior grid keeps files and marching cubes tiny (the default is 64)
+
+
+def _field(seed: int = 3) -> ObjectField:
+    return ObjectField(TINY, seed=seed)
+
+
+def _median_threshold(field: ObjectField) -> float:
+    return float(field_density_grid(field, R).median())
+
+
+def _prior(category: str = "mug", seed: int = 3, table_dtype: str = "float32", marker: str = "") -> CategoryPrior:
+    field = _field(seed)
+    return build_prior(field, category, grid_resolution=R, threshold=_median_threshold(field), table_dtype=table_dtype,
+                       training={"note": "test", "values": [1.5, 2]}, provenance={"marker": marker, "seed": seed})
+
+
+@pytest.fixture(scope="module")
+def prior() -> CategoryPrior:
+    return _prior()
+
+
+@pytest.fixture
+def prior_file(prior, tmp_path) -> pathlib.Path:
+    return save_prior(prior, tmp_path / "mug.safetensors")
+
+
+# ---- artefacts ------------------------------------------------------------------------------------
+
+
+def test_parameter_counts_match_the_field():
+    for arch in (TINY, NeRFArchitecture(), NeRFArchitecture(log2_hashmap_size=14, per_level_scale=1.37, n_neurons=32, n_hidden_layers=2)):
+        field = ObjectField(arch)
+        n_table, n_mlp = parameter_counts(arch)
+        assert n_table == field.encoding.params.numel()
+        assert n_table + n_mlp == field.n_parameters
+
+
+def test_build_prior_artefacts(prior):
+    field = _field()
+    assert torch.equal(prior.parameters, field.flat_parameters())
+    # F_k is the prior network's density grid, exactly (same function, same parameters).
+    np.testing.assert_array_equal(prior.density_grid, field_density_grid(prior.make_field(), R).numpy())
+    assert prior.density_grid.shape == (R, R, R) and prior.density_grid.dtype == np.float32
+    assert prior.mesh_vertices.dtype == np.float32 and prior.mesh_faces.dtype == np.int32
+    assert len(prior.mesh_faces) > 0
+    assert prior.mesh_vertices.min() >= 0.0 and prior.mesh_vertices.max() <= 1.0
+    assert prior.symmetric is False and "+z up" in prior.canonical_frame and "handle" in prior.canonical_frame
+    assert canonical_frame_of("ball")[1] is True
+    assert prior.training["mesh_threshold"] == pytest.approx(_median_threshold(field))
+    mesh = prior.mesh()
+    np.testing.assert_array_equal(np.asarray(mesh.vertices, np.float32), prior.mesh_vertices)
+    size = np.array([0.12, 0.09, 0.1])
+    # Object frame: (x_n - 1/2) * size, so the mesh fits in the box.
+    assert np.all(np.abs(prior.mesh(size=size).vertices) <= size / 2 + 1e-7)
+
+
+def test_build_prior_needs_a_surface():
+    with pytest.raises(InputValueError, match="never crosses"):
+        build_prior(_field(), "mug", grid_resolution=R, threshold=100.0)
+
+
+def test_float16_tables_round_trip_and_halve_the_table(tmp_path):
+    p16 = _prior(table_dtype="float16")
+    n_table, _ = parameter_counts(TINY)
+    table = p16.parameters[:n_table]
+    assert torch.equal(table.half().float(), table)  # stored values are exactly float16 numbers
+    # The grid and mesh were computed from the rounded parameters: consistent with the file.
+    np.testing.assert_array_equal(p16.density_grid, field_density_grid(p16.make_field(), R).numpy())
+    f16 = save_prior(p16, tmp_path / "a16.safetensors")
+    f32 = save_prior(_prior(), tmp_path / "a32.safetensors")
+    back = load_prior(f16)
+    assert back.table_dtype == "float16" and torch.equal(back.parameters, p16.parameters)
+    # The meshes of the two priors may differ by a few faces; compare the table bytes only.
+    saved = f32.stat().st_size - f16.stat().st_size
+    mesh_bytes = lambda p: p.mesh_vertices.nbytes + p.mesh_faces.nbytes  # noqa: E731
+    assert saved - (mesh_bytes(_prior()) - mesh_bytes(p16)) == pytest.approx(2 * n_table, abs=64)  # header padding
+    with pytest.raises(InputValueError, match="float16"):
+        CategoryPrior(**{**_fields(_prior()), "table_dtype": "float16"})
+
+
+def _fields(p: CategoryPrior) -> dict:
+    return {k: getattr(p, k) for k in p.__dataclass_fields__}
+
+
+# ---- the file ---------------------------------------------------------------------------------
+
+
+def test_save_load_bit_identical(prior, prior_file):
+    back = load_prior(prior_file)
+    assert back.category == prior.category and back.architecture == prior.architecture
+    assert back.parameters.dtype == torch.float32 and torch.equal(back.parameters, prior.parameters)
+    for name in ("density_grid", "mesh_vertices", "mesh_faces"):
+        a, b = getattr(back, name), getattr(prior, name)
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+    assert (back.symmetric, back.canonical_frame, back.table_dtype) == (prior.symmetric, prior.canonical_frame, prior.table_dtype)
+    assert back.training == prior.training and back.provenance == prior.provenance
+    field = back.make_field()
+    assert torch.equal(field.flat_parameters(), prior.parameters)
+    # A second round trip gives the same bytes: the file is a pure function of the prior.
+    again = save_prior(back, prior_file.with_name("again.safetensors"))
+    assert again.read_bytes() == prior_file.read_bytes()
+
+
+def test_every_corrupted_byte_is_detected(prior_file, tmp_path):
+    data = prior_file.read_bytes()
+    (n_header,) = struct.unpack("<Q", data[:8])
+    rng = np.random.default_rng(0)
+    positions = sorted(set(range(0, 8)) | set(rng.integers(8, 8 + n_header, 40).tolist())
+                       | set(rng.integers(8 + n_header, len(data), 40).tolist()) | {len(data) - 1})
+    bad = tmp_path / "bad.safetensors"
+    for pos in positions:
+        corrupted = bytearray(data)
+        corrupted[pos] ^= 0xFF
+        bad.write_bytes(bytes(corrupted))
+        with pytest.raises(PriorFileError) as info:
+            load_prior(bad)
+        assert str(bad) in str(info.value), f"byte {pos}: the message must name the file"
+
+
+@pytest.mark.parametrize("keep", ["empty", "4", "8", "header", "half", "last"])
+def test_truncated_file_is_refused(prior_file, tmp_path, keep):
+    data = prior_file.read_bytes()
+    (n_header,) = struct.unpack("<Q", data[:8])
+    n = {"empty": 0, "4": 4, "8": 8, "header": 8 + n_header // 2, "half": len(data) // 2, "last": len(data) - 1}[keep]
+    short = tmp_path / "short.safetensors"
+    short.write_bytes(data[:n])
+    with pytest.raises(PriorFileError, match="truncated") as info:
+        load_prior(short)
+    assert str(short) in str(info.value)
+
+
+def _rewrite(path: pathlib.Path, out: pathlib.Path, *, arrays=None, document=None, version=PRIOR_FORMAT_VERSION, sha=None):
+    """Write a variant of a prior file (with a valid checksum unless ``sha`` is given)."""
+    archive = read_archive(path, format=PRIOR_FORMAT, version=PRIOR_FORMAT_VERSION, error=PriorFileError)
+    arrays = {**archive.arrays, **(arrays or {})}
+    document = {**archive.document, **(document or {})}
+    write_archive(out, arrays, document, format=PRIOR_FORMAT, version=version)
+    if sha is not None:
+        from safetensors.numpy import save
+
+        raw = out.read_bytes()
+        (n_header,) = struct.unpack("<Q", raw[:8])
+        meta = json.loads(raw[8 : 8 + n_header])["__metadata__"]
+        out.write_bytes(save(arrays, metadata={**meta, "sha256": sha}))
+    return out
+
+
+def test_wrong_checksum(prior_file, tmp_path):
+    bad = _rewrite(prior_file, tmp_path / "sum.safetensors", sha="0" * 64)
+    with pytest.raises(PriorFileError, match="checksum mismatch"):
+        load_prior(bad)
+
+
+def test_newer_version_is_refused(prior_file, tmp_path):
+    bad = _rewrite(prior_file, tmp_path / "v.safetensors", version=PRIOR_FORMAT_VERSION + 1)
+    with pytest.raises(PriorFileError, match=r"newer prenom_warp.*upgrade"):
+        load_prior(bad)
+
+
+def test_wrong_parameter_count(prior_file, tmp_path):
+    archive = read_archive(prior_file, format=PRIOR_FORMAT, version=PRIOR_FORMAT_VERSION, error=PriorFileError)
+    table = archive.arrays["hash_table"]
+    short = _rewrite(prior_file, tmp_path / "n.safetensors", arrays={"hash_table": table[:-8]})
+    with pytest.raises(PriorFileError, match="hash_table"):
+        load_prior(short)
+    other_arch = {**archive.document["architecture"], "n_neurons": 32}
+    wrong = _rewrite(prior_file, tmp_path / "a.safetensors", document={"architecture": other_arch})
+    with pytest.raises(PriorFileError, match="parameter count"):
+        load_prior(wrong)
+
+
+def test_other_invalid_files(prior_file, tmp_path):
+    archive = read_archive(prior_file, format=PRIOR_FORMAT, version=PRIOR_FORMAT_VERSION, error=PriorFileError)
+    cases = {
+        "dtype": ({"density_grid": archive.arrays["density_grid"].astype(np.float64)}, {}, "density_grid"),
+        "outside": ({"mesh_vertices": archive.arrays["mesh_vertices"] + 2.0}, {}, r"\[0, 1\]"),
+        "missing key": ({}, {"symmetric": "yes"}, "symmetric"),
+    }
+    for name, (arrays, document, message) in cases.items():
+        bad = _rewrite(prior_file, tmp_path / f"{name}.safetensors", arrays=arrays, document=document)
+        with pytest.raises(PriorFileError, match=message):
+            load_prior(bad)
+    from prenom_warp.checkpoint import save_checkpoint
+
+    not_prior = save_checkpoint(tmp_path / "ckpt.safetensors", {"theta": np.zeros(3, np.float32)}, {"step": 1})
+    with pytest.raises(PriorFileError, match="not a prenom_warp.prior file"):
+        load_prior(not_prior)
+    with pytest.raises(PriorFileError, match="no such file"):
+        load_prior(tmp_path / "absent.safetensors")
+
+
+# ---- lookup ---------------------------------------------------------------------------------------
+
+
+def test_find_prior_search_order(tmp_path, monkeypatch):
+    folders = {name: tmp_path / name for name in ("a", "b", "env", "shipped")}
+    for folder in folders.values():
+        folder.mkdir()
+    marked = {}
+
+    def put(folder: str, category: str):
+        path = save_prior(_prior(category, marker=folder), folders[folder] / f"{category}.safetensors")
+        marked[(folder, category)] = path
+
+    put("a", "mug"), put("b", "mug"), put("b", "ball"), put("env", "book"), put("env", "mug"), put("shipped", "mug"), put("shipped", "plant")
+    monkeypatch.setattr(collection, "DATA_DIR", folders["shipped"])
+    monkeypatch.setenv("PRENOM_PRIOR_PATH", str(folders["env"]))
+    user = [folders["a"], folders["b"]]
+    assert find_prior("mug", user).provenance["marker"] == "a"  # the caller's folders first, in order
+    assert find_prior("ball", user).provenance["marker"] == "b"
+    assert find_prior("book", user).provenance["marker"] == "env"  # then the environment
+    assert find_prior("mug").provenance["marker"] == "env"
+    assert find_prior("plant", user).provenance["marker"] == "shipped"  # the package's collection last
+    assert find_prior("chair", user) is None
+    assert available_priors(user) == {"mug": marked[("a", "mug")], "ball": marked[("b", "ball")],
+                                      "book": marked[("env", "book")], "plant": marked[("shipped", "plant")]}
+    monkeypatch.delenv("PRENOM_PRIOR_PATH")
+    assert find_prior("mug").provenance["marker"] == "shipped"
+    with pytest.raises(InputValueError, match="not a folder"):
+        find_prior("mug", tmp_path / "typo")
+    # A file under a category's name that holds another category is an error, not a silent fallback.
+    os.replace(marked[("b", "ball")], folders["a"] / "chair.safetensors")
+    with pytest.raises(PriorFileError, match="not 'chair'"):
+        find_prior("chair", user)
+
+
+def test_shipped_collection_folder_exists():
+    assert collection.DATA_DIR.is_dir() and collection.DATA_DIR.name == "data"
+    for path in collection.DATA_DIR.glob("*.safetensors"):  # whatever is shipped must load
+        assert load_prior(path).category == path.stem
+
+
+# ---- pictures and import hygiene ------------------------------------------------------------------
+
+
+def test_pictures(prior, tmp_path):
+    import cv2
+
+    curve = plot_curves(tmp_path / "c.png", [{"label": "a", "x": [0, 1, 2], "y": [1.0, None, 0.1]}], title="t", size=(200, 120))
+    assert cv2.imread(str(curve)).shape == (120, 200, 3)
+    sheet = contact_sheet([prior, _prior("ball")], tmp_path / "s.png", tile=(48, 36), columns=2)
+    image = cv2.imread(str(sheet))
+    assert image.shape == (36, 96, 3)
+    assert image.std() > 5  # something was drawn: the meshes and the labels
+
+
+def test_import_compiles_no_kernel(tmp_path):
+    cache = tmp_path / "warp-cache"
+    code = ("import sys, prenom_warp.priors, prenom_warp.priors.training, prenom_warp.meta_learning, "
+            "prenom_warp.checkpoint, prenom_warp.commands.train_prior; print('open3d' in sys.modules)")
+    env = dict(os.environ, WARP_CACHE_PATH=str(cache))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "False"
+    compiled = [p for p in cache.rglob("*") if p.suffix in (".o", ".so", ".cubin", ".ptx")] if cache.exists() else []
+    assert compiled == []
