@@ -52,6 +52,7 @@ def main(argv=None) -> int:
     config = TaskConfig(width=width, height=height, n_train_views=(args.views, args.views), n_test_views=(1, 1))
     source = ProceduralShapes(args.category, n_instances=20, seed=args.seed)
     instance = source.split("test", seed=0)[0]
+    source.mesh(instance)  # generate (and cache) the shape first: the timing below is the task's rendering
     t0 = time.perf_counter()
     task = make_task(source, instance, seed=args.seed, config=config, device="cuda" if device.type == "cuda" else "cpu")
     render_s = time.perf_counter() - t0
