@@ -109,6 +109,12 @@ def warp_array(tensor: torch.Tensor, dtype=None, ctype: bool = False):
     (generic kernels need full arrays to infer their overload).
     """
     wp = warp()
+    if tensor.numel() == 0:
+        # torch calls every empty tensor contiguous whatever its strides (an
+        # empty numpy array arrives with strides (0, 0)), but Warp refuses a
+        # vector view whose inner stride is not the element size. Nothing is
+        # read or written through an empty view: give Warp fresh strides.
+        tensor = torch.empty(tensor.shape, dtype=tensor.dtype, device=tensor.device)
     return wp.from_torch(tensor.detach(), dtype=dtype, requires_grad=False, return_ctype=ctype)
 
 
