@@ -108,13 +108,18 @@ def stratified_ray(
     t: wp.array2d(dtype=float),
     delta: wp.array2d(dtype=float),
 ):
-    """One jittered sample per equal bin of [tn, tf]: t_j = tn + (j + u_j) (tf - tn) / n."""
+    """One jittered sample per equal bin of [tn, tf]: t_j = tn + (j + u_j) (tf - tn) / n.
+
+    Capped at tf: for u_j within a few 2^-24 of 1, j + u_j rounds up to j + 1
+    in float32, and tn + n * step can round past tf (inv_n * n > 1), which
+    would leave the last sample outside the interval and its delta negative.
+    """
     n = t.shape[1]
     step = (tf - tn) * inv_n
     base = wp.uint32(r) * wp.uint32(n)
     for j in range(n):
         u = uniform01(seed, base + wp.uint32(j))
-        t[r, j] = tn + (wp.float32(j) + u) * step
+        t[r, j] = wp.min(tn + (wp.float32(j) + u) * step, tf)
     fill_deltas(r, tf, d_norm, t, delta)
 
 
@@ -183,8 +188,8 @@ def cdf_kernel(
     termination weights; pass 2 walks the bins again (same arithmetic, so the
     same running sums) alongside the sorted targets u_k * total. A target picks
     the first bin with a positive weight whose cumulative sum reaches it, and is
-    placed linearly inside that bin. Escaped rays (total < eps) take the
-    stratified samples instead.
+    placed linearly inside that bin. Escaped rays (total < eps, or total = 0)
+    take the stratified samples instead.
     """
     r = wp.tid()
     if not hit[r]:
@@ -203,7 +208,9 @@ def cdf_kernel(
     for i in range(n_coarse):
         w, trans = coarse_bin_weight(grid, o, d, tn, bin_t, bin_len, i, trans)
         total = total + w
-    if total < eps:
+    # A ray with no prior weight at all has no CDF to invert (with eps = 0 it
+    # would otherwise pile every sample at the start of the last bin).
+    if total < eps or total <= 0.0:
         stratified_ray(r, tn, tf, d_norm, inv_n, seed, t, delta)
         return
 
@@ -224,5 +231,6 @@ def cdf_kernel(
         frac = float(0.0)
         if w > 0.0:
             frac = wp.clamp((target - cum_lo) / w, 0.0, 1.0)
-        t[r, k] = tn + (wp.float32(i) + frac) * bin_t
+        # Capped at tf like stratified_ray: i + frac = n_coarse can round past tf.
+        t[r, k] = wp.min(tn + (wp.float32(i) + frac) * bin_t, tf)
     fill_deltas(r, tf, d_norm, t, delta)

@@ -48,9 +48,16 @@ def ray_box_intersect(
 
 
 def _ray_norm(rays_d: torch.Tensor) -> torch.Tensor:
-    """(n_rays,) |d|, summed x, y, z in the kernel's order."""
+    """(n_rays,) |d|, summed x, y, z in the kernel's order.
+
+    The square root is taken in float64 and rounded once to float32, which is
+    the correctly rounded float32 sqrt (53 >= 2 * 24 + 2 bits) like the
+    kernels' sqrtf; torch's vectorised float32 sqrt on the CPU is sometimes an
+    ulp off (e.g. sqrt(4418.041) for rays_d = (38.3747, 38.3747, 38.3747)).
+    """
     d = rays_d
-    return torch.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
+    squared = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+    return torch.sqrt(squared.double()).to(torch.float32)
 
 
 def _draws(seed: int, n_rays: int, n_samples: int, device) -> torch.Tensor:
@@ -90,6 +97,8 @@ def stratified_samples(
     step = (t_far - t_near) * (1.0 / n_samples)
     j = torch.arange(n_samples, dtype=torch.float32, device=rays_d.device)
     t = t_near[:, None] + (j + _draws(seed, n_rays, n_samples, rays_d.device)) * step[:, None]
+    # Capped at t_far like the kernel: j + u can round up to n and land past t_far.
+    t = torch.minimum(t, t_far[:, None])
     return _mask_misses(hit, t, _deltas(t, t_far, _ray_norm(rays_d)))
 
 
@@ -152,8 +161,8 @@ def cdf_samples(
     normalised frame), rho_term_i = rho_occ_i prod_{j<i} (1 - rho_occ_j), and
     n_samples sorted samples by inverse transform of the discrete CDF with
     stratified u_k = (k + uniform01(seed, r n_samples + k)) / n_samples,
-    uniform inside the chosen bin. Escaped rays (sum rho_term < eps) get
-    stratified_samples' exact result.
+    uniform inside the chosen bin. Escaped rays (sum rho_term < eps, or = 0)
+    get stratified_samples' exact result.
 
     Returns:
         t, delta: (n_rays, n_samples) float32, as stratified_samples.
@@ -167,6 +176,8 @@ def cdf_samples(
     u = (k + _draws(seed, n_rays, n_samples, device)) * (1.0 / n_samples)
     target = u * total[:, None]
     t_cdf = t_near[:, None] + _invert_cdf(target.contiguous(), weights, cumulative) * bin_t[:, None]
+    t_cdf = torch.minimum(t_cdf, t_far[:, None])  # capped like the kernel (see stratified_samples)
     t_strat, _ = stratified_samples(rays_o, rays_d, t_near, t_far, hit, n_samples, seed)
-    t = torch.where((total < eps)[:, None], t_strat, t_cdf)
+    escaped = (total < eps) | (total <= 0)  # no prior weight: no CDF to invert (the kernel's rule)
+    t = torch.where(escaped[:, None], t_strat, t_cdf)
     return _mask_misses(hit, t, _deltas(t, t_far, _ray_norm(rays_d)))
