@@ -38,19 +38,77 @@ def _check_rays(rays_o, rays_d, sizes: dict) -> torch.device:
     return rays_o.device
 
 
-def _check_rays_values(rays_o: torch.Tensor, rays_d: torch.Tensor) -> None:
-    """Finite origins and directions, no zero-length direction: one host sync on the good path."""
+def _check_rays_values(rays_o: torch.Tensor, rays_d: torch.Tensor, t_near: torch.Tensor, t_far: torch.Tensor) -> None:
+    """Finite origins and directions, no zero-length direction, and a box
+    interval that float32 can hold: one host sync on the good path.
+
+    Runs after the slab kernel (which is plain arithmetic, safe on any input)
+    so that its output can be checked in the same sync: a tiny direction, or
+    one that is small for its origin's distance, puts the exit (or the
+    interval length) beyond float32 range, and the samplers would turn that
+    infinite interval into inf/NaN samples.
+    """
     finite_o = torch.isfinite(rays_o).all()
     finite_d = torch.isfinite(rays_d).all()
     nonzero_d = (rays_d != 0).any(dim=1).all()
-    if bool(finite_o & finite_d & nonzero_d):
+    # Misses are 0 and 0; hits have t_min <= t_near < t_far.
+    finite_interval = torch.isfinite(t_far - t_near).all()
+    if bool(finite_o & finite_d & nonzero_d & finite_interval):
         return
     if not bool(finite_o):
         raise InputValueError("rays_o: contains NaN or infinite coordinates")
     if not bool(finite_d):
         raise InputValueError("rays_d: contains NaN or infinite components")
-    first = int(torch.nonzero(~(rays_d != 0).any(dim=1))[0, 0])
-    raise InputValueError(f"rays_d: ray {first} has a zero-length direction")
+    if not bool(nonzero_d):
+        first = int(torch.nonzero(~(rays_d != 0).any(dim=1))[0, 0])
+        raise InputValueError(f"rays_d: ray {first} has a zero-length direction")
+    first = int(torch.nonzero(~torch.isfinite(t_far - t_near))[0, 0])
+    raise InputValueError(
+        f"rays_d: ray {first}'s direction is too short for its origin: the ray's t interval in the box"
+        " overflows float32 (use directions of a sensible length, e.g. camera-z component 1)"
+    )
+
+
+def _ray_norm(rays_d: torch.Tensor) -> torch.Tensor:
+    """(n_rays,) |d| rounded like the kernels' ray_norm (x, y, z summed in that
+    order; sqrt in float64 then rounded once: the correctly rounded sqrtf)."""
+    d = rays_d
+    squared = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+    return torch.sqrt(squared.double()).to(torch.float32)
+
+
+def _check_interval_values(rays_d, t_near, t_far, hit, density_grid=None) -> None:
+    """Where hit: finite t_near <= t_far and a finite (t_far - t_near) |rays_d|
+    (the largest delta); a finite density grid. One host sync on the good path.
+
+    Without this a reversed interval gives unsorted samples and negative
+    deltas, and a non-finite one inf/NaN samples, silently. Misses are not
+    looked at (the kernels never read them). t_far == t_near is allowed: all
+    samples at t_near with delta 0.
+    """
+    with torch.no_grad():
+        span = t_far - t_near
+        ordered = (torch.isfinite(t_near) & torch.isfinite(t_far) & (span >= 0)) | ~hit
+        # span * |d| >= every delta; NaN here also catches a non-finite rays_d.
+        finite_delta = torch.isfinite(span * _ray_norm(rays_d)) | ~hit
+        flags = [ordered.all(), finite_delta.all()]
+        if density_grid is not None:
+            flags.append(torch.isfinite(density_grid).all())
+        if bool(torch.stack(flags).all()):
+            return
+    if not bool(flags[0]):
+        first = int(torch.nonzero(~ordered)[0, 0])
+        raise InputValueError(
+            f"t_near, t_far: ray {first} is a hit with a non-finite or reversed interval"
+            f" [{float(t_near[first])}, {float(t_far[first])}] (expected finite t_near <= t_far)"
+        )
+    if not bool(flags[1]):
+        first = int(torch.nonzero(~finite_delta)[0, 0])
+        raise InputValueError(
+            f"rays_d, t_near, t_far: ray {first}'s interval length times |rays_d| is not a finite float32"
+            " (its deltas would overflow)"
+        )
+    raise InputValueError("density_grid: contains NaN or infinite values")
 
 
 def _check_interval(t_near, t_far, hit, sizes: dict, device: torch.device) -> None:
@@ -91,6 +149,8 @@ def ray_box_intersect(
 
     Rays parallel to a pair of faces (a direction component exactly 0) are
     unbounded on that axis inside the slab and miss outside it (no 0 * inf).
+    A box that the ray only enters beyond float32 range (t > ~3.4e38) is a
+    miss; one that it enters but leaves beyond that range is refused.
 
     Args:
         rays_o: (n_rays, 3) float32 origins, normalised object frame.
@@ -102,12 +162,12 @@ def ray_box_intersect(
         exit; hit: (n_rays,) bool, t_far > t_near. Misses have t_near = t_far = 0.
 
     Raises:
-        InputValueError: non-finite rays or a zero-length direction.
+        InputValueError: non-finite rays, a zero-length direction, or a hit
+            whose interval overflows float32 (a direction tiny for its origin).
     """
     sizes: dict = {}
     device = _check_rays(rays_o, rays_d, sizes)
     t_min = _check_float("t_min", t_min)
-    _check_rays_values(rays_o, rays_d)
     k = _kernels()
     wp = warp()
     n_rays = rays_o.shape[0]
@@ -116,6 +176,7 @@ def ray_box_intersect(
     hit = torch.empty(n_rays, dtype=torch.bool, device=device)
     inputs = [warp_array(rays_o, wp.vec3), warp_array(rays_d, wp.vec3), t_min]
     launch(k.ray_box_kernel, n_rays, [*inputs, warp_array(t_near), warp_array(t_far), warp_array(hit)], device)
+    _check_rays_values(rays_o, rays_d, t_near, t_far)
     return t_near, t_far, hit
 
 
@@ -136,23 +197,30 @@ def stratified_samples(
     """One jittered sample in each of ``n_samples`` equal bins of [t_near, t_far].
 
     Sample j of ray r is ``t_near + (j + u) (t_far - t_near) / n_samples`` with
-    ``u = uniform01(seed, r * n_samples + j)``.
+    ``u = uniform01(seed, r * n_samples + j)``, capped at t_far (float32
+    rounding could otherwise put the last sample an ulp past it).
 
     Args:
         rays_o, rays_d: (n_rays, 3) float32, normalised object frame.
-        t_near, t_far: (n_rays,) float32 with t_far > t_near where hit
-            (ray_box_intersect's output). hit: (n_rays,) bool.
+        t_near, t_far: (n_rays,) float32, finite with t_far >= t_near where
+            hit (ray_box_intersect's output; checked). hit: (n_rays,) bool.
         n_samples: samples per ray, >= 1. seed: any int (used mod 2^32).
 
     Returns:
-        t: (n_rays, n_samples) float32 sorted; delta: (n_rays, n_samples)
-        float32 normalised-frame intervals (design note); zeros for misses.
+        t: (n_rays, n_samples) float32 sorted, in [t_near, t_far]; delta:
+        (n_rays, n_samples) float32 normalised-frame intervals (design note),
+        >= 0; zeros for misses.
+
+    Raises:
+        InputValueError: a hit ray with a non-finite or reversed interval, or
+            one whose (t_far - t_near) |rays_d| is not a finite float32.
     """
     sizes: dict = {}
     device = _check_rays(rays_o, rays_d, sizes)
     _check_interval(t_near, t_far, hit, sizes, device)
     n_samples = _check_count("n_samples", n_samples)
     seed = _check_seed(seed)
+    _check_interval_values(rays_d, t_near, t_far, hit)
     k = _kernels()
     wp = warp()
     t, delta = _empty_samples(rays_o.shape[0], n_samples, device)
@@ -186,8 +254,9 @@ def cdf_samples(
     rho_term_i = rho_occ_i prod_{j<i} (1 - rho_occ_j); then ``n_samples``
     sorted samples by inverse transform of the discrete CDF with stratified
     u_k = (k + uniform01(seed, r * n_samples + k)) / n_samples, uniform inside
-    the chosen bin. Rays whose total weight is below ``eps`` ("escaped") get
-    :func:`stratified_samples`' result for the same seed, exactly.
+    the chosen bin. Rays whose total weight is below ``eps``, or zero
+    ("escaped"), get :func:`stratified_samples`' result for the same seed,
+    exactly.
 
     Args:
         rays_o, rays_d, t_near, t_far, hit: as :func:`stratified_samples`.
@@ -200,6 +269,10 @@ def cdf_samples(
 
     Returns:
         t, delta: (n_rays, n_samples) float32 as :func:`stratified_samples`.
+
+    Raises:
+        InputValueError: as :func:`stratified_samples`, or a non-finite
+            density_grid.
     """
     sizes: dict = {}
     device = _check_rays(rays_o, rays_d, sizes)
@@ -209,6 +282,7 @@ def cdf_samples(
     n_samples = _check_count("n_samples", n_samples)
     seed = _check_seed(seed)
     eps = _check_float("eps", eps, minimum=0.0)
+    _check_interval_values(rays_d, t_near, t_far, hit, density_grid)
     k = _kernels()
     wp = warp()
     t, delta = _empty_samples(rays_o.shape[0], n_samples, device)
