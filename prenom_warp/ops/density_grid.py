@@ -101,19 +101,22 @@ def yaw_sweep_scores(points: torch.Tensor, grid: torch.Tensor, yaws: torch.Tenso
     Args:
         points: (n_points, 3) float32, finite, gravity-aligned frame (+z up),
             e.g. metres.
-        grid: (R, R, R) float32 prior density grid.
-        yaws: (K,) float32 radians.
+        grid: (R, R, R) float32 prior density grid, finite.
+        yaws: (K,) float32 radians, finite.
 
     Returns:
         scores: (K,) float32, summed with float atomics (order-dependent in
             the last bits). extents: (K, 3) float32 raw ``max - min`` in the
             points' units (zeros when there are no points). No gradient.
+
+    Raises:
+        InputValueError: a non-finite point, grid value or yaw, or points so
+            large (~1e38) that the rotated cloud's box overflows float32.
     """
     check_tensor("points", points, dtype=torch.float32, shape=(None, 3))
     check_grid("grid", grid, device=points.device)
     check_tensor("yaws", yaws, dtype=torch.float32, shape=(None,), device=points.device)
-    if not bool(torch.isfinite(points).all()):
-        raise InputValueError("points: contains NaN or infinite coordinates")
+    _check_sweep_values(points, grid, yaws)
     n_yaws, n_points = yaws.shape[0], points.shape[0]
     device = points.device
     scores = torch.zeros(n_yaws, dtype=torch.float32, device=device)
@@ -130,6 +133,7 @@ def yaw_sweep_scores(points: torch.Tensor, grid: torch.Tensor, yaws: torch.Tenso
     trig = [warp_array(cos_yaw), warp_array(sin_yaw)]
     with torch.no_grad():
         launch(k.yaw_bounds_kernel, (n_yaws, n_points), [wp_points, *trig, warp_array(lo), warp_array(hi)], device)
+        _check_bounds(lo, hi)
         launch(
             k.yaw_scores_kernel,
             (n_yaws, n_points),
@@ -137,6 +141,31 @@ def yaw_sweep_scores(points: torch.Tensor, grid: torch.Tensor, yaws: torch.Tenso
             device,
         )
     return scores, hi - lo
+
+
+def _check_sweep_values(points: torch.Tensor, grid: torch.Tensor, yaws: torch.Tensor) -> None:
+    """Finite points, grid and yaws (one host sync). A NaN yaw would give NaN
+    rotated points, which the kernel's atomic min/max skip while the twin's
+    propagate them (different garbage); a NaN grid value makes every score NaN."""
+    flags = torch.stack([torch.isfinite(x).all() for x in (points, grid, yaws)])
+    if bool(flags.all()):
+        return
+    for name, ok in zip(("points", "grid", "yaws"), flags.tolist()):
+        if not ok:
+            raise InputValueError(f"{name}: contains NaN or infinite values")
+
+
+def _check_bounds(lo: torch.Tensor, hi: torch.Tensor) -> None:
+    """(K, 3) bounds of the rotated cloud: their extent and centre must be finite
+    float32. Coordinates beyond ~1e38 overflow in the rotation or in hi - lo,
+    and the normalised points would be NaN (every score silently 0)."""
+    finite = torch.isfinite(hi - lo) & torch.isfinite(lo + hi)
+    if not bool(finite.all()):
+        yaw = int(torch.nonzero(~finite.all(dim=1))[0, 0])
+        raise InputValueError(
+            f"points: the cloud rotated by yaw {yaw} has a bounding box beyond float32 range"
+            " (coordinates too large: rescale the points)"
+        )
 
 
 def density_grid_points(resolution: int, device) -> torch.Tensor:

@@ -87,5 +87,6 @@ def yaw_sweep_scores(points: torch.Tensor, grid: torch.Tensor, yaws: torch.Tenso
         centre = (lo + hi) * 0.5
         extent = torch.clamp(hi - lo, min=EXTENT_FLOOR)
         normalised = (rotated - centre[:, None]) / extent[:, None] + 0.5
-        density = query_density_grid(normalised.reshape(-1, 3), grid).reshape(n_yaws, -1)
+        # Explicit n_points: with no yaws, reshape(0, -1) would be ambiguous.
+        density = query_density_grid(normalised.reshape(-1, 3), grid).reshape(n_yaws, points.shape[0])
         return density.sum(dim=1), hi - lo
