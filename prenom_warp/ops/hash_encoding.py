@@ -56,6 +56,7 @@ _MAX_PARAMS = 2**31 - 1
 _MAX_RESOLUTION = 2**31
 # tiny-cuda-nn's initialisation range of the hash tables.
 _INIT_RANGE = 1e-4
+_FLT_MAX = float(np.finfo(np.float32).max)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,8 +110,13 @@ class HashGridConfig:
         _check_int("log2_hashmap_size", self.log2_hashmap_size, 3, 30)
         _check_int("base_resolution", self.base_resolution, 1, 2**24)
         scale = self.per_level_scale
-        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale) or scale < 1.0:
-            raise InputValueError(f"per_level_scale: expected a finite number >= 1, got {scale!r}")
+        # <= FLT_MAX: the scales are computed in float32 (as tcnn does), and
+        # casting a larger number would overflow (a numpy warning, an error
+        # under -W error) before the resolution check could refuse it. The
+        # comparison also refuses NaN and inf, and is exact for any int
+        # (math.isfinite would raise OverflowError on a huge one).
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 1.0 <= scale <= _FLT_MAX:
+            raise InputValueError(f"per_level_scale: expected a finite float32 number >= 1, got {scale!r}")
         object.__setattr__(self, "per_level_scale", float(scale))
         layout = self.layout  # computed once (cached) and checked here
         if layout.resolutions[-1] > _MAX_RESOLUTION:
