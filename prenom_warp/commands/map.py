@@ -1,0 +1,235 @@
+"""``prenom map``: map the objects of an RGB-D sequence (docs/mapping.md).
+
+Reads a sequence (Cube Diorama, ScanNet or TUM/PRENOM layout), runs the
+online mapper (or the offline mode), writes the output folder
+(:mod:`prenom_warp.mapping.output`) and prints a summary table; when the
+dataset has ground-truth objects, also their pose and size errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from ..errors import InputValueError
+
+NAME = "map"
+HELP = "map the objects of an RGB-D sequence into an output folder (objects.json, objects.txt, PLY meshes)"
+
+_FORMATS = {"cube-diorama": "cube_diorama", "cube_diorama": "cube_diorama", "scannet": "scannet", "tum": "tum"}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scene", type=pathlib.Path, help="the sequence folder")
+    parser.add_argument("--format", choices=sorted(_FORMATS), default=None, help="dataset layout (detected when omitted)")
+    parser.add_argument("--out", type=pathlib.Path, required=True, help="output folder (replaced atomically)")
+    parser.add_argument("--priors", type=pathlib.Path, default=None, help="folder to search for category priors")
+    parser.add_argument("--no-priors", action="store_true", help="default architecture and random initialisation for all")
+    parser.add_argument("--device", default=None, help="torch device, cpu or cuda (default: cuda when available)")
+    parser.add_argument("--label-map", type=pathlib.Path, default=None, help="JSON/YAML {dataset label: category or null}")
+    parser.add_argument("--trust-ids", action="store_true", help="associate by the dataset's instance ids")
+    budget = parser.add_mutually_exclusive_group()
+    budget.add_argument("--iterations", type=int, default=None, help="training iterations per object (default 500)")
+    budget.add_argument("--seconds", type=float, default=None, help="training seconds per object")
+    parser.add_argument("--offline", action="store_true", help="associate all frames first, then train each object")
+    parser.add_argument("--frame-iterations", type=int, default=20, help="online: training steps per frame, all objects")
+    parser.add_argument("--frame-seconds", type=float, default=None, help="online: training seconds per frame")
+    parser.add_argument("--rays", type=int, default=4096, help="rays per training iteration (paper: 4096)")
+    parser.add_argument("--stride", type=int, default=1, help="use every n-th frame")
+    parser.add_argument("--max-frames", type=int, default=None, help="stop after this many (strided) frames")
+    parser.add_argument("--mesh-resolution", type=int, default=128, help="marching-cubes grid resolution")
+    parser.add_argument("--up", default="0,0,1", help="world up axis 'x,y,z', or 'first-camera'")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def _device(name):
+    import torch
+
+    if name is None:
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputValueError(f"--device {name}: torch sees no CUDA device here")
+    try:
+        return str(torch.device(name))
+    except RuntimeError as error:
+        raise InputValueError(f"--device {name}: {error}") from None
+
+
+def _label_map(path):
+    if path is None:
+        return None
+    text = path.read_text()
+    if path.suffix.lower() in (".yaml", ".yml"):
+        import yaml
+
+        data = yaml.safe_load(text)
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise InputValueError(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(data, dict) or not all(v is None or isinstance(v, str) for v in data.values()):
+        raise InputValueError(f"{path}: expected a mapping of dataset labels to category names (or null)")
+    return data
+
+
+def _config(args, device: str):
+    from ..mapping import MapperConfig, StateConfig
+    from ..mapping.association import AssociationConfig
+    from ..trainer import TrainerConfig
+
+    up_from_first = args.up == "first-camera"
+    up = (0.0, 0.0, 1.0)
+    if not up_from_first:
+        try:
+            up = tuple(float(x) for x in args.up.split(","))
+        except ValueError:
+            raise InputValueError(f"--up: expected 'x,y,z' or 'first-camera', got {args.up!r}") from None
+        if len(up) != 3:
+            raise InputValueError(f"--up: expected three numbers, got {args.up!r}")
+    return MapperConfig(
+        association=AssociationConfig(trust_ids=args.trust_ids),
+        state=StateConfig(up=up),
+        trainer=TrainerConfig(n_rays=args.rays),
+        device=device,
+        use_priors=not args.no_priors,
+        prior_paths=(str(args.priors),) if args.priors else (),
+        up_from_first_pose=up_from_first,
+        offline=args.offline,
+        frame_iterations=args.frame_iterations,
+        frame_seconds=args.frame_seconds,
+        iterations=args.iterations,
+        seconds=args.seconds,
+        mesh_resolution=args.mesh_resolution,
+        seed=args.seed,
+    )
+
+
+def _source_label(sequence, category: str) -> str:
+    """The dataset label the category came from, when the label map names exactly one other than the category."""
+    labels = [label for label, mapped in sequence.label_map.mapping.items() if mapped == category and label != category]
+    return labels[0] if len(labels) == 1 else category
+
+
+def evaluate(objects, annotations) -> list[dict]:
+    """Pose and size errors of mapped objects against ground truth of the same category.
+
+    Objects are paired with annotations of their category by the Hungarian
+    assignment on centre distance. The yaw is compared modulo the
+    category's symmetry when the object was canonicalised by a prior, and
+    modulo 90 degrees (a box's own symmetry) when its yaw only comes from the
+    coarse state; rotationally symmetric categories ignore yaw.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    from ..metrics import pose_errors
+
+    rows = []
+    for category in sorted({o.category for o in objects}):
+        mine = [o for o in objects if o.category == category]
+        theirs = [a for a in annotations if a.category == category]
+        if not theirs:
+            continue
+        cost = np.array([[np.linalg.norm(o.state.T_world_object[:3, 3] - a.T_world_object[:3, 3]) for a in theirs] for o in mine])
+        for i, j in zip(*linear_sum_assignment(cost)):
+            obj, ann = mine[i], theirs[j]
+            if obj.info.get("symmetric"):
+                symmetry = "continuous"
+            elif obj.info.get("canonicalisation", {}).get("yaw_search"):
+                symmetry = "none"
+            else:
+                symmetry = "rot4"
+            errors = pose_errors(obj.state.T_world_object, obj.state.size, ann.T_world_object, ann.size, symmetry)
+            rows.append(dict(id=obj.id, category=category, annotation=ann.name, symmetry=symmetry, **errors))
+    return rows
+
+
+def _print_summary(objects, records, evaluation, out=sys.stdout) -> None:
+    header = f"{'id':>3} {'category':<9} {'label':<9} {'obs':>4} {'kf':>3} {'iters':>6} {'train s':>8}  {'size x, y, z (mm)':<22} {'yaw from':<10} {'prior':<5} mesh"
+    print(header, file=out)
+    for obj, record in zip(objects, records):
+        size = ", ".join(f"{1000 * s:.0f}" for s in obj.state.size)
+        canon = obj.info.get("canonicalisation")
+        source = "prior" if canon and canon["yaw_search"] else obj.info["coarse"]["yaw_source"]
+        print(
+            f"{obj.id:>3} {obj.category:<9} {record['source_label']:<9} {obj.n_observations:>4} {len(obj.keyframes):>3} "
+            f"{obj.iterations:>6} {obj.train_seconds:>8.1f}  {size:<22} {source:<10} {'yes' if obj.prior else 'no':<5} "
+            f"{record['mesh'] or '-'}",
+            file=out,
+        )
+    if evaluation:
+        print("\nagainst the ground truth:", file=out)
+        print(f"{'id':>3} {'category':<9} {'position (cm)':>13} {'yaw (deg)':>10} {'mod':<10} {'size (%)':>8}", file=out)
+        for row in evaluation:
+            print(
+                f"{row['id']:>3} {row['category']:<9} {row['translation_error_cm']:>13.2f} {row['rotation_error_deg']:>10.2f} "
+                f"{row['symmetry']:<10} {row['size_error_pct']:>8.2f}",
+                file=out,
+            )
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from ..datasets import open_sequence
+    from ..mapping import Mapper
+    from ..mapping.output import versions, write_output
+
+    start = time.perf_counter()
+    device = _device(args.device)
+    if args.stride < 1 or (args.max_frames is not None and args.max_frames < 1):
+        raise InputValueError("--stride and --max-frames must be positive")
+    fmt = _FORMATS[args.format] if args.format else None
+    sequence = open_sequence(args.scene, fmt, stride=args.stride, label_map=_label_map(args.label_map))
+    n_frames = len(sequence) if args.max_frames is None else min(len(sequence), args.max_frames)
+    config = _config(args, device)
+    mapper = Mapper(config)
+    bar = tqdm(range(n_frames), desc="frames", unit="frame", file=sys.stderr)
+    for i in bar:
+        stats = mapper.process_frame(sequence[i])
+        bar.set_postfix(objects=stats["objects"], training=stats["training"])
+    bar.close()
+    frames_seconds = time.perf_counter() - start
+    with tqdm(total=len(mapper.objects), desc="finish", unit="object", file=sys.stderr) as finish_bar:
+        objects = mapper.finish(progress=lambda obj: finish_bar.update(1))
+    records = []
+    for obj in objects:
+        record = obj.record()
+        record["source_label"] = _source_label(sequence, obj.category)
+        records.append(record)
+    annotations = sequence.annotations
+    evaluation = evaluate(objects, annotations) if annotations else []
+    wall = time.perf_counter() - start
+    run_info = dict(
+        argv=list(sys.argv),
+        scene=str(args.scene),
+        format=sequence.format,
+        frames=n_frames,
+        stride=args.stride,
+        config=config.to_dict(),
+        device=_device_info(device),
+        timings=dict(mapper.timings, frames_seconds=frames_seconds, wall_seconds=wall),
+        versions=versions(),
+        evaluation=evaluation,
+    )
+    written = write_output(args.out, records, [o.mesh for o in objects], run_info)
+    _print_summary(objects, written, evaluation)
+    print(f"\n{len(objects)} objects, {n_frames} frames, {wall:.1f} s on {device}; wrote {args.out}")
+    return 0
+
+
+def _device_info(device: str) -> dict:
+    import torch
+
+    info = {"device": device, "torch_threads": torch.get_num_threads()}
+    if device.startswith("cuda"):
+        info["name"] = torch.cuda.get_device_name(torch.device(device))
+    return info
+
+
+__all__ = ["NAME", "HELP", "add_arguments", "run", "evaluate"]

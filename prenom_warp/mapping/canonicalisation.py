@@ -1,0 +1,351 @@
+"""Object-state canonicalisation with a category prior (paper, "Object State Canonicalization").
+
+Two steps, for objects whose category has a prior:
+
+1. **Yaw sweep** (paper, Eq. canonical): the object's cloud, in the gravity
+   frame around its box centre, is rotated by each of ``n_yaws`` yaws over
+   360 degrees (180 by default, the authors' 2-degree steps), normalised by
+   its extents under that yaw into the unit cube, and scored by the summed
+   trilinear density of the prior grid (``ops.density_grid.yaw_sweep_scores``,
+   the kernel layer). The best yaw puts the object in the prior's canonical
+   frame (e.g. +x into the laptop's screen, docs/shapes.md); the box is then
+   refit to the cloud under that yaw. Rotationally symmetric categories
+   (ball, plant) skip the sweep: their yaw is unobservable.
+2. **ICP refinement**: the prior mesh, scaled to the box and placed at its
+   pose, is the reference; the cloud is aligned to it by point-to-point ICP
+   (open3d when importable, else a numpy/scipy ICP of the same model), the
+   correction restricted to a yaw about up plus a translation (objects stay
+   ground-parallel). It is accepted only if small (authors' code: translation
+   below 15 % of the box diagonal, yaw below 30 degrees); the box is then
+   refit to the cloud under the corrected yaw, which tightens it.
+
+The sweep's rotation convention: ``yaw_sweep_scores`` rotates the *points* by
+``Rz(g)``; points of an object with yaw psi are ``Rz(psi) P_object``, so the
+canonical score peaks at ``g = -psi`` and the object's yaw is ``-g``.
+
+Units: metres, radians, world frame; the prior's grid and mesh live in the
+normalised object frame ``[0, 1]^3`` (docs/design.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import numpy as np
+
+from ..errors import InputValueError
+from ..rays import ObjectState, normalised_to_object, object_to_world
+from .object_state import StateConfig, box_from_points, gravity_rotation, yaw_rotation
+
+__all__ = [
+    "CanonicalisationConfig",
+    "CanonicalisationResult",
+    "canonical_yaw",
+    "state_yaw",
+    "reference_points",
+    "icp_yaw_translation",
+    "refine_with_icp",
+    "canonicalise",
+]
+
+_ICP_BACKENDS = ("auto", "open3d", "numpy")
+
+
+@dataclasses.dataclass(frozen=True)
+class CanonicalisationConfig:
+    """Canonicalisation settings.
+
+    Attributes:
+        n_yaws: yaw samples over 360 degrees (authors: 180).
+        icp: run the ICP refinement.
+        icp_backend: "open3d", "numpy" or "auto" (open3d if importable).
+        icp_iterations: maximum ICP iterations.
+        icp_max_distance: correspondences farther than this fraction of the
+            box diagonal are ignored (cloud parts the prior lacks).
+        max_translation: accept the correction only if the box centre moves
+            less than this fraction of the box diagonal (authors: 0.15).
+        max_yaw_deg: accept the correction only if the yaw changes less than
+            this (authors: 30 degrees).
+        n_reference_points: points sampled on the prior mesh.
+        seed: seed of the reference sampling.
+    """
+
+    n_yaws: int = 180
+    icp: bool = True
+    icp_backend: str = "auto"
+    icp_iterations: int = 50
+    icp_max_distance: float = 0.1
+    max_translation: float = 0.15
+    max_yaw_deg: float = 30.0
+    n_reference_points: int = 5000
+    seed: int = 0
+
+    def __post_init__(self):
+        if isinstance(self.n_yaws, bool) or not isinstance(self.n_yaws, int) or self.n_yaws < 1:
+            raise InputValueError(f"canonicalisation.n_yaws: expected an integer >= 1, got {self.n_yaws!r}")
+        if self.icp_backend not in _ICP_BACKENDS:
+            raise InputValueError(f"canonicalisation.icp_backend: expected one of {_ICP_BACKENDS}, got {self.icp_backend!r}")
+        for name in ("icp_max_distance", "max_translation", "max_yaw_deg"):
+            if not getattr(self, name) > 0:
+                raise InputValueError(f"canonicalisation.{name}: expected a positive number")
+
+
+@dataclasses.dataclass
+class CanonicalisationResult:
+    """The canonicalised state and what each step did.
+
+    Attributes:
+        state: the final ObjectState.
+        yaw_search: whether the sweep ran (False for symmetric categories).
+        sweep_yaw_deg: the object's yaw after the sweep (degrees about up).
+        yaw_deg: the final yaw (after an accepted ICP correction).
+        scores: (n_yaws,) sweep scores (empty when skipped).
+        icp: "accepted", "rejected", "skipped" (disabled or too few points).
+        icp_yaw_deg, icp_translation: the ICP correction (accepted or not).
+        icp_fitness: fraction of cloud points with a correspondence at the end.
+    """
+
+    state: ObjectState
+    yaw_search: bool
+    sweep_yaw_deg: float
+    yaw_deg: float
+    scores: np.ndarray
+    icp: str = "skipped"
+    icp_yaw_deg: float = 0.0
+    icp_translation: float = 0.0
+    icp_fitness: float = 0.0
+
+    def info(self) -> dict:
+        """JSON-safe summary (no arrays)."""
+        return dict(
+            yaw_search=self.yaw_search,
+            sweep_yaw_deg=self.sweep_yaw_deg,
+            yaw_deg=self.yaw_deg,
+            icp=self.icp,
+            icp_yaw_deg=self.icp_yaw_deg,
+            icp_translation_m=self.icp_translation,
+            icp_fitness=self.icp_fitness,
+        )
+
+
+def state_yaw(state: ObjectState, R_world_gravity: np.ndarray) -> float:
+    """Yaw (radians) of a ground-parallel state's x axis about up."""
+    x = R_world_gravity.T @ state.T_world_object[:3, 0]
+    return float(np.arctan2(x[1], x[0]))
+
+
+def _wrap(angle: float) -> float:
+    return float(np.mod(angle + np.pi, 2.0 * np.pi) - np.pi)
+
+
+def canonical_yaw(
+    points: np.ndarray,
+    density_grid,
+    centre: np.ndarray,
+    R_world_gravity: np.ndarray,
+    n_yaws: int = 180,
+    device=None,
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """The yaw that maximises the prior density of the normalised cloud (paper, Eq. canonical).
+
+    Args:
+        points: (n_points, 3) world metres.
+        density_grid: (R, R, R) prior grid (numpy or torch float32).
+        centre: (3,) world point the cloud is centred on before the sweep
+            (the current box centre; the sweep normalises by extents anyway).
+        R_world_gravity: (3, 3) gravity frame.
+        n_yaws: samples over [0, 2 pi).
+        device: torch device of the sweep (the grid's when it is a tensor).
+
+    Returns:
+        (yaw radians in [-pi, pi), scores (n_yaws,), sweep angles (n_yaws,)).
+    """
+    import torch
+
+    from ..ops.density_grid import yaw_sweep_scores
+
+    grid = torch.as_tensor(density_grid, dtype=torch.float32)
+    if device is not None:
+        grid = grid.to(device)
+    grid = grid.contiguous()
+    local = (np.asarray(points, dtype=np.float64) - centre) @ R_world_gravity
+    p = torch.as_tensor(local, dtype=torch.float32, device=grid.device).contiguous()
+    angles = torch.arange(n_yaws, dtype=torch.float32, device=grid.device) * (2.0 * np.pi / n_yaws)
+    scores, _ = yaw_sweep_scores(p, grid, angles)
+    scores = scores.cpu().numpy().astype(np.float64)
+    angles = angles.cpu().numpy().astype(np.float64)
+    return _wrap(-angles[int(np.argmax(scores))]), scores, angles
+
+
+def reference_points(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, state: ObjectState, n: int, seed: int = 0) -> np.ndarray:
+    """(n, 3) world points on the prior mesh (normalised frame) scaled to the box and placed at its pose."""
+    from types import SimpleNamespace
+
+    from ..metrics import sample_surface
+
+    mesh = SimpleNamespace(vertices=np.asarray(mesh_vertices, dtype=np.float64), faces=np.asarray(mesh_faces))
+    normalised = sample_surface(mesh, n, seed)
+    return object_to_world(normalised_to_object(normalised, state.size), state.T_world_object)
+
+
+# --------------------------------------------------------------------------- ICP
+
+
+def _yaw_translation_fit(source: np.ndarray, target: np.ndarray) -> tuple[float, np.ndarray]:
+    """Least-squares yaw about +z and translation taking matched ``source`` to ``target`` (gravity frame)."""
+    ms, mt = source.mean(axis=0), target.mean(axis=0)
+    a, b = source - ms, target - mt
+    yaw = np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
+    R = yaw_rotation(yaw)
+    return float(yaw), mt - R @ ms
+
+
+def _icp_numpy(source: np.ndarray, target: np.ndarray, max_distance: float, iterations: int) -> tuple[np.ndarray, float]:
+    """Yaw + translation ICP in the gravity frame (point-to-point, trimmed by ``max_distance``)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(target)
+    T = np.eye(4)
+    fitness = 0.0
+    for _ in range(iterations):
+        moved = source @ T[:3, :3].T + T[:3, 3]
+        distance, index = tree.query(moved, distance_upper_bound=max_distance)
+        matched = np.isfinite(distance)
+        fitness = float(matched.mean())
+        if matched.sum() < 3:
+            break
+        yaw, t = _yaw_translation_fit(source[matched], target[index[matched]])
+        T_new = np.eye(4)
+        T_new[:3, :3], T_new[:3, 3] = yaw_rotation(yaw), t
+        converged = np.abs(T_new - T).max() < 1e-7
+        T = T_new
+        if converged:
+            break
+    return T, fitness
+
+
+def _icp_open3d(source: np.ndarray, target: np.ndarray, max_distance: float, iterations: int) -> tuple[np.ndarray, float]:
+    """open3d's point-to-point ICP (6-DoF), projected to yaw + translation about the source centroid."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    src, tgt = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
+    src.points = o3d.utility.Vector3dVector(source)
+    tgt.points = o3d.utility.Vector3dVector(target)
+    result = reg.registration_icp(
+        src, tgt, max_distance, np.eye(4), reg.TransformationEstimationPointToPoint(), reg.ICPConvergenceCriteria(max_iteration=iterations)
+    )
+    T6 = np.asarray(result.transformation)
+    yaw = np.arctan2(T6[1, 0], T6[0, 0])
+    # Keep where the source centroid goes; drop the tilt (ground-parallel objects).
+    centroid = source.mean(axis=0)
+    T = np.eye(4)
+    T[:3, :3] = yaw_rotation(yaw)
+    T[:3, 3] = T6[:3, :3] @ centroid + T6[:3, 3] - T[:3, :3] @ centroid
+    return T, float(result.fitness)
+
+
+def _resolve_backend(backend: str) -> str:
+    if backend != "auto":
+        return backend
+    try:
+        import open3d  # noqa: F401
+    except ImportError:
+        return "numpy"
+    return "open3d"
+
+
+def icp_yaw_translation(
+    source: np.ndarray,
+    target: np.ndarray,
+    R_world_gravity: np.ndarray,
+    max_distance: float,
+    iterations: int = 50,
+    backend: str = "auto",
+) -> tuple[np.ndarray, float]:
+    """Rigid yaw-about-up + translation aligning ``source`` to ``target`` (world points).
+
+    Returns:
+        (T (4, 4) world transform with ``T @ source ~ target``, fitness: the
+        fraction of source points with a correspondence within
+        ``max_distance`` at the end).
+    """
+    backend = _resolve_backend(backend)
+    if backend not in ("open3d", "numpy"):
+        raise InputValueError(f"icp backend: expected 'open3d', 'numpy' or 'auto', got {backend!r}")
+    fit = _icp_open3d if backend == "open3d" else _icp_numpy
+    # Work in the gravity frame (the yaw axis is +z there).
+    s, t = source @ R_world_gravity, target @ R_world_gravity
+    T_g, fitness = fit(s, t, max_distance, iterations)
+    G = np.eye(4)
+    G[:3, :3] = R_world_gravity
+    return G @ T_g @ np.linalg.inv(G), fitness
+
+
+def refine_with_icp(
+    points: np.ndarray,
+    state: ObjectState,
+    mesh_vertices: np.ndarray,
+    mesh_faces: np.ndarray,
+    config: CanonicalisationConfig = CanonicalisationConfig(),
+    state_config: StateConfig = StateConfig(),
+) -> tuple[ObjectState, dict]:
+    """Align the cloud to the prior mesh placed at ``state``; apply the correction if small.
+
+    Returns:
+        (state, info) with info ``icp`` ("accepted" / "rejected"),
+        ``icp_yaw_deg``, ``icp_translation`` (metres, of the box centre) and
+        ``icp_fitness``.
+    """
+    R_wg = gravity_rotation(state_config.up)
+    diagonal = float(np.linalg.norm(state.size))
+    reference = reference_points(mesh_vertices, mesh_faces, state, config.n_reference_points, config.seed)
+    T, fitness = icp_yaw_translation(
+        np.asarray(points, dtype=np.float64), reference, R_wg, config.icp_max_distance * diagonal, config.icp_iterations, config.icp_backend
+    )
+    # The cloud moved by T fits the reference, so the object sits at T^-1 of the box.
+    T_new = np.linalg.inv(T) @ state.T_world_object
+    translation = float(np.linalg.norm(T_new[:3, 3] - state.T_world_object[:3, 3]))
+    yaw_change = _wrap(state_yaw(ObjectState(T_new, state.size), R_wg) - state_yaw(state, R_wg))
+    info = dict(icp_yaw_deg=float(np.degrees(yaw_change)), icp_translation=translation, icp_fitness=fitness)
+    if translation > config.max_translation * diagonal or abs(np.degrees(yaw_change)) > config.max_yaw_deg:
+        return state, dict(info, icp="rejected")
+    refined = box_from_points(points, state_yaw(state, R_wg) + yaw_change, state_config)
+    return refined, dict(info, icp="accepted")
+
+
+def canonicalise(
+    points: np.ndarray,
+    state: ObjectState,
+    prior,
+    config: CanonicalisationConfig = CanonicalisationConfig(),
+    state_config: StateConfig = StateConfig(),
+    device=None,
+) -> CanonicalisationResult:
+    """Canonicalise a coarse state with a prior (yaw sweep unless symmetric, then ICP).
+
+    Args:
+        points: (n_points, 3) the object's fused world cloud.
+        state: the coarse state (its centre seeds the sweep; its yaw is kept
+            for symmetric categories).
+        prior: anything with ``density_grid`` ((R, R, R) float32),
+            ``mesh_vertices`` ((V, 3) in [0, 1]^3), ``mesh_faces`` and
+            ``symmetric`` (priors.CategoryPrior).
+        device: torch device of the sweep.
+    """
+    R_wg = gravity_rotation(state_config.up)
+    if prior.symmetric:
+        yaw, scores, searched = state_yaw(state, R_wg), np.zeros(0), False
+    else:
+        yaw, scores, _ = canonical_yaw(points, prior.density_grid, state.T_world_object[:3, 3], R_wg, config.n_yaws, device)
+        state, searched = box_from_points(points, yaw, state_config), True
+    result = CanonicalisationResult(state, searched, float(np.degrees(yaw)), float(np.degrees(yaw)), scores)
+    vertices = getattr(prior, "mesh_vertices", None)
+    if config.icp and vertices is not None and len(vertices) and len(points) >= 10:
+        result.state, info = refine_with_icp(points, state, vertices, prior.mesh_faces, config, state_config)
+        result.icp = info["icp"]
+        result.icp_yaw_deg, result.icp_translation, result.icp_fitness = info["icp_yaw_deg"], info["icp_translation"], info["icp_fitness"]
+        if result.icp == "accepted":
+            result.yaw_deg = float(np.degrees(state_yaw(result.state, R_wg)))
+    return result

@@ -1,0 +1,476 @@
+"""The online multi-object mapper (paper, Section III-B).
+
+RGB-D frames with poses and per-frame detections in; one canonically posed,
+reconstructed object per physical object out:
+
+1. association (:mod:`.association`) links each frame's detections to tracks
+   without trusting dataset instance ids (``trust_ids`` opts in);
+2. every track collects keyframes (a view is a keyframe of the object when
+   the camera moved or turned enough since the object's last keyframe) and
+   their line segments (:mod:`.object_state`);
+3. a track is *ready* once seen ``min_observations`` times over an azimuth
+   range of at least ``min_viewpoint_range_deg`` about the up axis;
+4. a ready object gets its coarse 9-DoF state, is canonicalised when its
+   category has a prior (:mod:`.canonicalisation`), and gets an
+   :class:`~prenom_warp.trainer.ObjectTrainer` whose field starts from the
+   prior's architecture and parameters (CDF sampling from the prior grid),
+   or the default architecture with a random initialisation;
+5. training: in the real-time sequential setting, every frame grants a
+   compute budget (``frame_iterations`` steps and/or ``frame_seconds``)
+   shared round-robin by the objects that are ready, one step at a time, so
+   all objects advance while frames keep arriving; new keyframes join their
+   trainer before its next step. In the offline mode frames are only
+   associated; all objects are initialised after the last frame. Either way
+   :meth:`Mapper.finish` then tops every object up to its training budget
+   (``iterations`` and/or ``seconds`` per object) and extracts its mesh.
+
+The object state is frozen once training starts (RO-MAP does the same: the
+NeRF's normalised frame must not move under it).
+
+Priors come from :func:`prenom_warp.priors.find_prior` when that module is
+present; without it (or with ``use_priors=False``) every object uses the
+default architecture and a random initialisation, as the paper does for
+categories without a prior.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import warnings
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+import torch
+
+from ..errors import InputValueError
+from ..field import NeRFArchitecture, ObjectField
+from ..frames import RGBDFrame
+from ..rays import ObjectState
+from ..shapes import CATEGORIES
+from ..trainer import ObjectTrainer, TrainerConfig, TrainingView
+from .association import AssociationConfig, Associator, Track, observe
+from .canonicalisation import CanonicalisationConfig, canonicalise
+from .object_state import LineObservation, StateConfig, coarse_state, detect_lines, object_lines
+
+__all__ = ["MapperConfig", "MappedObject", "Mapper", "MapperWarning", "load_prior"]
+
+
+class MapperWarning(UserWarning):
+    """Something the mapper could not do for one object (no surface for a mesh, ...)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class MapperConfig:
+    """Mapper settings; nested configs keep their own defaults.
+
+    Attributes:
+        association, state, canonicalisation, trainer: the step configs
+            (the trainer's defaults are the paper's: 4096 rays, 32 samples).
+        device: torch device of the NeRFs and the yaw sweep.
+        use_priors: look priors up (``prior_paths`` are extra search paths).
+        up_from_first_pose: take the up axis from the first camera (its
+            image up, -y in OpenCV axes) instead of ``state.up``.
+        min_observations, min_viewpoint_range_deg: readiness (paper: "a
+            predefined sufficiently wide range of viewpoints"; ours: 5
+            detections over 60 degrees of azimuth).
+        keyframe_translation, keyframe_rotation_deg: a view becomes a
+            keyframe of an object when the camera moved this far (metres) or
+            turned this much since the object's last keyframe.
+        max_keyframes: per object; later candidates are not added.
+        offline: associate all frames first, train afterwards.
+        frame_iterations, frame_seconds: the per-frame training budget of
+            the real-time setting, shared by all ready objects (None: no
+            limit of that kind; both None: no training during the stream).
+        iterations, seconds: the per-object training budget; ``finish``
+            tops every object up to it (an object stops when either is
+            reached; both None: 500 iterations).
+        nerf_padding: the NeRF box is the state's box enlarged by this
+            fraction per axis (0: the prior's own unit cube, which priors
+            are trained in; the reported size is always the unpadded box).
+        mesh_resolution, mesh_threshold: marching cubes (raw density).
+        min_output_observations: tracks seen fewer times are spurious
+            detections and are dropped at the end.
+        seed: seeds the association subsets, the fields and the trainers.
+    """
+
+    association: AssociationConfig = AssociationConfig()
+    state: StateConfig = StateConfig()
+    canonicalisation: CanonicalisationConfig = CanonicalisationConfig()
+    trainer: TrainerConfig = TrainerConfig()
+    device: str = "cpu"
+    use_priors: bool = True
+    prior_paths: tuple = ()
+    up_from_first_pose: bool = False
+    min_observations: int = 5
+    min_viewpoint_range_deg: float = 60.0
+    keyframe_translation: float = 0.05
+    keyframe_rotation_deg: float = 10.0
+    max_keyframes: int = 64
+    offline: bool = False
+    frame_iterations: Optional[int] = 20
+    frame_seconds: Optional[float] = None
+    iterations: Optional[int] = None
+    seconds: Optional[float] = None
+    nerf_padding: float = 0.0
+    mesh_resolution: int = 128
+    mesh_threshold: float = 2.0
+    min_output_observations: int = 3
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("min_observations", "max_keyframes", "mesh_resolution", "min_output_observations"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise InputValueError(f"mapper.{name}: expected an integer >= 1, got {value!r}")
+        for name in ("frame_iterations", "iterations"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+                raise InputValueError(f"mapper.{name}: expected None or an integer >= 0, got {value!r}")
+        for name in ("frame_seconds", "seconds"):
+            value = getattr(self, name)
+            if value is not None and not value >= 0:
+                raise InputValueError(f"mapper.{name}: expected None or a number of seconds >= 0, got {value!r}")
+        if not 0.0 <= self.min_viewpoint_range_deg <= 360.0:
+            raise InputValueError("mapper.min_viewpoint_range_deg: expected degrees in [0, 360]")
+        if not self.nerf_padding >= 0.0:
+            raise InputValueError("mapper.nerf_padding: expected a fraction >= 0")
+
+    @property
+    def iteration_budget(self) -> Optional[int]:
+        """Per-object iterations (500 when neither iterations nor seconds is set)."""
+        if self.iterations is None and self.seconds is None:
+            return 500
+        return self.iterations
+
+    def to_dict(self) -> dict:
+        """JSON-safe nested dict."""
+        data = dataclasses.asdict(self)
+        data["trainer"] = self.trainer.to_dict()
+        data["prior_paths"] = [str(p) for p in self.prior_paths]
+        data["state"]["up"] = list(self.state.up)
+        return data
+
+
+def load_prior(category: str, search_paths: Sequence = ()) -> Any:
+    """The category's prior from :mod:`prenom_warp.priors`, or None (no module yet, or no prior)."""
+    try:
+        from ..priors import find_prior
+    except ImportError:
+        return None
+    return find_prior(category, list(search_paths) or None)
+
+
+def _symmetric(category: str, prior) -> bool:
+    if prior is not None:
+        return bool(prior.symmetric)
+    spec = CATEGORIES.get(category)
+    return bool(spec and spec.rotationally_symmetric)
+
+
+@dataclasses.dataclass
+class _Keyframe:
+    step: int
+    view: TrainingView
+    lines: LineObservation
+
+
+class MappedObject:
+    """One mapped object: its track, keyframes, state and NeRF.
+
+    Attributes:
+        track: the association Track (id, label, cloud, sightings).
+        keyframes: the object's keyframes (views + line segments).
+        state: the object's ObjectState once initialised (else None).
+        trainer: its ObjectTrainer once initialised.
+        prior: the category prior used (None: default architecture).
+        info: JSON-safe facts (coarse yaw source, canonicalisation, ...).
+        iterations, train_seconds: training done so far.
+        mesh: the extracted trimesh in the world frame (after ``finish``).
+    """
+
+    def __init__(self, track: Track):
+        self.track = track
+        self.keyframes: list[_Keyframe] = []
+        self._pending: list[TrainingView] = []
+        self.state: Optional[ObjectState] = None
+        self.trainer: Optional[ObjectTrainer] = None
+        self.prior = None
+        self.info: dict = {}
+        self.iterations = 0
+        self.train_seconds = 0.0
+        self.mesh = None
+
+    @property
+    def id(self) -> int:
+        return self.track.id
+
+    @property
+    def category(self) -> str:
+        return self.track.label
+
+    @property
+    def n_observations(self) -> int:
+        return self.track.n_observations
+
+    @property
+    def initialised(self) -> bool:
+        return self.trainer is not None
+
+    def wants_keyframe(self, T_world_camera: np.ndarray, config: MapperConfig) -> bool:
+        if len(self.keyframes) >= config.max_keyframes:
+            return False
+        if not self.keyframes:
+            return True
+        last = self.keyframes[-1].view.T_world_camera
+        moved = np.linalg.norm(T_world_camera[:3, 3] - last[:3, 3])
+        cos = np.clip((np.trace(last[:3, :3].T @ T_world_camera[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        return moved >= config.keyframe_translation or np.degrees(np.arccos(cos)) >= config.keyframe_rotation_deg
+
+    def add_keyframe(self, keyframe: _Keyframe) -> None:
+        self.keyframes.append(keyframe)
+        if self.trainer is not None:
+            self._pending.append(keyframe.view)
+
+    def absorb(self, other: "MappedObject") -> None:
+        """Take over the keyframes of a merged-away object (its track is already absorbed)."""
+        for keyframe in other.keyframes:
+            self.add_keyframe(keyframe)
+        self.keyframes.sort(key=lambda k: k.step)
+
+    def flush_views(self) -> None:
+        """Give the trainer the keyframes that arrived since its last step."""
+        if self._pending and self.trainer is not None:
+            self.trainer.add_views(self._pending)
+            self._pending = []
+
+    def step(self) -> None:
+        self.flush_views()
+        start = time.perf_counter()
+        self.trainer.step()
+        self.train_seconds += time.perf_counter() - start
+        self.iterations += 1
+
+    def budget_left(self, config: MapperConfig) -> bool:
+        n = config.iteration_budget
+        return (n is None or self.iterations < n) and (config.seconds is None or self.train_seconds < config.seconds)
+
+    def record(self) -> dict:
+        """The object's facts for the output folder (output.write_output adds the mesh path)."""
+        return dict(
+            id=self.id,
+            category=self.category,
+            T_world_object=self.state.T_world_object.tolist(),
+            size=self.state.size.tolist(),
+            n_observations=self.n_observations,
+            n_keyframes=len(self.keyframes),
+            iterations=self.iterations,
+            train_seconds=self.train_seconds,
+            label=self.track.label,
+            prior=self.prior is not None,
+            **self.info,
+        )
+
+
+class Mapper:
+    """The online mapper (module docstring).
+
+    Args:
+        config: MapperConfig.
+        prior_lookup: ``category -> prior or None`` (default: :func:`load_prior`
+            over ``config.prior_paths``; tests pass their own).
+
+    Use :meth:`process_frame` per frame, then :meth:`finish`; or :meth:`run`.
+    """
+
+    def __init__(self, config: MapperConfig = MapperConfig(), prior_lookup: Optional[Callable[[str], Any]] = None):
+        self.config = config
+        self.device = torch.device(config.device)
+        self.associator = Associator(config.association)
+        self.objects: dict[int, MappedObject] = {}
+        self.step_count = 0
+        self.timings = {"association": 0.0, "keyframes": 0.0, "initialisation": 0.0, "training": 0.0, "meshing": 0.0}
+        self._state_config = config.state
+        self._priors: dict[str, Any] = {}
+        self._prior_lookup = prior_lookup or (lambda category: load_prior(category, config.prior_paths))
+        self._rotation = 0
+
+    # ---- per frame ------------------------------------------------------------------
+
+    def process_frame(self, frame: RGBDFrame) -> dict:
+        """Associate one frame's detections, collect keyframes, start ready objects, train a slice.
+
+        Returns:
+            per-frame stats: ``step``, ``detections``, ``new``, ``objects``,
+            ``training`` (objects that train), ``iterations`` (steps this frame).
+        """
+        if self.step_count == 0 and self.config.up_from_first_pose:
+            up = -np.asarray(frame.T_world_camera)[:3, 1]
+            self._state_config = dataclasses.replace(self.config.state, up=tuple(up))
+        step = self.step_count
+        self.step_count += 1
+        start = time.perf_counter()
+        observations = [o for d in frame.detections if (o := observe(step, frame, d, self.config.association)) is not None]
+        results = self.associator.associate(observations)
+        self.timings["association"] += time.perf_counter() - start
+        start = time.perf_counter()
+        self._collect_keyframes(frame, step, results)
+        self._merge_tracks()
+        self.timings["keyframes"] += time.perf_counter() - start
+        if not self.config.offline:
+            for obj in list(self.objects.values()):
+                if not obj.initialised and self._ready(obj):
+                    self._initialise(obj, reason="ready")
+        n_steps = 0 if self.config.offline else self._train_slice()
+        return dict(
+            step=step,
+            detections=len(frame.detections),
+            new=sum(how == "new" for _, _, how in results),
+            objects=len(self.objects),
+            training=sum(o.initialised for o in self.objects.values()),
+            iterations=n_steps,
+        )
+
+    def _collect_keyframes(self, frame: RGBDFrame, step: int, results) -> None:
+        lines = None
+        for observation, track, _ in results:
+            obj = self.objects.get(track.id)
+            if obj is None:
+                obj = self.objects[track.id] = MappedObject(track)
+            if not obj.wants_keyframe(frame.T_world_camera, self.config):
+                continue
+            if lines is None:
+                lines = detect_lines(frame.rgb)  # once per frame, shared by its objects
+            detection = observation.detection
+            mask = frame.instance_mask == detection.instance_id
+            segments = object_lines(lines, mask, frame.depth, frame.intrinsics, frame.T_world_camera, self._state_config)
+            obj.add_keyframe(_Keyframe(step, TrainingView.from_frame(frame, detection), segments))
+
+    def _merge_tracks(self) -> None:
+        keep = {i for i, o in self.objects.items() if o.initialised}
+        for kept, removed in self.associator.merge_overlapping(keep):
+            gone = self.objects.pop(removed.id, None)
+            if gone is not None and kept.id in self.objects:
+                self.objects[kept.id].absorb(gone)
+
+    def _ready(self, obj: MappedObject) -> bool:
+        if obj.n_observations < self.config.min_observations or not obj.keyframes:
+            return False
+        return obj.track.viewpoint_range(self._state_config.up) >= self.config.min_viewpoint_range_deg
+
+    # ---- initialisation ----------------------------------------------------------------
+
+    def prior(self, category: str):
+        """The (cached) prior of a category, or None."""
+        if not self.config.use_priors:
+            return None
+        if category not in self._priors:
+            self._priors[category] = self._prior_lookup(category)
+        return self._priors[category]
+
+    def _initialise(self, obj: MappedObject, reason: str) -> None:
+        """Coarse state, canonicalisation (with a prior), field and trainer of a ready object."""
+        start = time.perf_counter()
+        cfg = self.config
+        points = obj.track.points()
+        state, coarse = coarse_state(points, [k.lines for k in obj.keyframes], self._state_config)
+        prior = self.prior(obj.category)
+        info = dict(ready=reason, ready_step=self.step_count - 1, coarse=coarse, symmetric=_symmetric(obj.category, prior))
+        if prior is not None:
+            result = canonicalise(points, state, prior, cfg.canonicalisation, self._state_config, self.device)
+            state = result.state
+            info["canonicalisation"] = result.info()
+        obj.state, obj.prior, obj.info = state, prior, info
+        obj.track.box = (state.T_world_object, state.size)
+        field = self._field(prior, obj.id)
+        grid = None if prior is None else torch.as_tensor(np.asarray(prior.density_grid), dtype=torch.float32)
+        trainer_config = dataclasses.replace(cfg.trainer, seed=cfg.trainer.seed + cfg.seed * 1000 + obj.id)
+        obj.trainer = ObjectTrainer(field, [k.view for k in obj.keyframes], self.nerf_state(state), trainer_config, density_grid=grid)
+        self.timings["initialisation"] += time.perf_counter() - start
+
+    def _field(self, prior, object_id: int) -> ObjectField:
+        if prior is None:
+            return ObjectField(NeRFArchitecture(), device=self.device, seed=self.config.seed * 1000 + object_id)
+        if hasattr(prior, "make_field"):
+            return prior.make_field(self.device)
+        field = ObjectField(prior.architecture, device=self.device)
+        field.load_flat_parameters(torch.as_tensor(prior.parameters))
+        return field
+
+    def nerf_state(self, state: ObjectState) -> ObjectState:
+        """The NeRF's box: the state's, enlarged by ``nerf_padding``."""
+        return ObjectState(state.T_world_object, state.size * (1.0 + self.config.nerf_padding))
+
+    # ---- training ------------------------------------------------------------------------
+
+    def _train_slice(self) -> int:
+        """Spend this frame's budget round-robin over the objects that train; returns the steps taken."""
+        cfg = self.config
+        if cfg.frame_iterations is None and cfg.frame_seconds is None:
+            return 0
+        start = time.perf_counter()
+        n_steps = 0
+        while cfg.frame_iterations is None or n_steps < cfg.frame_iterations:
+            if cfg.frame_seconds is not None and time.perf_counter() - start >= cfg.frame_seconds:
+                break
+            active = [o for o in self.objects.values() if o.initialised and o.budget_left(cfg)]
+            if not active:
+                break
+            active[self._rotation % len(active)].step()
+            self._rotation += 1
+            n_steps += 1
+        self._synchronise()
+        self.timings["training"] += time.perf_counter() - start
+        return n_steps
+
+    def _synchronise(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    def finish(self, progress: Optional[Callable[[MappedObject], None]] = None) -> list[MappedObject]:
+        """Initialise the remaining objects, train each to its budget, extract meshes.
+
+        Tracks seen fewer than ``min_output_observations`` times are dropped
+        (spurious detections). ``progress`` is called after each object.
+
+        Returns:
+            The mapped objects, by id.
+        """
+        cfg = self.config
+        self._merge_tracks()
+        for object_id, obj in list(self.objects.items()):
+            if obj.n_observations < cfg.min_output_observations or not obj.keyframes:
+                del self.objects[object_id]
+            elif not obj.initialised:
+                self._initialise(obj, reason="ready" if self._ready(obj) else "end of sequence")
+        for obj in self.objects.values():
+            start = time.perf_counter()
+            while obj.budget_left(cfg):
+                obj.step()
+            self._synchronise()
+            self.timings["training"] += time.perf_counter() - start
+            start = time.perf_counter()
+            obj.mesh = self._mesh(obj)
+            self.timings["meshing"] += time.perf_counter() - start
+            if progress is not None:
+                progress(obj)
+        return [self.objects[i] for i in sorted(self.objects)]
+
+    def _mesh(self, obj: MappedObject):
+        from ..mesh import extract_mesh
+
+        try:
+            return extract_mesh(
+                obj.trainer.field, self.config.mesh_resolution, self.config.mesh_threshold, obj.trainer.state, world=True
+            )
+        except InputValueError as error:
+            warnings.warn(f"object {obj.id} ({obj.category}): no mesh: {error}", MapperWarning, stacklevel=3)
+            return None
+
+    def run(self, frames, progress: Optional[Callable[[dict], None]] = None) -> list[MappedObject]:
+        """Map a whole sequence (an iterable of RGBDFrame): process every frame, then finish."""
+        for frame in frames:
+            stats = self.process_frame(frame)
+            if progress is not None:
+                progress(stats)
+        return self.finish()

@@ -1,0 +1,497 @@
+"""The online mapper: association, coarse state, canonicalisation, output folder, end to end.
+
+Synthetic inputs are built here (box surfaces seen from an orbit, line
+segments of projected box edges, a prior density grid made from a known
+mesh, a rendered two-mug scene); the last test maps the real Cube Diorama
+room through the ``prenom map`` command.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from prenom_warp.datasets.fusion import voxel_downsample
+from prenom_warp.frames import CameraIntrinsics, Detection
+from prenom_warp.mapping import association as assoc
+from prenom_warp.mapping import canonicalisation as canon
+from prenom_warp.mapping import object_state as ostate
+from prenom_warp.mapping import output
+from prenom_warp.metrics import pose_errors, sample_surface
+from prenom_warp.render import look_at
+from prenom_warp.rays import ObjectState
+
+INTRINSICS = CameraIntrinsics(300.0, 300.0, 159.5, 119.5, 320, 240)
+
+
+def _yaw_pose(yaw_deg: float, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = ostate.yaw_rotation(np.radians(yaw_deg))
+    T[:3, 3] = t
+    return T
+
+
+def _box_surface(size, n: int, seed: int = 0):
+    """(n, 3) points and outward normals uniformly on a box's faces (object frame)."""
+    rng = np.random.default_rng(seed)
+    size = np.asarray(size, dtype=np.float64)
+    areas = np.array([size[1] * size[2], size[0] * size[2], size[0] * size[1]]).repeat(2)
+    face = rng.choice(6, n, p=areas / areas.sum())
+    axis, sign = face // 2, np.where(face % 2, 1.0, -1.0)
+    points = (rng.random((n, 3)) - 0.5) * size
+    points[np.arange(n), axis] = sign * size[axis] / 2
+    normals = np.zeros((n, 3))
+    normals[np.arange(n), axis] = sign
+    return points, normals
+
+
+def _orbit(target, radius: float, azimuths_deg, height: float = 0.4):
+    target = np.asarray(target, dtype=np.float64)
+    return [
+        look_at(target + [radius * np.cos(np.radians(a)), radius * np.sin(np.radians(a)), height], target) for a in azimuths_deg
+    ]
+
+
+def _observe_box(step, T_world_box, size, T_world_camera, label="book", instance_id=1, n=6000, seed=0):
+    """The Observation of a box's camera-facing faces: its world cloud and the box of its projection."""
+    p, nrm = _box_surface(size, n, seed)
+    world = p @ T_world_box[:3, :3].T + T_world_box[:3, 3]
+    normals = nrm @ T_world_box[:3, :3].T
+    visible = np.einsum("ij,ij->i", T_world_camera[:3, 3] - world, normals) > 0
+    world = world[visible]
+    cam = (world - T_world_camera[:3, 3]) @ T_world_camera[:3, :3]
+    u = INTRINSICS.fx * cam[:, 0] / cam[:, 2] + INTRINSICS.cx
+    v = INTRINSICS.fy * cam[:, 1] / cam[:, 2] + INTRINSICS.cy
+    box = (int(np.floor(u.min())), int(np.floor(v.min())), int(np.ceil(u.max())) + 1, int(np.ceil(v.max())) + 1)
+    points = voxel_downsample(world, 0.005)
+    return assoc.Observation(step, step, T_world_camera, INTRINSICS, Detection(instance_id, label, box), points)
+
+
+# --------------------------------------------------------------------------- association
+
+
+def test_main_clusters_drop_small_outlier_clusters():
+    rng = np.random.default_rng(0)
+    main = rng.random((500, 3)) * 0.1
+    stray = rng.random((20, 3)) * 0.01 + [0.5, 0.0, 0.0]  # flying pixels 40 cm away
+    kept = assoc.main_clusters(np.concatenate([main, stray]), tolerance=0.02, min_fraction=0.1)
+    assert len(kept) == 500 and kept[:, 0].max() <= 0.1
+
+
+def test_box_iou_and_projected_box():
+    assert assoc.box_iou((0, 0, 10, 10), (5, 0, 15, 10)) == pytest.approx(50 / 150)
+    assert assoc.box_iou((0, 0, 10, 10), (20, 20, 30, 30)) == 0.0
+    T_cam = look_at([0.0, -1.0, 0.0], [0.0, 0.0, 0.0])
+    T_box, size = np.eye(4), np.array([0.2, 0.2, 0.2])
+    corners = assoc.box_corners(T_box, size)
+    cam = (corners - T_cam[:3, 3]) @ T_cam[:3, :3]
+    u = INTRINSICS.fx * cam[:, 0] / cam[:, 2] + INTRINSICS.cx
+    box = assoc.project_box(T_box, size, T_cam, INTRINSICS)
+    assert box[0] == pytest.approx(u.min()) and box[2] == pytest.approx(u.max() + 1.0)
+    # A box around the camera: only the part in front counts, clipped to the image.
+    clipped = assoc.project_box(T_box, np.array([0.5, 3.0, 0.5]), T_cam, INTRINSICS)
+    assert clipped is not None and clipped[0] >= 0 and clipped[2] <= INTRINSICS.width
+    behind = assoc.project_box(_yaw_pose(0, [0, -3, 0]), size, T_cam, INTRINSICS)
+    assert behind is None
+
+
+def test_association_merges_views_of_one_object():
+    T_box, size = _yaw_pose(20.0, [0.1, 0.0, 0.05]), np.array([0.16, 0.22, 0.04])
+    poses = _orbit(T_box[:3, 3], 0.7, np.arange(0, 360, 20))
+    # A gap in the steps: after it only projected IoU can link the views.
+    steps = list(range(9)) + [s + 3 for s in range(9, 18)]
+    associator = assoc.Associator(assoc.AssociationConfig())
+    hows = [how for step, T in zip(steps, poses) for _, _, how in associator.associate([_observe_box(step, T_box, size, T, seed=step)])]
+    assert len(associator.tracks) == 1 and associator.tracks[0].n_observations == len(poses)
+    assert hows[0] == "new" and {"iou", "piou"} <= set(hows[1:]) and "new" not in hows[1:]
+    assert associator.tracks[0].viewpoint_range((0, 0, 1)) == pytest.approx(340.0, abs=1.0)
+
+
+def test_association_separates_two_nearby_objects():
+    size = np.array([0.12, 0.1, 0.1])
+    T_a, T_b = _yaw_pose(0.0, [-0.08, 0.0, 0.05]), _yaw_pose(10.0, [0.08, 0.0, 0.05])  # 4 cm apart
+    associator = assoc.Associator(assoc.AssociationConfig())
+    for step, T in enumerate(_orbit([0, 0, 0.05], 0.8, np.arange(0, 360, 30))):
+        observations = [_observe_box(step, T_a, size, T, "mug", 1, seed=step), _observe_box(step, T_b, size, T, "mug", 2, seed=99 + step)]
+        associator.associate(observations)
+    assert sorted(t.n_observations for t in associator.tracks) == [12, 12]
+    for track in associator.tracks:
+        centre = track.points().mean(axis=0)
+        assert min(np.linalg.norm(centre[:2] - T[:2, 3]) for T in (T_a, T_b)) < 0.02
+
+
+def test_cloud_tests_reject_another_object_behind_in_view():
+    """B stands 30 cm behind A on a line of sight: its box overlaps A's projected box, the clouds differ."""
+    size = np.array([0.15, 0.15, 0.1])
+    T_a = _yaw_pose(0.0, [0.0, 0.0, 0.05])
+    poses = _orbit(T_a[:3, 3], 0.8, [-110, -100, -90, -80, -70])
+    ray = T_a[:3, 3] - poses[2][:3, 3]
+    T_b = _yaw_pose(0.0, T_a[:3, 3] + 0.3 * ray / np.linalg.norm(ray))
+    associator = assoc.Associator(assoc.AssociationConfig())
+    for step, T in enumerate(poses[:4]):
+        associator.associate([_observe_box(step, T_a, size, T, "mug", seed=step)])
+    # A later, non-consecutive frame: only the projected IoU can link B to A's track.
+    ((_, track, how),) = associator.associate([_observe_box(10, T_b, size, poses[2], "mug", seed=7)])
+    assert how == "new" and len(associator.tracks) == 2
+    rejected = [entry for entry in associator.log if not entry["passed"]]
+    # The overlap test passed (the pair was tested), the cloud tests failed clearly.
+    assert len(rejected) == 1 and rejected[0]["how"] == "piou" and rejected[0]["score"] > 0.3
+    assert rejected[0]["ranksum_p"] < associator.config.ranksum_alpha
+
+
+def test_cloud_tests_accept_a_new_side_and_reject_a_touching_twin():
+    size = np.array([0.12, 0.1, 0.1])
+    T_a, T_b = _yaw_pose(0.0, [0.0, 0.0, 0.05]), _yaw_pose(0.0, [0.125, 0.0, 0.05])  # touching (5 mm gap)
+    cfg = assoc.AssociationConfig()
+    poses = _orbit([0, 0, 0.05], 0.8, np.arange(0, 360, 40))
+    track = assoc.Track(1, _observe_box(0, T_a, size, poses[0]), cfg.voxel_size)
+    for step in (1, 2, 3):
+        track.add(_observe_box(step, T_a, size, poses[step], seed=step))
+    new_side = assoc.cloud_tests(track.points(), track.centroid_history, _observe_box(4, T_a, size, poses[5]).points, cfg)
+    twin = assoc.cloud_tests(track.points(), track.centroid_history, _observe_box(4, T_b, size, poses[5]).points, cfg)
+    assert new_side.passed, new_side
+    # Merging needs both tests; with a 4-view history the rank-sum test is the one that fires.
+    assert not twin.passed and twin.ranksum_p < cfg.ranksum_alpha / 10
+
+
+def test_centroid_ttest_is_scipys_predictive_form_above_the_floor():
+    from scipy import stats
+
+    history = np.random.default_rng(1).normal([0.1, 0.2, 0.3], 0.05, size=(8, 3))
+    c = np.array([0.12, 0.18, 0.33])
+    t = stats.ttest_1samp(history, c, axis=0).statistic / np.sqrt(len(history) + 1)
+    expected = (2 * stats.t.sf(np.abs(t), df=len(history) - 1)).min()
+    assert assoc.centroid_ttest(history, c, std_floor=1e-6) == pytest.approx(expected, rel=1e-9)
+    # A new draw of the same Gaussian passes however long the history (the mean
+    # form would reject it more and more often); a far centroid fails.
+    long = np.random.default_rng(2).normal(0.0, 0.01, size=(400, 3))
+    assert assoc.centroid_ttest(long, np.full(3, 0.01), std_floor=1e-6) > 0.2  # one sigma: p ~ 0.32 per axis
+    assert assoc.centroid_ttest(long, np.array([0.06, 0.0, 0.0]), std_floor=1e-6) < 1e-6
+    # Below the floor the spread is raised: a near-constant history is not over-confident.
+    flat = np.tile([0.1, 0.2, 0.3], (8, 1)) + 1e-5 * np.arange(8)[:, None]
+    assert assoc.centroid_ttest(flat, flat.mean(axis=0) + 0.005, std_floor=0.01) > 0.1
+
+
+def test_viewpoint_range():
+    centres = [[np.cos(a), np.sin(a), 0.5] for a in np.radians([0, 45, 90, 350])]
+    assert assoc.viewpoint_range_deg(np.array(centres), np.zeros(3), (0, 0, 1)) == pytest.approx(100.0)
+
+
+# --------------------------------------------------------------------------- coarse state
+
+
+def test_gravity_rotation_maps_z_to_up():
+    assert np.allclose(ostate.gravity_rotation((0, 0, 1)), np.eye(3))
+    up = np.array([0.0, -1.0, 1.0]) / np.sqrt(2)
+    R = ostate.gravity_rotation(up)
+    assert np.allclose(R @ [0, 0, 1], up) and np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+
+
+def test_box_from_points_recovers_a_yawed_box():
+    size = np.array([0.3, 0.2, 0.1])
+    T = _yaw_pose(17.0, [0.5, -0.2, 0.3])
+    p, _ = _box_surface(size, 20000)
+    state = ostate.box_from_points(p @ T[:3, :3].T + T[:3, 3], np.radians(17.0))
+    # Surface samples reach the faces to within their spacing (~2 mm here).
+    assert np.allclose(state.size, size, atol=3e-3) and np.allclose(state.T_world_object[:3, 3], T[:3, 3], atol=2e-3)
+    assert np.allclose(state.T_world_object[:3, :3], T[:3, :3])
+
+
+def _edge_lines(T_box, size, T_cam, rng, n_clutter=10) -> ostate.LineObservation:
+    """LineObservation of a box's 12 edges seen by one camera, plus random clutter segments."""
+    corners = assoc.box_corners(T_box, size)
+    cam = (corners - T_cam[:3, 3]) @ T_cam[:3, :3]
+    uv = np.stack([INTRINSICS.fx * cam[:, 0] / cam[:, 2] + INTRINSICS.cx, INTRINSICS.fy * cam[:, 1] / cam[:, 2] + INTRINSICS.cy], 1)
+    a, b = assoc._BOX_EDGES[:, 0], assoc._BOX_EDGES[:, 1]
+    anchors = (cam[a] + cam[b]) / 2
+    d = uv[b] - uv[a]
+    angles = np.concatenate([np.arctan2(d[:, 1], d[:, 0]), rng.uniform(-np.pi, np.pi, n_clutter)])
+    lengths = np.concatenate([np.linalg.norm(d, axis=1), rng.uniform(20, 60, n_clutter)])
+    anchors = np.concatenate([anchors, anchors[rng.integers(0, 12, n_clutter)]])
+    return ostate.LineObservation(anchors, angles, lengths, T_cam[:3, :3].T, INTRINSICS.fx, INTRINSICS.fy)
+
+
+def test_line_segments_give_the_box_yaw():
+    rng = np.random.default_rng(0)
+    size = np.array([0.28, 0.2, 0.05])
+    for yaw in (-27.0, 8.0, 33.0):
+        T_box = _yaw_pose(yaw, [0.0, 0.0, 0.025])
+        lines = [_edge_lines(T_box, size, T, rng) for T in _orbit([0, 0, 0], 0.8, [0, 70, 150])]
+        p, _ = _box_surface(size, 2000)
+        estimate, source, _ = ostate.estimate_yaw(p @ T_box[:3, :3].T + T_box[:3, 3], lines, ostate.StateConfig())
+        # The search grid is 0.5 deg; exact segments must land on the grid point nearest the yaw.
+        assert source == "lines" and abs(np.degrees(estimate) - yaw) <= 0.5
+
+
+def test_object_lines_keep_the_outline_of_the_object():
+    import cv2
+
+    image = np.full((240, 320, 3), 0.9, np.float32)
+    quad = np.array([[100, 60], [220, 80], [200, 180], [90, 160]], np.int32)
+    cv2.fillPoly(image, [quad], (0.2, 0.2, 0.2))
+    cv2.line(image, (10, 220), (300, 225), (0.0, 0.0, 0.0), 2)  # a segment away from the object
+    mask = np.zeros((240, 320), np.uint8)
+    cv2.fillPoly(mask, [quad], 1)
+    lines = ostate.detect_lines(image)
+    obs = ostate.object_lines(lines, mask.astype(bool), np.full((240, 320), 1.5, np.float32), INTRINSICS, np.eye(4))
+    edges = np.roll(quad, -1, axis=0) - quad
+    edge_angles = np.arctan2(edges[:, 1], edges[:, 0])
+    assert len(obs) >= 4
+    for angle in obs.angles:
+        # Every kept segment runs along one of the quad's edges (LSD: within ~1 deg).
+        assert np.degrees(ostate._angle_error(angle, edge_angles).min()) < 2.0
+    assert np.allclose(obs.anchors[:, 2], 1.5)
+
+
+# --------------------------------------------------------------------------- canonicalisation
+
+
+def _mesh_prior(category="mug", seed=3, symmetric=False, resolution=64):
+    """A prior made from a known mesh: a density grid concentrated on its surface, and the mesh itself."""
+    from scipy.spatial import cKDTree
+
+    from prenom_warp.shapes import make_shape
+
+    mesh = make_shape(category, seed=seed, detail=0.5)
+    lo, hi = mesh.bounds
+    normalised = (mesh.vertices - lo) / (hi - lo)
+    surface = sample_surface(SimpleNamespace(vertices=normalised, faces=mesh.faces), 20000, 0)
+    axis = np.linspace(0.0, 1.0, resolution)
+    grid_points = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    distance, _ = cKDTree(surface).query(grid_points)
+    grid = (100.0 * np.exp(-((distance / 0.03) ** 2))).reshape((resolution,) * 3).astype(np.float32)
+    prior = SimpleNamespace(
+        category=category, density_grid=grid, mesh_vertices=normalised.astype(np.float32), mesh_faces=mesh.faces, symmetric=symmetric
+    )
+    return prior, mesh
+
+
+def _seen_cloud(mesh, T, n=4000):
+    """World points of a mesh at pose T, without its bottom (never seen on a table)."""
+    lo, hi = mesh.bounds
+    p = sample_surface(mesh, n, 1) - (lo + hi) / 2
+    p = p[p[:, 2] > p[:, 2].min() + 0.003]
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def test_yaw_sweep_recovers_a_known_yaw_on_the_priors_own_mesh():
+    prior, mesh = _mesh_prior()
+    for yaw in (37.0, -120.0, 170.0):
+        points = _seen_cloud(mesh, _yaw_pose(yaw, [0.3, -0.1, 0.5]))
+        estimate, scores, angles = canon.canonical_yaw(points, prior.density_grid, points.mean(axis=0), np.eye(3), 180)
+        assert scores.shape == (180,) and angles[1] == pytest.approx(np.radians(2.0))
+        # 4 deg: twice the 2-degree sweep step.
+        error = (np.degrees(estimate) - yaw + 180.0) % 360.0 - 180.0
+        assert abs(error) < 4.0
+
+
+def test_canonicalise_skips_the_sweep_for_symmetric_categories():
+    prior, mesh = _mesh_prior(symmetric=True)
+    points = _seen_cloud(mesh, _yaw_pose(50.0, [0, 0, 0]))
+    coarse = ostate.box_from_points(points, np.radians(5.0))
+    result = canon.canonicalise(points, coarse, prior, canon.CanonicalisationConfig(icp=False))
+    assert not result.yaw_search and result.scores.size == 0 and result.yaw_deg == pytest.approx(5.0)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "open3d"])
+def test_icp_refinement_improves_a_perturbed_pose(backend):
+    if backend == "open3d":
+        pytest.importorskip("open3d")
+    prior, mesh = _mesh_prior()
+    truth = _yaw_pose(37.0, [0.3, -0.1, 0.5])
+    points = _seen_cloud(mesh, truth)
+    perturbed = ostate.box_from_points(points, np.radians(37.0 + 8.0))
+    config = canon.CanonicalisationConfig(icp_backend=backend)
+    refined, info = canon.refine_with_icp(points, perturbed, prior.mesh_vertices, prior.mesh_faces, config)
+    before = pose_errors(perturbed.T_world_object, perturbed.size, truth, mesh.extents)
+    after = pose_errors(refined.T_world_object, refined.size, truth, mesh.extents)
+    assert info["icp"] == "accepted" and info["icp_fitness"] > 0.9
+    # From 8 deg off to under 1.5 deg (open3d's 6-DoF result projected to a yaw
+    # is a little looser than the 4-DoF fit); the box tightens to the true size.
+    assert after["rotation_error_deg"] < 1.5 < before["rotation_error_deg"]
+    # The seen cloud lacks the bottom 3 mm of the 8 cm mug: 1.2 % of the mean size error.
+    assert after["size_error_pct"] < before["size_error_pct"] and after["size_error_pct"] < 2.0
+
+
+def test_icp_correction_larger_than_allowed_is_rejected():
+    prior, mesh = _mesh_prior()
+    points = _seen_cloud(mesh, _yaw_pose(37.0, [0.3, -0.1, 0.5]))
+    perturbed = ostate.box_from_points(points, np.radians(45.0))
+    config = canon.CanonicalisationConfig(icp_backend="numpy", max_yaw_deg=2.0)
+    refined, info = canon.refine_with_icp(points, perturbed, prior.mesh_vertices, prior.mesh_faces, config)
+    assert info["icp"] == "rejected" and abs(info["icp_yaw_deg"]) > 2.0
+    assert refined is perturbed
+
+
+# --------------------------------------------------------------------------- output folder
+
+
+def _records():
+    T = _yaw_pose(30.0, [0.1, 0.2, 0.3])
+    base = dict(n_observations=7, iterations=10, train_seconds=1.5, source_label="cup")
+    return [
+        dict(id=1, category="mug", T_world_object=T.tolist(), size=[0.1, 0.08, 0.09], **base),
+        dict(id=2, category="book", T_world_object=np.eye(4).tolist(), size=[0.2, 0.3, 0.04], **base),
+    ]
+
+
+def test_quaternion_round_trip():
+    from scipy.spatial.transform import Rotation
+
+    for R in Rotation.random(20, random_state=0).as_matrix():
+        q = output.rotation_to_quaternion(R)
+        assert q[3] >= 0 and np.allclose(Rotation.from_quat(q).as_matrix(), R, atol=1e-12)
+
+
+def test_output_folder_contract(tmp_path):
+    import trimesh
+
+    mesh = trimesh.creation.box(extents=(0.1, 0.08, 0.09))
+    written = output.write_output(tmp_path / "out", _records(), [mesh, None], {"device": "cpu"})
+    records = json.loads((tmp_path / "out" / "objects.json").read_text())
+    assert isinstance(records, list) and len(records) == 2 and records == written
+    for record in records:
+        assert set(output.REQUIRED_KEYS) <= set(record)
+    assert records[0]["mesh"] == "meshes/001_mug.ply" and records[1]["mesh"] is None
+    assert len(trimesh.load(tmp_path / "out" / records[0]["mesh"]).vertices) == len(mesh.vertices)
+    lines = (tmp_path / "out" / "objects.txt").read_text().splitlines()
+    assert lines[0].startswith("# ID class tx ty tz qx qy qz qw a1 a2 a3")
+    tokens = lines[1].split()
+    assert len(tokens) == 12 and tokens[:2] == ["1", "mug"]
+    numbers = np.array(tokens[2:], dtype=np.float64)
+    assert np.allclose(numbers[:3], [0.1, 0.2, 0.3]) and np.allclose(numbers[7:], [0.05, 0.04, 0.045])
+    # qz, qw of a 30 deg yaw: sin 15, cos 15.
+    assert np.allclose(numbers[3:7], [0, 0, np.sin(np.radians(15)), np.cos(np.radians(15))], atol=1e-6)
+    assert json.loads((tmp_path / "out" / "run.json").read_text()) == {"device": "cpu"}
+    back = output.read_objects(tmp_path / "out")
+    assert back[0]["T_world_object"].shape == (4, 4)
+
+
+def test_output_write_is_atomic(tmp_path):
+    out = tmp_path / "out"
+    output.write_output(out, _records()[:1], [None], {"run": 1})
+
+    class Broken:
+        def export(self, path):
+            pathlib.Path(path).write_text("partial")
+            raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        output.write_output(out, _records(), [None, Broken()], {"run": 2})
+    # The previous result is intact and nothing half-written is left beside it.
+    assert json.loads((out / "run.json").read_text()) == {"run": 1}
+    assert len(json.loads((out / "objects.json").read_text())) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    output.write_output(out, _records(), [None, None], {"run": 3})
+    assert json.loads((out / "run.json").read_text()) == {"run": 3}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_importing_the_mapper_compiles_no_kernel_and_skips_open3d(tmp_path):
+    code = (
+        "import sys, json\n"
+        "import prenom_warp.mapping, prenom_warp.commands.map\n"
+        "print(json.dumps({'open3d': 'open3d' in sys.modules}))\n"
+    )
+    env = dict(os.environ, WARP_CACHE_PATH=str(tmp_path / "cache"))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == {"open3d": False}
+    assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").rglob("*.o"))
+
+
+# --------------------------------------------------------------------------- the mapper
+
+
+def _scrambled_ids(frames, seed=0):
+    """Give every frame's instances fresh random ids: nothing links them across frames."""
+    rng = np.random.default_rng(seed)
+    for frame in frames:
+        mask = np.zeros_like(frame.instance_mask)
+        for detection, new_id in zip(frame.detections, rng.permutation(np.arange(1, 200))):
+            mask[frame.instance_mask == detection.instance_id] = new_id
+            detection.instance_id = int(new_id)
+        frame.instance_mask = mask
+    return frames
+
+
+def _trained_prior(category="mug", seed=11):
+    """A category-level prior from another mug of the family, with a small network."""
+    from prenom_warp.field import NeRFArchitecture, ObjectField
+
+    prior, _ = _mesh_prior(category, seed=seed, resolution=48)
+    arch = NeRFArchitecture(n_levels=8, log2_hashmap_size=12, n_neurons=16)
+    parameters = ObjectField(arch, seed=1).flat_parameters()
+
+    def make_field(device):
+        field = ObjectField(arch, device=device)
+        field.load_flat_parameters(parameters)
+        return field
+
+    prior.architecture, prior.parameters, prior.make_field = arch, parameters, make_field
+    return prior
+
+
+@pytest.mark.filterwarnings("ignore::prenom_warp.mapping.MapperWarning")  # 4 iterations: maybe no surface yet
+@pytest.mark.parametrize("offline", [False, True])
+def test_mapper_maps_two_rendered_mugs_with_a_prior(offline, tmp_path):
+    from prenom_warp.mapping import Mapper, MapperConfig
+    from prenom_warp.scenes import SceneConfig, generate_scene
+    from prenom_warp.trainer import TrainerConfig
+
+    scene = generate_scene(3, SceneConfig(n_frames=16, width=160, height=120, focal=222.2, cx=79.5, cy=59.5), categories=["mug", "mug"])
+    prior = _trained_prior()
+    config = MapperConfig(
+        trainer=TrainerConfig(n_rays=256, n_samples=16, n_coarse=16),
+        offline=offline,
+        frame_iterations=1,
+        iterations=4,
+        mesh_resolution=24,
+    )
+    mapper = Mapper(config, prior_lookup=lambda category: prior)
+    objects = mapper.run(_scrambled_ids(scene.frames))
+    assert len(objects) == 2 and all(o.category == "mug" and o.prior is prior for o in objects)
+    # 16 frames; a mug hidden behind the other in a frame (< min_points) is not observed there.
+    assert all(14 <= o.n_observations <= 16 for o in objects)
+    for obj in objects:
+        truth = min(scene.objects, key=lambda g: np.linalg.norm(g.T_world_object[:3, 3] - obj.state.T_world_object[:3, 3]))
+        errors = pose_errors(obj.state.T_world_object, obj.state.size, truth.T_world_object, truth.size, "none")
+        assert obj.info["canonicalisation"]["yaw_search"]
+        # A category-level prior (another mug of the family) and a 2-degree
+        # sweep: within 10 deg of the true canonical yaw, 1 cm, 5 % in size.
+        assert errors["rotation_error_deg"] < 10.0 and errors["translation_error_cm"] < 1.0 and errors["size_error_pct"] < 5.0
+        assert obj.iterations == 4
+    if not offline:
+        assert all(o.info["ready"] == "ready" and o.info["ready_step"] < 15 for o in objects)
+
+
+@pytest.mark.slow
+def test_map_command_on_the_real_room(cube_diorama_room, tmp_path, capsys):
+    """The real room as detections without trusted ids: four objects, their categories, errors, meshes."""
+    from prenom_warp.cli import main
+
+    out = tmp_path / "room"
+    # No priors: the annotations' X_WO axes are Blender's, not the canonical frames
+    # (the laptop's differ by 90 deg), so only box-symmetric yaw is comparable.
+    argv = ["map", str(cube_diorama_room), "--format", "cube-diorama", "--out", str(out), "--device", "cpu", "--no-priors"]
+    argv += ["--stride", "4", "--rays", "256", "--iterations", "30", "--frame-iterations", "2", "--mesh-resolution", "48"]
+    assert main(argv) == 0
+    records = output.read_objects(out)
+    assert sorted(r["category"] for r in records) == ["book", "laptop", "mug", "plant"]
+    assert {r["category"]: r["source_label"] for r in records} == {"book": "book", "laptop": "laptop", "mug": "cup", "plant": "bluebell"}
+    run = json.loads((out / "run.json").read_text())
+    errors = {row["category"]: row for row in run["evaluation"]}
+    for category, row in errors.items():
+        # Rendered depth: the boxes come from the same points as the ground truth's.
+        assert row["translation_error_cm"] < 1.5 and row["size_error_pct"] < 5.0, row
+    # The boxy objects get their yaw from line segments (mod 90 deg without priors).
+    assert errors["laptop"]["rotation_error_deg"] < 2.0 and errors["book"]["rotation_error_deg"] < 2.0
+    for record in records:
+        assert record["mesh"] and (out / record["mesh"]).stat().st_size > 0
+    assert "against the ground truth" in capsys.readouterr().out
