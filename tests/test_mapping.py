@@ -127,6 +127,17 @@ def test_association_separates_two_nearby_objects():
         assert min(np.linalg.norm(centre[:2] - T[:2, 3]) for T in (T_a, T_b)) < 0.02
 
 
+def test_trusted_ids_associate_by_instance_id():
+    size = np.array([0.12, 0.1, 0.1])
+    T_a, T_b = _yaw_pose(0.0, [-0.08, 0.0, 0.05]), _yaw_pose(0.0, [0.08, 0.0, 0.05])
+    associator = assoc.Associator(assoc.AssociationConfig(trust_ids=True))
+    for step, T in enumerate(_orbit([0, 0, 0.05], 0.8, [0, 90, 180])):
+        results = associator.associate([_observe_box(step, T_a, size, T, "mug", 7), _observe_box(step, T_b, size, T, "mug", 9)])
+        assert [how for _, _, how in results] == (["new", "new"] if step == 0 else ["id", "id"])
+    assert sorted((t.instance_id, t.n_observations) for t in associator.tracks) == [(7, 3), (9, 3)]
+    assert associator.merge_overlapping() == []
+
+
 def test_cloud_tests_reject_another_object_behind_in_view():
     """B stands 30 cm behind A on a line of sight: its box overlaps A's projected box, the clouds differ."""
     size = np.array([0.15, 0.15, 0.1])
@@ -290,6 +301,18 @@ def test_yaw_sweep_recovers_a_known_yaw_on_the_priors_own_mesh():
         # 4 deg: twice the 2-degree sweep step.
         error = (np.degrees(estimate) - yaw + 180.0) % 360.0 - 180.0
         assert abs(error) < 4.0
+
+
+def test_yaw_sweep_finds_the_handle_of_the_rooms_real_cup(cube_diorama_room):
+    """Real depth, a category-level prior (procedural mugs): the cup's handle points along world +x (X_WO yaw 0)."""
+    from prenom_warp.datasets import open_sequence
+    from prenom_warp.datasets.fusion import fuse_frames
+
+    points = fuse_frames(open_sequence(cube_diorama_room, stride=10), instance_id=150, voxel_size=0.005)
+    for seed in (3, 11):
+        prior, _ = _mesh_prior("mug", seed=seed, resolution=48)
+        yaw, _, _ = canon.canonical_yaw(points, prior.density_grid, points.mean(axis=0), np.eye(3), 180)
+        assert abs(np.degrees(yaw)) < 4.0  # twice the sweep step
 
 
 def test_canonicalise_skips_the_sweep_for_symmetric_categories():

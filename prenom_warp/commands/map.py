@@ -197,6 +197,7 @@ def run(args: argparse.Namespace) -> int:
     frames_seconds = time.perf_counter() - start
     with tqdm(total=len(mapper.objects), desc="finish", unit="object", file=sys.stderr) as finish_bar:
         objects = mapper.finish(progress=lambda obj: finish_bar.update(1))
+    mapping_seconds = time.perf_counter() - start
     records = []
     for obj in objects:
         record = obj.record()
@@ -213,13 +214,13 @@ def run(args: argparse.Namespace) -> int:
         stride=args.stride,
         config=config.to_dict(),
         device=_device_info(device),
-        timings=dict(mapper.timings, frames_seconds=frames_seconds, wall_seconds=wall),
+        timings=dict(mapper.timings, frames_seconds=frames_seconds, mapping_seconds=mapping_seconds, wall_seconds=wall),
         versions=versions(),
         evaluation=evaluation,
     )
     written = write_output(args.out, records, [o.mesh for o in objects], run_info)
     _print_summary(objects, written, evaluation)
-    print(f"\n{len(objects)} objects, {n_frames} frames, {wall:.1f} s on {device}; wrote {args.out}")
+    print(f"\n{len(objects)} objects from {n_frames} frames, mapped in {mapping_seconds:.1f} s on {device}; wrote {args.out}")
     return 0
 
 

@@ -11,7 +11,7 @@ Importing this package compiles no kernel and does not import open3d.
 
 from .association import AssociationConfig, Associator, Observation, Track, box_iou, cloud_tests, observe, project_box
 from .canonicalisation import CanonicalisationConfig, CanonicalisationResult, canonical_yaw, canonicalise, refine_with_icp
-from .mapper import Mapper, MapperConfig, MappedObject, MapperWarning, load_prior
+from .mapper import Mapper, MapperConfig, MappedObject, MapperWarning, lookup_prior
 from .object_state import StateConfig, coarse_state, detect_lines, estimate_yaw, gravity_rotation, object_lines
 from .output import read_objects, rotation_to_quaternion, write_output
 
@@ -33,7 +33,7 @@ __all__ = [
     "MapperConfig",
     "MappedObject",
     "MapperWarning",
-    "load_prior",
+    "lookup_prior",
     "StateConfig",
     "coarse_state",
     "detect_lines",

@@ -53,7 +53,7 @@ from .association import AssociationConfig, Associator, Track, observe
 from .canonicalisation import CanonicalisationConfig, canonicalise
 from .object_state import LineObservation, StateConfig, coarse_state, detect_lines, object_lines
 
-__all__ = ["MapperConfig", "MappedObject", "Mapper", "MapperWarning", "load_prior"]
+__all__ = ["MapperConfig", "MappedObject", "Mapper", "MapperWarning", "lookup_prior"]
 
 
 class MapperWarning(UserWarning):
@@ -152,7 +152,7 @@ class MapperConfig:
         return data
 
 
-def load_prior(category: str, search_paths: Sequence = ()) -> Any:
+def lookup_prior(category: str, search_paths: Sequence = ()) -> Any:
     """The category's prior from :mod:`prenom_warp.priors`, or None (no module yet, or no prior)."""
     try:
         from ..priors import find_prior
@@ -277,7 +277,7 @@ class Mapper:
 
     Args:
         config: MapperConfig.
-        prior_lookup: ``category -> prior or None`` (default: :func:`load_prior`
+        prior_lookup: ``category -> prior or None`` (default: :func:`lookup_prior`
             over ``config.prior_paths``; tests pass their own).
 
     Use :meth:`process_frame` per frame, then :meth:`finish`; or :meth:`run`.
@@ -292,7 +292,7 @@ class Mapper:
         self.timings = {"association": 0.0, "keyframes": 0.0, "initialisation": 0.0, "training": 0.0, "meshing": 0.0}
         self._state_config = config.state
         self._priors: dict[str, Any] = {}
-        self._prior_lookup = prior_lookup or (lambda category: load_prior(category, config.prior_paths))
+        self._prior_lookup = prior_lookup or (lambda category: lookup_prior(category, config.prior_paths))
         self._rotation = 0
 
     # ---- per frame ------------------------------------------------------------------
