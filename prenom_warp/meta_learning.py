@@ -235,20 +235,26 @@ class Reptile:
             self.save(self.checkpoint_path)
         return record
 
-    def run(self, meta_steps: Optional[int] = None, *, progress: bool = False, desc: str = "reptile", callback=None) -> torch.Tensor:
+    def run(self, meta_steps: Optional[int] = None, *, progress: bool = False, desc: str = "reptile", callback=None,
+            time_limit: Optional[float] = None) -> torch.Tensor:
         """Meta steps until ``meta_steps`` (default config.meta_steps) are done; returns theta.
 
         ``progress`` shows a tqdm bar with the running task loss (an
         exponential average of the records' ``loss_end``, when the task
-        trainer reports one); ``callback(reptile, record)`` runs after each step.
+        trainer reports one); ``callback(reptile, record)`` runs after each
+        step. ``time_limit`` (seconds): start no new meta step after that
+        long (the state is checkpointed after every step, so a later
+        from_checkpoint continues); compare ``step`` with the target to know
+        whether the run finished.
         """
         from tqdm.auto import tqdm
 
         target = self.config.meta_steps if meta_steps is None else int(meta_steps)
         bar = tqdm(total=target, initial=min(self.step, target), desc=desc, unit="meta-step", disable=not progress, dynamic_ncols=True)
         running = None
+        start = time.perf_counter()
         try:
-            while self.step < target:
+            while self.step < target and (time_limit is None or time.perf_counter() - start < time_limit):
                 record = self.meta_step()
                 loss = record.get("loss_end")
                 if loss is not None:

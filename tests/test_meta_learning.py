@@ -104,6 +104,14 @@ def test_reptile_with_adam_moves_to_the_mean_of_the_task_optima():
     assert np.mean(starts[-20:]) < 0.1 * np.mean(starts[:5])
 
 
+def test_time_limit_stops_between_meta_steps(tmp_path):
+    reptile = Reptile(THETA0, QuadraticTasks(exact=True), ReptileConfig(meta_steps=5), checkpoint_path=tmp_path / "c.safetensors")
+    reptile.run(time_limit=0.0)
+    assert reptile.step == 0
+    reptile.run(meta_steps=2, time_limit=60.0)
+    assert reptile.step == 2 and load_checkpoint(tmp_path / "c.safetensors")[1]["step"] == 2
+
+
 def test_non_finite_inner_result_is_skipped():
     def diverging(theta, step, rng):
         return torch.full_like(theta, float("nan")), {"loss_end": float("nan")}
@@ -292,6 +300,12 @@ def test_killed_run_resumes_bit_identical(tmp_path):
     assert b.provenance["resumed_at_step"] == killed_at and a.provenance["resumed_at_step"] is None
     assert b.provenance["task_count"] == 2 and "train-prior" in b.provenance["command"]
     assert (tmp_path / "killed" / "runs" / "mug" / "curve.png").stat().st_size > 0
+    # --time-limit 0: no meta step starts, exit 75 (retry with --resume), no prior file.
+    from prenom_warp.cli import main
+
+    assert main(["train-prior", "--category", "mug", "--preset", "cpu", "--config", str(config), "--out",
+                 str(tmp_path / "limited"), "--no-progress", "--time-limit", "0"]) == 75
+    assert not (tmp_path / "limited" / "mug.safetensors").exists()
     # A resume with other settings is refused with the differing keys named.
     other = tmp_path / "other.json"
     other.write_text(json.dumps({**_TINY_RUN, "n_tasks": 3}))

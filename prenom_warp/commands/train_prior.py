@@ -20,43 +20,52 @@ import json
 import pathlib
 import shlex
 import sys
+import time
 
 NAME = "train-prior"
+# sysexits' EX_TEMPFAIL: the time limit stopped the run; rerunning with --resume continues it.
+EXIT_TIME_LIMIT = 75
 HELP = "meta-learn category priors (Reptile) and write one prior file per category"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     which = parser.add_mutually_exclusive_group(required=True)
-    which.add_argument("--category", help="one category (display, laptop, chair, mug, ball, keyboard, mouse, book, plant)")
+    which.add_argument("--category", default=None, help="one category (display, laptop, chair, mug, ball, keyboard, mouse, book, plant)")
     which.add_argument("--all", action="store_true", help="the nine categories, one after the other")
     parser.add_argument("--preset", default="paper", choices=["paper", "cpu"],
                         help="paper: authors' per-category settings at full size; cpu: small CPU-sized tasks")
-    parser.add_argument("--config", help="YAML/JSON file of settings (see docs/priors.md)")
-    parser.add_argument("--device", default=None, help="training device: cpu, cuda, cuda:1 (default: cuda if available)")
+    parser.add_argument("--config", default=argparse.SUPPRESS, help="YAML/JSON file of settings (see docs/priors.md)")
+    parser.add_argument("--device", default=argparse.SUPPRESS, help="training device: cpu, cuda, cuda:1 (default: cuda if available)")
     parser.add_argument("--out", default="priors", help="folder of the prior files <category>.safetensors")
-    parser.add_argument("--work-dir", default=None, help="checkpoints, curves, summaries (default: <out>/runs)")
+    parser.add_argument("--work-dir", default=argparse.SUPPRESS, help="checkpoints, curves, summaries (default: <out>/runs)")
     parser.add_argument("--resume", action="store_true", help="continue from the work folder's checkpoints")
-    parser.add_argument("--seed", type=int, default=None, help="run seed (theta_0, task pool, task draws)")
+    parser.add_argument("--seed", type=int, default=argparse.SUPPRESS, help="run seed (theta_0, task pool, task draws)")
     group = parser.add_argument_group("Reptile (eqs. 1-2); default: the preset's")
-    group.add_argument("--meta-steps", type=int, default=None, help="N, meta steps")
-    group.add_argument("--inner-steps", type=int, default=None, help="q, Adam steps per task")
-    group.add_argument("--inner-lr", type=float, default=None, help="eta, the task learning rate")
-    group.add_argument("--beta", type=float, default=None, help="meta step size beta at step 0")
-    group.add_argument("--beta-decay", type=float, default=None, help="per-step factor of beta")
+    group.add_argument("--meta-steps", type=int, default=argparse.SUPPRESS, help="N, meta steps")
+    group.add_argument("--inner-steps", type=int, default=argparse.SUPPRESS, help="q, Adam steps per task")
+    group.add_argument("--inner-lr", type=float, default=argparse.SUPPRESS, help="eta, the task learning rate")
+    group.add_argument("--beta", type=float, default=argparse.SUPPRESS, help="meta step size beta at step 0")
+    group.add_argument("--beta-decay", type=float, default=argparse.SUPPRESS, help="per-step factor of beta")
     group = parser.add_argument_group("tasks and rays; default: the preset's")
-    group.add_argument("--n-tasks", type=int, default=None, help="training tasks in the pool")
-    group.add_argument("--n-instances", type=int, default=None, help="procedural shapes per category (95/5 split)")
-    group.add_argument("--shapes", default=None, help="a mesh folder (ShapeNet layout) instead of procedural shapes")
-    group.add_argument("--width", type=int, default=None, help="task image width (pixels)")
-    group.add_argument("--height", type=int, default=None, help="task image height (pixels)")
-    group.add_argument("--train-views", type=int, nargs=2, metavar=("MIN", "MAX"), default=None, help="training views per task")
-    group.add_argument("--n-rays", type=int, default=None, help="rays per inner step")
-    group.add_argument("--sampling", choices=["cdf", "uniform"], default=None, help="ray sampling of the inner loop")
+    group.add_argument("--n-tasks", type=int, default=argparse.SUPPRESS, help="training tasks in the pool")
+    group.add_argument("--n-instances", type=int, default=argparse.SUPPRESS, help="procedural shapes per category (95/5 split)")
+    group.add_argument("--shapes", default=argparse.SUPPRESS, help="a mesh folder (ShapeNet layout) instead of procedural shapes")
+    group.add_argument("--width", type=int, default=argparse.SUPPRESS, help="task image width (pixels)")
+    group.add_argument("--height", type=int, default=argparse.SUPPRESS, help="task image height (pixels)")
+    group.add_argument("--train-views", type=int, nargs=2, metavar=("MIN", "MAX"), default=argparse.SUPPRESS, help="training views per task")
+    group.add_argument("--n-rays", type=int, default=argparse.SUPPRESS, help="rays per inner step")
+    group.add_argument("--sampling", choices=["cdf", "uniform"], default=argparse.SUPPRESS, help="ray sampling of the inner loop")
     group = parser.add_argument_group("prior file")
-    group.add_argument("--table-dtype", choices=["float16", "float32"], default=None,
+    group.add_argument("--table-dtype", choices=["float16", "float32"], default=argparse.SUPPRESS,
                        help="storage of the hash tables (default float16: half the size)")
-    group.add_argument("--mesh-threshold", type=float, default=None, help="marching-cubes level on raw density")
+    group.add_argument("--mesh-threshold", type=float, default=argparse.SUPPRESS, help="marching-cubes level on raw density")
+    parser.add_argument("--time-limit", type=float, default=argparse.SUPPRESS, metavar="SECONDS",
+                        help="start no meta step after this long; exit 75 with the checkpoints written (rerun with --resume)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+_OVERRIDE_FLAGS = ("inner_lr", "meta_steps", "inner_steps", "beta", "beta_decay", "seed", "n_rays", "sampling", "width",
+                   "height", "train_views", "n_tasks", "n_instances", "shapes", "table_dtype", "mesh_threshold")
 
 
 def _read_config_file(path) -> dict:
@@ -79,7 +88,8 @@ def _read_config_file(path) -> dict:
 
 
 def _flag_overrides(args) -> dict:
-    """The nested overrides given on the command line (flags left at None are not overrides)."""
+    """The nested overrides given on the command line (flags not given are absent from ``args``)."""
+    args = argparse.Namespace(**{name: getattr(args, name, None) for name in _OVERRIDE_FLAGS})
     pick = lambda **kv: {k: v for k, v in kv.items() if v is not None}  # noqa: E731
     out = {
         "architecture": pick(learning_rate=args.inner_lr),
@@ -114,32 +124,44 @@ def run(args: argparse.Namespace) -> int:
     from ..priors.training import run_config_for, train_prior
     from ..shapes import CATEGORY_NAMES, category_spec
 
-    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    name = getattr(args, "device", None)
+    device = torch.device(name or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and not torch.cuda.is_available():
         from ..errors import InputValueError
 
-        raise InputValueError(f"--device {args.device}: CUDA is not available")
+        raise InputValueError(f"--device {name}: CUDA is not available")
     categories = list(CATEGORY_NAMES) if args.all else [category_spec(args.category).name]
-    file_config = _read_config_file(args.config) if args.config else {}
+    file_config = _read_config_file(args.config) if getattr(args, "config", None) else {}
     flags = _flag_overrides(args)
-    work_dir = pathlib.Path(args.work_dir) if args.work_dir else pathlib.Path(args.out) / "runs"
+    work_dir = pathlib.Path(getattr(args, "work_dir", None) or pathlib.Path(args.out) / "runs")
     command = shlex.join(["prenom", *sys.argv[1:]]) if pathlib.Path(sys.argv[0]).name == "prenom" else shlex.join(sys.argv)
-    summaries, failures = [], []
+    summaries, failures, incomplete = [], [], False
+    start = time.perf_counter()
     for category in categories:
         config = run_config_for(category, args.preset, _overrides_for(category, file_config, flags))
+        limit = getattr(args, "time_limit", None)
+        left = None if limit is None else max(0.0, limit - (time.perf_counter() - start))
         try:
-            summaries.append(train_prior(config, args.out, work_dir=work_dir, device=device, resume=args.resume,
-                                         progress=not args.no_progress, command=command))
+            summary = train_prior(config, args.out, work_dir=work_dir, device=device, resume=args.resume,
+                                  progress=not args.no_progress, command=command, time_limit=left)
         except PrenomError as exc:
             if not args.all:
                 raise
             print(f"prenom train-prior: {category} failed: {exc}", file=sys.stderr)
             failures.append(category)
-    if len(summaries) > 1:
-        _write_contact_sheet(summaries, work_dir / "contact_sheet.png", device)
-    (work_dir).mkdir(parents=True, exist_ok=True)
+            continue
+        summaries.append(summary)
+        if not summary["complete"]:
+            incomplete = True
+            break
+    done = [s for s in summaries if s["complete"]]
+    if len(done) > 1 and not incomplete:
+        _write_contact_sheet(done, work_dir / "contact_sheet.png", device)
+    work_dir.mkdir(parents=True, exist_ok=True)
     (work_dir / "train_prior_summary.json").write_text(json.dumps({"command": command, "runs": summaries,
-                                                                    "failed": failures}, indent=1))
+                                                                    "failed": failures, "incomplete": incomplete}, indent=1))
+    if incomplete:
+        return EXIT_TIME_LIMIT
     return 1 if failures else 0
 
 

@@ -242,6 +242,7 @@ def train_prior(
     progress: bool = True,
     command: Optional[str] = None,
     log=print,
+    time_limit: Optional[float] = None,
 ) -> dict:
     """Meta-learn ``config.category``'s prior and write ``<out_dir>/<category>.safetensors``.
 
@@ -256,6 +257,9 @@ def train_prior(
         progress: tqdm bar with the running task loss.
         command: the command line recorded in the provenance (default sys.argv).
         log: where one-line messages go.
+        time_limit: seconds after which no new meta step starts; the run then
+            stops with its checkpoint written and no prior file
+            (``summary["complete"]`` is False): continue it with ``resume``.
 
     Returns:
         A JSON-safe summary: prior path and size, meta steps, durations, losses.
@@ -288,9 +292,14 @@ def train_prior(
             log(f"{config.category}: starting afresh (overwriting {checkpoint}; pass --resume to continue it)")
     resumed_at = reptile.step
     curve = work / CURVE_NAME
-    reptile.run(progress=progress, desc=config.category, callback=lambda r, _: _history_curve(curve, config.category, r.history))
+    reptile.run(progress=progress, desc=config.category, time_limit=time_limit,
+                callback=lambda r, _: _history_curve(curve, config.category, r.history))
     if reptile.history:
         _history_curve(curve, config.category, reptile.history)
+    if reptile.step < config.reptile.meta_steps:
+        log(f"{config.category}: time limit reached at meta step {reptile.step} of {config.reptile.meta_steps};"
+            f" continue with --resume ({checkpoint})")
+        return {"category": config.category, "complete": False, "meta_steps": reptile.step, "checkpoint": str(checkpoint)}
 
     field = ObjectField(config.architecture, device=device, use_reference=config.use_reference)
     field.load_flat_parameters(reptile.theta)
@@ -327,6 +336,7 @@ def train_prior(
     path = save_prior(prior, out_dir / prior_filename(config.category))
     summary = {
         "category": config.category,
+        "complete": True,
         "prior": str(path),
         "size_bytes": path.stat().st_size,
         "meta_steps": reptile.step,

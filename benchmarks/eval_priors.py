@@ -1,0 +1,212 @@
+"""Prior vs random initialisation on held-out test shapes (issue 5's evaluation).
+
+For every category with a prior: reconstruction tasks on the category's
+*test* instances (never seen by meta-learning), each reconstructed twice
+with the same architecture, views, ground-truth object state and ray draws:
+from the prior (its parameters and its density grid as the sampling grid)
+and from a random initialisation (the sampling grid computed from the random
+field, as for an object without a prior). At each budget (default 100, 250
+and 500 iterations) the field is meshed by marching cubes and compared with
+the ground-truth mesh: Chamfer distance (mm) and completion ratio (< 0.4 cm,
+the paper's CR; < 1 cm as well). A run with no surface at a budget scores the
+box diagonal as its CD and 0 as its CR (and is counted as a failure).
+
+Claim checked: the prior lowers the CD by at least 20% on average over the
+categories (the paper's ablation: 5-10% from meta-learning alone, 28-33% with
+all components).
+
+    python benchmarks/eval_priors.py --device cuda                       # shipped priors, paper-size tasks
+    python benchmarks/eval_priors.py --preset cpu --priors build/priors --categories mug   # CPU size
+
+Writes <out>/eval_priors.json, <out>/eval_priors.md and <out>/contact_sheet.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import pathlib
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+os.environ.setdefault("WARP_CACHE_PATH", str(pathlib.Path(__file__).resolve().parents[1] / "build" / "warp-cache"))
+from _timing import environment, synchronize, write_json  # noqa: E402
+
+from prenom_warp.errors import InputValueError  # noqa: E402
+from prenom_warp.field import ObjectField  # noqa: E402
+from prenom_warp.mesh import extract_mesh  # noqa: E402
+from prenom_warp.meta_learning import TaskPool  # noqa: E402
+from prenom_warp.metrics import reconstruction_metrics  # noqa: E402
+from prenom_warp.priors import contact_sheet, find_prior  # noqa: E402
+from prenom_warp.priors.training import PriorRunConfig, make_source, run_config_for  # noqa: E402
+from prenom_warp.shapes import CATEGORY_NAMES  # noqa: E402
+from prenom_warp.trainer import ObjectTrainer  # noqa: E402
+
+CLAIM = 0.20  # mean relative CD reduction the prior must reach (issue 5)
+
+
+def _run_config(prior, category: str, preset: str) -> PriorRunConfig:
+    """The preset's tasks and trainer, with the shape source (instances, split) the prior was trained on."""
+    config = run_config_for(category, preset)
+    run = prior.training.get("run")
+    if run:
+        trained = PriorRunConfig.from_dict(run)
+        config = dataclasses.replace(config, n_instances=trained.n_instances, shapes=trained.shapes, split_seed=trained.split_seed)
+    return config
+
+
+def _score(field, prepared, args) -> dict:
+    """CD (mm) and completion ratios of the field's mesh against the task's ground truth."""
+    task = prepared.task
+    gt = task.mesh.copy().apply_transform(task.T_world_object)
+    try:
+        mesh = extract_mesh(field, resolution=args.mesh_resolution, state=prepared.state, world=True)
+        scores = reconstruction_metrics(mesh, gt, n_samples=args.n_samples, seed=0, thresholds_cm=(0.4, 1.0), n_emd=None)
+    except InputValueError:  # no surface crosses the threshold yet
+        return {"cd_mm": 1000.0 * float(np.linalg.norm(task.size)), "cr_04": 0.0, "cr_1": 0.0, "failed": True}
+    return {"cd_mm": 10.0 * scores["chamfer_cm"], "cr_04": scores["completion_ratio_0.4cm"],
+            "cr_1": scores["completion_ratio_1cm"], "failed": False}
+
+
+def _reconstruct(prior, prepared, init: str, trainer_config, device, args) -> list:
+    """Train from ``init`` ("prior" or "random") and score at every budget."""
+    if init == "prior":
+        field, grid = prior.make_field(device), prior.density_grid_tensor(device)
+    else:
+        field, grid = ObjectField(prior.architecture, device=device, seed=trainer_config.seed), None
+    trainer = ObjectTrainer(field, prepared.views, prepared.state, trainer_config, density_grid=grid)
+    rows, done, seconds = [], 0, 0.0
+    for budget in args.budgets:
+        synchronize(device)
+        start = time.perf_counter()
+        trainer.train(iterations=budget - done)
+        synchronize(device)
+        seconds += time.perf_counter() - start
+        done = budget
+        rows.append({"init": init, "iterations": budget, "train_seconds": seconds, **_score(field, prepared, args)})
+    return rows
+
+
+def evaluate_category(category: str, prior, device, args) -> dict:
+    config = _run_config(prior, category, args.preset)
+    trainer_config = config.trainer if args.n_rays is None else dataclasses.replace(config.trainer, n_rays=args.n_rays)
+    warp_device = "cpu" if device.type == "cpu" else "cuda"
+    pool = TaskPool(make_source(config), args.n_test_tasks, split="test", split_seed=config.split_seed,
+                    seed=args.seed, config=config.tasks, device=warp_device)
+    runs = []
+    for k in range(len(pool)):
+        prepared = pool[k]
+        cfg = dataclasses.replace(trainer_config, seed=args.seed * 1000 + k)  # the same rays for both inits
+        for init in ("prior", "random"):
+            for row in _reconstruct(prior, prepared, init, cfg, device, args):
+                runs.append({"task": k, "instance": prepared.task.instance_id, **row})
+        print(f"  {category} task {k} ({prepared.task.instance_id}): " + ", ".join(
+            f"{r['init']}@{r['iterations']} {r['cd_mm']:.2f} mm" for r in runs if r["task"] == k), flush=True)
+    table = []
+    for budget in args.budgets:
+        pick = lambda init, key: [r[key] for r in runs if r["iterations"] == budget and r["init"] == init]  # noqa: E731
+        cd_p, cd_r = float(np.mean(pick("prior", "cd_mm"))), float(np.mean(pick("random", "cd_mm")))
+        table.append({
+            "category": category, "iterations": budget, "n_tasks": len(pool),
+            "cd_prior_mm": cd_p, "cd_random_mm": cd_r, "cd_reduction": (cd_r - cd_p) / cd_r,
+            "cr04_prior": float(np.mean(pick("prior", "cr_04"))), "cr04_random": float(np.mean(pick("random", "cr_04"))),
+            "cr1_prior": float(np.mean(pick("prior", "cr_1"))), "cr1_random": float(np.mean(pick("random", "cr_1"))),
+            "failed_prior": int(sum(pick("prior", "failed"))), "failed_random": int(sum(pick("random", "failed"))),
+        })
+    return {"category": category, "table": table, "runs": runs, "prior_provenance": prior.provenance,
+            "architecture": prior.architecture.to_dict(), "trainer": trainer_config.to_dict(),
+            "task_pool": pool.describe()}
+
+
+def _markdown(results: list, summary: dict, env: dict, args) -> str:
+    lines = [
+        "# Prior vs random initialisation on held-out test shapes",
+        "",
+        f"Device: {env['device_name']}; commit {env['commit']}; preset `{args.preset}`;"
+        f" {args.n_test_tasks or 'all'} test tasks per category; mesh resolution {args.mesh_resolution}.",
+        "CD: Chamfer distance (mm, lower is better); CR: completion ratio < 0.4 cm / < 1 cm (higher is better);"
+        " reduction = (CD_random - CD_prior) / CD_random.",
+        "",
+        "| category | iterations | CD prior (mm) | CD random (mm) | reduction | CR<0.4cm prior / random | CR<1cm prior / random | no surface (prior / random) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for result in results:
+        for r in result["table"]:
+            lines.append(
+                f"| {r['category']} | {r['iterations']} | {r['cd_prior_mm']:.2f} | {r['cd_random_mm']:.2f} | {100 * r['cd_reduction']:+.1f}% |"
+                f" {r['cr04_prior']:.3f} / {r['cr04_random']:.3f} | {r['cr1_prior']:.3f} / {r['cr1_random']:.3f} |"
+                f" {r['failed_prior']} / {r['failed_random']} |"
+            )
+    lines += ["", "| iterations | mean CD reduction over categories |", "| ---: | ---: |"]
+    lines += [f"| {b} | {100 * v:+.1f}% |" for b, v in summary["mean_reduction_per_budget"].items()]
+    verdict = "meets" if summary["passes"] else "does not meet"
+    lines += ["", f"Mean over budgets and categories: {100 * summary['mean_reduction']:+.1f}% ({verdict} the"
+              f" {100 * CLAIM:.0f}% claim; categories: {', '.join(summary['categories'])};"
+              f" missing priors: {', '.join(summary['missing']) or 'none'}).", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--priors", nargs="*", default=None, help="prior folders searched first (then the usual search)")
+    parser.add_argument("--categories", nargs="+", default=list(CATEGORY_NAMES))
+    parser.add_argument("--preset", choices=["paper", "cpu"], default="paper", help="task and ray sizes (as train-prior)")
+    parser.add_argument("--n-test-tasks", type=int, default=None, help="test tasks per category (default: paper all, cpu 2)")
+    parser.add_argument("--budgets", type=int, nargs="+", default=[100, 250, 500], help="iteration counts scored")
+    parser.add_argument("--n-rays", type=int, default=None, help="rays per iteration (default: the preset's)")
+    parser.add_argument("--mesh-resolution", type=int, default=None, help="marching cubes grid (default: paper 128, cpu 64)")
+    parser.add_argument("--n-samples", type=int, default=None, help="surface samples per mesh (default: paper 100k, cpu 20k)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="build/eval_priors")
+    args = parser.parse_args(argv)
+    small = args.preset == "cpu"
+    args.n_test_tasks = args.n_test_tasks if args.n_test_tasks is not None else (2 if small else None)
+    args.mesh_resolution = args.mesh_resolution or (64 if small else 128)
+    args.n_samples = args.n_samples or (20_000 if small else 100_000)
+    args.budgets = sorted(set(args.budgets))
+    device = torch.device(args.device)
+    env = environment(device)
+    start = time.perf_counter()
+
+    results, missing, priors = [], [], []
+    for category in args.categories:
+        prior = find_prior(category, args.priors)
+        if prior is None:
+            print(f"{category}: no prior found, skipped")
+            missing.append(category)
+            continue
+        print(f"{category}: evaluating the prior from {prior.provenance.get('command', '?')!r}", flush=True)
+        priors.append(prior)
+        results.append(evaluate_category(category, prior, device, args))
+    if not results:
+        print("no prior to evaluate")
+        return 1
+    per_budget = {b: float(np.mean([r["cd_reduction"] for res in results for r in res["table"] if r["iterations"] == b]))
+                  for b in args.budgets}
+    summary = {
+        "categories": [r["category"] for r in results],
+        "missing": missing,
+        "mean_reduction_per_budget": per_budget,
+        "mean_reduction": float(np.mean(list(per_budget.values()))),
+        "claim": CLAIM,
+        "seconds": time.perf_counter() - start,
+    }
+    summary["passes"] = summary["mean_reduction"] >= CLAIM
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(str(out / "eval_priors.json"), {"environment": env, "arguments": vars(args), "summary": summary, "results": results})
+    (out / "eval_priors.md").write_text(_markdown(results, summary, env, args))
+    contact_sheet(priors, out / "contact_sheet.png", device="cpu" if device.type == "cpu" else "cuda", title="prior meshes M_k")
+    print((out / "eval_priors.md").read_text())
+    print(f"wrote {out}/eval_priors.json, eval_priors.md, contact_sheet.png ({summary['seconds']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
