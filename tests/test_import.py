@@ -45,3 +45,14 @@ def test_every_op_has_a_twin_with_the_same_signature():
     for name in reference.__all__:
         op, twin = getattr(ops, name), getattr(reference, name)
         assert inspect.signature(op).parameters.keys() == inspect.signature(twin).parameters.keys(), name
+
+
+def test_pyproject_lists_every_subpackage():
+    """A subpackage missing from pyproject's list would vanish from a (non-editable) install."""
+    import tomllib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    on_disk = {".".join(p.parent.relative_to(root).parts) for p in (root / "prenom_warp").rglob("__init__.py")}
+    on_disk.add("prenom_warp.kernels")
+    assert listed == on_disk
