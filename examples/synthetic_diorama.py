@@ -31,6 +31,7 @@ COLUMNS = [
     ("n_observations", "obs", "d"),
     ("translation_error_cm", "position error (cm)", ".2f"),
     ("rotation_error_deg", "yaw error (deg)", ".2f"),
+    ("symmetry", "yaw mod", "s"),
     ("size_error_pct", "size error (%)", ".2f"),
     ("accuracy_cm", "acc. (cm)", ".2f"),
     ("completion_cm", "comp. (cm)", ".2f"),
