@@ -7,12 +7,13 @@ in [0, 1], instance masks int32 with 0 = no instance.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
 
-from .errors import InputValueError
+from .errors import InputTypeError, InputValueError
 
 __all__ = ["CameraIntrinsics", "Detection", "RGBDFrame", "ObjectAnnotation", "check_rigid_transform"]
 
@@ -29,10 +30,18 @@ class CameraIntrinsics:
     height: int
 
     def __post_init__(self):
+        # Types first: a string or None would otherwise fail deep inside numpy
+        # with a TypeError that names no field.
         for name in ("fx", "fy", "cx", "cy"):
             value = getattr(self, name)
-            if not np.isfinite(value):
+            if not _is_real(value):
+                raise InputTypeError(f"intrinsics.{name}: expected a real number, got {type(value).__name__} {value!r}")
+            if not _is_finite(value):
                 raise InputValueError(f"intrinsics.{name}: expected a finite number, got {value}")
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if not _is_integer(value):
+                raise InputTypeError(f"intrinsics.{name}: expected an integer number of pixels, got {type(value).__name__} {value!r}")
         if self.fx <= 0 or self.fy <= 0:
             raise InputValueError(f"intrinsics: focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
         if self.width <= 0 or self.height <= 0:
@@ -45,6 +54,8 @@ class CameraIntrinsics:
 
     def scaled(self, factor: float) -> "CameraIntrinsics":
         """Intrinsics of the image resized by ``factor`` (pixel centres at integers)."""
+        if not (_is_real(factor) and _is_finite(factor) and factor > 0):
+            raise InputValueError(f"intrinsics.scaled: factor must be a positive finite number, got {factor!r}")
         return CameraIntrinsics(
             self.fx * factor,
             self.fy * factor,
@@ -144,3 +155,19 @@ def check_rigid_transform(T, name: str = "pose", tol: float = 1e-3) -> np.ndarra
     if np.abs(T[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > tol:
         raise InputValueError(f"{name}: the last row must be [0, 0, 0, 1], got {T[3].tolist()}")
     return T
+
+
+def _is_real(value) -> bool:
+    """A real number, Python or numpy; not a bool (True is no focal length)."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_integer(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_finite(value) -> bool:
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int beyond float range
+        return False
