@@ -144,7 +144,16 @@ def check_rigid_transform(T, name: str = "pose", tol: float = 1e-3) -> np.ndarra
     ``tol`` bounds |R^T R - I| and |det R - 1|: loose enough for poses stored
     in float32 files, tight enough to reject scaled or sheared matrices.
     """
-    T = np.asarray(T, dtype=np.float64)
+    if not (_is_real(tol) and tol > 0):  # a NaN tolerance would accept every matrix
+        raise InputValueError(f"{name}: tol must be a positive number, got {tol!r}")
+    try:
+        array = np.asarray(T)
+    except ValueError as error:  # ragged nested lists
+        raise InputTypeError(f"{name}: expected a 4x4 matrix of real numbers ({error})") from None
+    # Strings, None, dicts and complex numbers would fail or warn in the float cast.
+    if array.dtype.kind not in "iuf":
+        raise InputTypeError(f"{name}: expected a 4x4 matrix of real numbers, got {type(T).__name__} of dtype {array.dtype}")
+    T = array.astype(np.float64)
     if T.shape != (4, 4):
         raise InputValueError(f"{name}: expected a 4x4 matrix, got shape {T.shape}")
     if not np.all(np.isfinite(T)):

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from prenom_warp.errors import InputTypeError, InputValueError, PrenomError
-from prenom_warp.frames import CameraIntrinsics
+from prenom_warp.frames import CameraIntrinsics, check_rigid_transform
 
 K = dict(fx=15.0, fy=15.0, cx=7.5, cy=5.5, width=16, height=12)
 
@@ -75,3 +75,53 @@ def test_intrinsics_scaled_by_a_bad_factor(factor):
     # Regression: NaN failed in int(round(...)) with a bare ValueError.
     with raises(InputValueError, "factor"):
         CameraIntrinsics(**K).scaled(factor)
+
+
+# --- poses ----------------------------------------------------------------------
+
+
+def _pose() -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = (0.5, -0.2, 1.5)
+    return T
+
+
+def _edited(edit) -> np.ndarray:
+    T = _pose()
+    edit(T)
+    return T
+
+
+@pytest.mark.parametrize(
+    "T, what",
+    [
+        (_edited(lambda T: T.__setitem__((0, 3), np.nan)), "NaN or inf"),
+        (_edited(lambda T: T.__setitem__((2, 1), -np.inf)), "NaN or inf"),
+        (_edited(lambda T: T[:3, :3].__imul__(1.01)), "not a rigid transform"),  # scaled
+        (_edited(lambda T: T.__setitem__((0, 1), T[0, 1] + 0.01)), "not a rigid transform"),  # sheared
+        (_edited(lambda T: T[:3, 2].__imul__(-1)), "not a rigid transform"),  # a reflection, det -1
+        (_edited(lambda T: T.__setitem__((3, 0), 0.1)), "last row"),
+        (np.eye(4)[:3], "4x4"),
+        (np.eye(3), "4x4"),
+        (np.ones(16), "4x4"),
+    ],
+)
+def test_pose_of_a_wrong_value(T, what):
+    with raises(InputValueError, "T_world_camera", what):
+        check_rigid_transform(T, "T_world_camera")
+
+
+@pytest.mark.parametrize("T", ["abc", None, {}, [[1.0, 2.0], [3.0]], np.eye(4) * 1j, np.eye(4, dtype=bool), [["1"] * 4] * 4])
+def test_pose_of_the_wrong_type(T):
+    # Regression: strings and ragged lists raised a bare ValueError, dicts a bare
+    # TypeError, complex matrices passed with a ComplexWarning.
+    with raises(InputTypeError, "T_world_object", "4x4 matrix of real numbers"):
+        check_rigid_transform(T, "T_world_object")
+
+
+def test_pose_within_the_float32_tolerance_is_rigid():
+    T = _pose().astype(np.float32).tolist()  # as stored in float32 files
+    assert check_rigid_transform(T, "pose").dtype == np.float64
+    with raises(InputValueError, "tol"):
+        check_rigid_transform(T, "pose", tol=np.nan)  # regression: a NaN tolerance accepted any matrix

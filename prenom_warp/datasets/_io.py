@@ -12,7 +12,7 @@ import pathlib
 import cv2
 import numpy as np
 
-from ..errors import DatasetError, InputValueError
+from ..errors import DatasetError, InputTypeError, InputValueError
 from ..frames import check_rigid_transform
 
 # The last bytes a complete file of each format must contain. OpenCV decodes a
@@ -116,7 +116,7 @@ def rigid_pose(T: np.ndarray, source: str, what: str = "camera pose") -> np.ndar
     """``check_rigid_transform`` with the error re-raised as DatasetError naming ``source``."""
     try:
         return check_rigid_transform(T, f"{source}: {what}")
-    except InputValueError as error:
+    except (InputValueError, InputTypeError) as error:
         raise DatasetError(str(error)) from error
 
 
