@@ -123,6 +123,9 @@ def launch(kernel, dim, inputs: list, device: torch.device) -> None:
     wp = warp()
     if (isinstance(dim, int) and dim == 0) or (not isinstance(dim, int) and 0 in tuple(dim)):
         return  # empty batch: nothing to do, and no kernel launch on an empty grid
+    if device.type == "cuda" and device.index is None:
+        # torch.device("cuda") means the current CUDA device; Warp needs an index.
+        device = torch.device("cuda", torch.cuda.current_device())
     wp_device = wp.device_from_torch(device)
     stream = None
     if device.type == "cuda":

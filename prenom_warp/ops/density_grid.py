@@ -180,6 +180,9 @@ def density_grid_points(resolution: int, device) -> torch.Tensor:
         raise InputTypeError(f"resolution: expected an int, got {type(resolution).__name__}")
     if resolution < 2:
         raise InputValueError(f"resolution: a vertex-aligned grid needs R >= 2, got {resolution}")
-    axis = torch.arange(resolution, dtype=torch.float32, device=device) / (resolution - 1)
+    # Divide on the host in float64, then round once to float32: CUDA turns
+    # "tensor / scalar" into a multiply by the reciprocal, which is 1 ulp off
+    # at some vertices; this way every device gets the same, nearest values.
+    axis = (torch.arange(resolution, dtype=torch.float64) / (resolution - 1)).to(torch.float32).to(device)
     ix, iy, iz = torch.meshgrid(axis, axis, axis, indexing="ij")
     return torch.stack([ix, iy, iz], dim=-1).reshape(-1, 3)

@@ -199,9 +199,14 @@ def init_hash_grid_params(
     device: Optional[torch.device] = None,
     generator: Optional[torch.Generator] = None,
 ) -> torch.Tensor:
-    """Fresh hash tables, (n_params,) float32 uniform in [-1e-4, 1e-4] (tcnn's init)."""
-    params = torch.empty(config.n_params, dtype=torch.float32, device=device)
-    return params.uniform_(-_INIT_RANGE, _INIT_RANGE, generator=generator)
+    """Fresh hash tables, (n_params,) float32 uniform in [-1e-4, 1e-4] (tcnn's init).
+
+    Drawn on the CPU (``generator`` is a CPU generator) and then moved, so a
+    seed gives the same tables on every device.
+    """
+    params = torch.empty(config.n_params, dtype=torch.float32)
+    params.uniform_(-_INIT_RANGE, _INIT_RANGE, generator=generator)
+    return params.to(device) if device is not None else params
 
 
 def check_hash_grid_inputs(points, params, config, *, dtypes=(torch.float32,)) -> None:
