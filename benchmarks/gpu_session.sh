@@ -4,7 +4,8 @@
 # single-object reconstruction check; results under $OUT (build/gpu if unset).
 # Expects warp-lang (and trimesh) importable from /tmp/site (see
 # ../shared/device/README.md); runs from the repository root.
-#   bash benchmarks/gpu_session.sh [tests|bench|recon|all]
+#   PRENOM_COMMIT=<hash> bash benchmarks/gpu_session.sh [tests|bench|recon|all]
+# The device copy has no .git: pass the commit so the JSON files name it.
 set -uo pipefail
 what="${1:-all}"
 OUT="${OUT:-build/gpu}"
