@@ -39,7 +39,7 @@ from typing import Mapping, Type, Union
 
 import numpy as np
 
-from .errors import InputTypeError, InputValueError, PrenomError
+from .errors import CheckpointError, InputTypeError, InputValueError, PrenomError
 
 __all__ = [
     "CheckpointError",
@@ -67,10 +67,6 @@ _DTYPES = {
                     (np.int32, "I32"), (np.int16, "I16"), (np.int8, "I8"), (np.uint64, "U64"), (np.uint32, "U32"),
                     (np.uint16, "U16"), (np.uint8, "U8"), (np.bool_, "BOOL"))
 }
-
-
-class CheckpointError(PrenomError, ValueError):
-    """A checkpoint (or other archive) file is missing, truncated, corrupted or of an unknown version."""
 
 
 @dataclass

@@ -8,7 +8,7 @@ The two input errors also derive from the built-in ``ValueError`` and
 
 from __future__ import annotations
 
-__all__ = ["PrenomError", "InputValueError", "InputTypeError", "PriorFileError", "DatasetError"]
+__all__ = ["PrenomError", "InputValueError", "InputTypeError", "PriorFileError", "DatasetError", "CheckpointError"]
 
 
 class PrenomError(Exception):
@@ -29,3 +29,7 @@ class PriorFileError(PrenomError, ValueError):
 
 class DatasetError(PrenomError, ValueError):
     """A dataset file is missing, unreadable or not what its format promises."""
+
+
+class CheckpointError(PrenomError, ValueError):
+    """A checkpoint (or other archive) file is missing, truncated, corrupted or of an unknown version."""
