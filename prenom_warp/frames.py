@@ -105,10 +105,23 @@ class RGBDFrame:
     timestamp: float = 0.0
 
     def validate(self, source: str = "frame") -> "RGBDFrame":
-        """Check shapes, dtypes and the pose; raise InputValueError naming ``source``."""
+        """Check types, shapes, dtypes, value ranges, detections and the pose.
+
+        Raises InputTypeError (not an array, not a CameraIntrinsics) or
+        InputValueError naming ``source`` and what was expected.
+        """
+        if not isinstance(self.intrinsics, CameraIntrinsics):
+            raise InputTypeError(f"{source}: intrinsics must be a CameraIntrinsics, got {type(self.intrinsics).__name__}")
+        for name in ("rgb", "depth", "instance_mask"):
+            value = getattr(self, name)
+            if not isinstance(value, np.ndarray) and not (name == "instance_mask" and value is None):
+                raise InputTypeError(f"{source}: {name} must be a numpy array, got {type(value).__name__}")
         h, w = self.intrinsics.height, self.intrinsics.width
         if self.rgb.shape != (h, w, 3) or self.rgb.dtype != np.float32:
             raise InputValueError(f"{source}: rgb must be float32 ({h}, {w}, 3), got {self.rgb.dtype} {self.rgb.shape}")
+        # Colour in 0..255, or NaN from a broken resampling, would pass every shape check.
+        if self.rgb.size and not (np.all(np.isfinite(self.rgb)) and self.rgb.min() >= 0.0 and self.rgb.max() <= 1.0):
+            raise InputValueError(f"{source}: rgb must be finite and in [0, 1], got values in [{self.rgb.min()}, {self.rgb.max()}]")
         if self.depth.shape != (h, w) or self.depth.dtype != np.float32:
             raise InputValueError(f"{source}: depth must be float32 ({h}, {w}), got {self.depth.dtype} {self.depth.shape}")
         if not np.all(np.isfinite(self.depth)) or np.any(self.depth < 0):
@@ -117,8 +130,21 @@ class RGBDFrame:
             raise InputValueError(
                 f"{source}: instance_mask must be int32 ({h}, {w}), got {self.instance_mask.dtype} {self.instance_mask.shape}"
             )
+        if self.instance_mask is not None:
+            _check_detections(self.instance_mask, self.detections, source)
         check_rigid_transform(self.T_world_camera, f"{source}: T_world_camera")
         return self
+
+
+def _check_detections(mask: np.ndarray, detections: list, source: str) -> None:
+    """One detection per non-zero id of ``mask`` (the documented pairing the mapper relies on)."""
+    ids = np.unique(mask)
+    ids = sorted(ids[ids != 0].tolist())
+    if any(not isinstance(d, Detection) for d in detections):
+        raise InputTypeError(f"{source}: detections must be Detection objects")
+    listed = sorted(d.instance_id for d in detections)
+    if listed != ids:
+        raise InputValueError(f"{source}: detections must list each non-zero id of instance_mask once: ids {ids}, detections {listed}")
 
 
 @dataclass

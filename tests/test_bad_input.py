@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from prenom_warp.errors import InputTypeError, InputValueError, PrenomError
-from prenom_warp.frames import CameraIntrinsics, check_rigid_transform
+from prenom_warp.frames import CameraIntrinsics, Detection, RGBDFrame, check_rigid_transform
 
 K = dict(fx=15.0, fy=15.0, cx=7.5, cy=5.5, width=16, height=12)
 
@@ -125,3 +125,69 @@ def test_pose_within_the_float32_tolerance_is_rigid():
     assert check_rigid_transform(T, "pose").dtype == np.float64
     with raises(InputValueError, "tol"):
         check_rigid_transform(T, "pose", tol=np.nan)  # regression: a NaN tolerance accepted any matrix
+
+
+# --- frames ---------------------------------------------------------------------
+
+
+def _frame(**changes) -> RGBDFrame:
+    rgb = np.full((12, 16, 3), 0.5, np.float32)
+    depth = np.full((12, 16), 1.2, np.float32)
+    mask = np.zeros((12, 16), np.int32)
+    mask[2:5, 3:7] = 4
+    fields = dict(rgb=rgb, depth=depth, T_world_camera=_pose(), intrinsics=CameraIntrinsics(**K), instance_mask=mask,
+                  detections=[Detection(4, "mug", (3, 2, 7, 5))])  # fmt: skip
+    return RGBDFrame(**{**fields, **changes})
+
+
+def test_a_valid_frame_validates():
+    frame = _frame()
+    assert frame.validate("frame 3") is frame
+    assert _frame(instance_mask=None, detections=[]).validate() is not None
+
+
+@pytest.mark.parametrize(
+    "changes, what",
+    [
+        # intrinsics that do not match the image
+        (dict(intrinsics=CameraIntrinsics(**{**K, "width": 20})), "rgb must be float32 (12, 20, 3)"),
+        (dict(depth=np.ones((6, 8), np.float32)), "depth must be float32 (12, 16)"),
+        (dict(instance_mask=np.zeros((12, 15), np.int32), detections=[]), "instance_mask must be int32 (12, 16)"),
+        (dict(rgb=np.zeros((12, 16, 4), np.float32)), "rgb must be float32"),
+        (dict(rgb=np.zeros((12, 16, 3), np.float64)), "rgb must be float32"),
+        (dict(depth=np.ones((12, 16), np.uint16)), "depth must be float32"),
+        (dict(instance_mask=np.zeros((12, 16), np.uint8), detections=[]), "instance_mask must be int32"),
+        (dict(depth=np.full((12, 16), np.nan, np.float32)), "depth must be finite and >= 0"),
+        (dict(depth=np.full((12, 16), -1.0, np.float32)), "depth must be finite and >= 0"),
+        # regression: colour in 0..255 or NaN colour passed silently
+        (dict(rgb=np.full((12, 16, 3), 255.0, np.float32)), "rgb must be finite and in [0, 1]"),
+        (dict(rgb=np.full((12, 16, 3), np.nan, np.float32)), "rgb must be finite and in [0, 1]"),
+        (dict(rgb=np.full((12, 16, 3), -0.1, np.float32)), "rgb must be finite and in [0, 1]"),
+        # regression: detections that do not match the mask passed silently
+        (dict(detections=[]), "detections must list each non-zero id"),
+        (dict(detections=[Detection(4, "mug", (3, 2, 7, 5)), Detection(9, "mug", (0, 0, 1, 1))]), "detections must list"),
+        (dict(T_world_camera=np.diag([1.0, 1.0, 2.0, 1.0])), "T_world_camera: the rotation part"),
+        (dict(T_world_camera=np.full((4, 4), np.inf)), "T_world_camera: contains NaN or inf"),
+    ],
+)
+def test_frame_of_a_wrong_value(changes, what):
+    with raises(InputValueError, "frame 7", what):
+        _frame(**changes).validate("frame 7")
+
+
+@pytest.mark.parametrize(
+    "changes, what",
+    [
+        # regression: these failed with AttributeError / ValueError naming nothing
+        (dict(rgb=np.zeros((12, 16, 3)).tolist()), "rgb must be a numpy array"),
+        (dict(depth=None), "depth must be a numpy array"),
+        (dict(instance_mask=[[0] * 16] * 12), "instance_mask must be a numpy array"),
+        (dict(intrinsics=None), "intrinsics must be a CameraIntrinsics"),
+        (dict(intrinsics=K), "intrinsics must be a CameraIntrinsics"),
+        (dict(T_world_camera="identity"), "T_world_camera: expected a 4x4 matrix of real numbers"),
+        (dict(detections=[(4, "mug", (3, 2, 7, 5))]), "detections must be Detection objects"),
+    ],
+)
+def test_frame_of_the_wrong_type(changes, what):
+    with raises(InputTypeError, "frame 7", what):
+        _frame(**changes).validate("frame 7")

@@ -22,7 +22,7 @@ from typing import Any, ClassVar, Optional, Union
 import numpy as np
 from scipy import ndimage
 
-from ..errors import DatasetError, InputValueError
+from ..errors import DatasetError, InputTypeError, InputValueError
 from ..frames import CameraIntrinsics, Detection, ObjectAnnotation, RGBDFrame
 from .labels import DatasetWarning, LabelMap
 
@@ -239,7 +239,7 @@ class Sequence(abc.ABC):
         frame = RGBDFrame(rgb, depth, raw.T_world_camera, self.intrinsics, mask, detections, position, raw.timestamp)
         try:
             return frame.validate(raw.source)
-        except InputValueError as error:
+        except (InputValueError, InputTypeError) as error:
             raise DatasetError(str(error)) from error
 
     def _map_labels(self, mask: np.ndarray, labels: Mapping[int, str]) -> dict[int, str]:
