@@ -19,13 +19,17 @@ named case they belong to.
 from __future__ import annotations
 
 import contextlib
-import re
+import json
+import pathlib
 
 import numpy as np
 import pytest
 
-from prenom_warp.errors import InputTypeError, InputValueError, PrenomError
+from prenom_warp.datasets import detect_format, open_sequence
+from prenom_warp.errors import DatasetError, InputTypeError, InputValueError, PrenomError
 from prenom_warp.frames import CameraIntrinsics, Detection, RGBDFrame, check_rigid_transform
+
+from _dataset_fixtures import CAMERA_EYES, write_cube_diorama, write_png, write_scannet, write_tum
 
 K = dict(fx=15.0, fy=15.0, cx=7.5, cy=5.5, width=16, height=12)
 
@@ -191,3 +195,79 @@ def test_frame_of_a_wrong_value(changes, what):
 def test_frame_of_the_wrong_type(changes, what):
     with raises(InputTypeError, "frame 7", what):
         _frame(**changes).validate("frame 7")
+
+
+# --- dataset files ---------------------------------------------------------------
+# The three layouts at 16x12 (tests/_dataset_fixtures.py); every frame and the
+# annotations are read, so an error anywhere in a sequence shows.
+
+
+@pytest.fixture
+def cube(tmp_path) -> pathlib.Path:
+    write_cube_diorama(tmp_path, explicit_size=True, eyes=CAMERA_EYES[:2], scale=0.1)
+    return tmp_path
+
+
+@pytest.fixture
+def scannet(tmp_path) -> pathlib.Path:
+    root = tmp_path / "scans" / "scene0000_00"
+    write_scannet(root, n_frames=2, bad_pose=None, scale=0.1)
+    return root
+
+
+@pytest.fixture
+def tum(tmp_path) -> pathlib.Path:
+    write_tum(tmp_path, unposed_frame=None, scale=0.1, n_frames=2)
+    return tmp_path
+
+
+READ_OPTIONS = {"scannet": {"edge_crop": 1}}  # vMAP's 10 px do not fit 16x12
+
+
+def read_all(root: pathlib.Path, **options):
+    """Open, decode every frame, read the annotations (warnings are let through)."""
+    seq = open_sequence(root, **{**READ_OPTIONS.get(detect_format(root), {}), **options})
+    return seq, [seq[i] for i in range(len(seq))], seq.annotations
+
+
+def edit_json(root: pathlib.Path, edit) -> None:
+    path = root / "transforms.json"
+    meta = json.loads(path.read_text())
+    edit(meta)
+    path.write_text(json.dumps(meta))
+
+
+def set_config(root: pathlib.Path, key: str, value: str) -> None:
+    path = root / "config.yaml"
+    path.write_text("\n".join(f"{key}: {value}" if line.startswith(key + ":") else line for line in path.read_text().splitlines()))
+
+
+def test_the_fixtures_read(cube, scannet, tum):
+    for root in (cube, scannet, tum):
+        seq, frames, _ = read_all(root)
+        assert len(frames) == 2 and all(f.detections for f in frames) and seq.intrinsics.width == 16 - 2 * (root == scannet)
+
+
+# depth scale that makes every depth zero or absurd
+
+
+@pytest.mark.parametrize(
+    "layout, damage, name, what",
+    [
+        # regression: these read as frames 13 km away or 0.05 mm away
+        ("cube", lambda r: edit_json(r, lambda m: m.update(integer_depth_scale=1.0)), "1.depth.png", "every valid depth lies between"),
+        ("cube", lambda r: edit_json(r, lambda m: m.update(integer_depth_scale=1e-9)), "1.depth.png", "every valid depth lies between"),
+        ("tum", lambda r: set_config(r, "DepthMapFactor", "1.0"), "depth/1.000000.png", "wrong depth scale"),
+        ("tum", lambda r: set_config(r, "DepthMapFactor", "5.0e+08"), "depth/1.000000.png", "wrong depth scale"),
+        ("tum", lambda r: write_png(r / "depth/1.100000.png", np.ones((12, 16), np.uint16)), "depth/1.100000.png", "wrong depth scale"),
+        # regression: a scale that underflows float32 gave depth zero everywhere, silently
+        ("cube", lambda r: edit_json(r, lambda m: m.update(integer_depth_scale=1e-50)), "1.depth.png", "depth is zero everywhere"),
+        ("tum", lambda r: set_config(r, "DepthMapFactor", "1e300"), "depth/1.000000.png", "depth is zero everywhere"),
+        ("scannet", lambda r: write_png(r / "depth/1.png", np.zeros((12, 16), np.uint16)), "depth/1.png", "depth is zero everywhere"),
+    ],
+)
+def test_depth_scale_that_makes_every_depth_zero_or_absurd(request, layout, damage, name, what):
+    root = request.getfixturevalue(layout)
+    damage(root)
+    with raises(DatasetError, name, what):
+        read_all(root)

@@ -24,6 +24,13 @@ _PNG_END = b"IEND"
 _JPEG_SIGNATURE = b"\xff\xd8"
 _JPEG_END = b"\xff\xd9"
 
+# Depth a sensor or a renderer can plausibly give, in metres. A frame whose
+# every valid depth lies below the first or above the second has a wrong depth
+# scale (DepthMapFactor 1 instead of 5000, integer_depth_scale 1 instead of
+# 3/65535), not a scene: the frames would read as silently wrong geometry.
+MIN_PLAUSIBLE_DEPTH = 1e-3
+MAX_PLAUSIBLE_DEPTH = 100.0
+
 
 def require_file(path: pathlib.Path, what: str) -> pathlib.Path:
     """Return ``path`` if it is an existing file, else raise DatasetError."""
@@ -85,7 +92,24 @@ def read_depth_png(path: pathlib.Path, metres_per_unit: float, what: str = "a 16
         raise DatasetError(f"{path}: depth is zero everywhere (expected some valid depth)")
     depth = raw.astype(np.float32) * np.float32(metres_per_unit)
     depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    _check_plausible_depth(path, depth, metres_per_unit)
     return depth
+
+
+def _check_plausible_depth(path: pathlib.Path, depth: np.ndarray, metres_per_unit: float) -> None:
+    """Refuse a depth scale that leaves no valid depth (float32 underflow) or puts all of it outside
+    [MIN_PLAUSIBLE_DEPTH, MAX_PLAUSIBLE_DEPTH]."""
+    valid = depth[depth > 0]
+    if valid.size == 0:
+        raise DatasetError(
+            f"{path}: depth is zero everywhere at {metres_per_unit:.6g} m per unit (expected some valid depth; wrong depth scale?)"
+        )
+    lo, hi = float(valid.min()), float(valid.max())
+    if hi < MIN_PLAUSIBLE_DEPTH or lo > MAX_PLAUSIBLE_DEPTH:
+        raise DatasetError(
+            f"{path}: every valid depth lies between {lo:.3g} and {hi:.3g} m at {metres_per_unit:.6g} m per unit "
+            f"(expected some depth between {MIN_PLAUSIBLE_DEPTH:g} and {MAX_PLAUSIBLE_DEPTH:g} m; wrong depth scale?)"
+        )
 
 
 def read_label_image(path: pathlib.Path, what: str) -> np.ndarray:
