@@ -22,6 +22,7 @@ import contextlib
 import json
 import pathlib
 
+import cv2
 import numpy as np
 import pytest
 
@@ -270,4 +271,34 @@ def test_depth_scale_that_makes_every_depth_zero_or_absurd(request, layout, dama
     root = request.getfixturevalue(layout)
     damage(root)
     with raises(DatasetError, name, what):
+        read_all(root)
+
+
+# colour/depth size mismatch
+
+
+def _resized(path: pathlib.Path, size=(9, 7)) -> None:
+    write_png(path, cv2.resize(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), size, interpolation=cv2.INTER_NEAREST))
+
+
+@pytest.mark.parametrize(
+    "layout, damage, names",
+    [
+        # regression: the error named the colour image whichever image was at fault,
+        # and not the file the expected size comes from
+        ("cube", lambda r: _resized(r / "images/1.depth.png"), ["images/1.depth.png", "must both be 16x12", "transforms.json"]),
+        ("cube", lambda r: _resized(r / "images/2.instance.png"), ["images/2.instance.png", "instance mask 9x7 must be 16x12"]),
+        ("cube", lambda r: _resized(r / "images/2.png"), ["images/2.png", "colour 9x7"]),
+        ("tum", lambda r: _resized(r / "depth/1.100000.png"), ["rgb/1.100000.png", "depth/1.100000.png", "sizes differ"]),
+        ("tum", lambda r: _resized(r / "instance/1.000000.png"), ["instance/1.000000.png", "differs from the depth"]),
+        ("tum", lambda r: set_config(r, "Camera.width", "20"), ["rgb/1.000000.png", "must both be 20x12", "config.yaml"]),
+        ("scannet", lambda r: _resized(r / "depth/1.png"), ["depth/1.png", "expected 16x12 like the first frame 0.png"]),
+        ("scannet", lambda r: _resized(r / "depth/0.png"), ["depth/1.png", "expected 9x7 like the first frame 0.png"]),
+        ("scannet", lambda r: _resized(r / "label-filt/1.png"), ["instance-filt/1.png", "label-filt/1.png"]),
+    ],
+)
+def test_colour_depth_size_mismatch(request, layout, damage, names):
+    root = request.getfixturevalue(layout)
+    damage(root)
+    with raises(DatasetError, *names):
         read_all(root)

@@ -92,22 +92,22 @@ def read_depth_png(path: pathlib.Path, metres_per_unit: float, what: str = "a 16
         raise DatasetError(f"{path}: depth is zero everywhere (expected some valid depth)")
     depth = raw.astype(np.float32) * np.float32(metres_per_unit)
     depth[~np.isfinite(depth) | (depth < 0)] = 0.0
-    _check_plausible_depth(path, depth, metres_per_unit)
     return depth
 
 
-def _check_plausible_depth(path: pathlib.Path, depth: np.ndarray, metres_per_unit: float) -> None:
-    """Refuse a depth scale that leaves no valid depth (float32 underflow) or puts all of it outside
-    [MIN_PLAUSIBLE_DEPTH, MAX_PLAUSIBLE_DEPTH]."""
+def check_plausible_depth(source, depth: np.ndarray) -> None:
+    """Refuse metric depth with no valid pixel (a scale that underflows float32, an undistortion
+    that maps every pixel out) or with every valid pixel outside [MIN_PLAUSIBLE_DEPTH, MAX_PLAUSIBLE_DEPTH].
+
+    Readers call it on a frame's depth once its size has been checked.
+    """
     valid = depth[depth > 0]
     if valid.size == 0:
-        raise DatasetError(
-            f"{path}: depth is zero everywhere at {metres_per_unit:.6g} m per unit (expected some valid depth; wrong depth scale?)"
-        )
+        raise DatasetError(f"{source}: depth is zero everywhere in metres (expected some valid depth; wrong depth scale?)")
     lo, hi = float(valid.min()), float(valid.max())
     if hi < MIN_PLAUSIBLE_DEPTH or lo > MAX_PLAUSIBLE_DEPTH:
         raise DatasetError(
-            f"{path}: every valid depth lies between {lo:.3g} and {hi:.3g} m at {metres_per_unit:.6g} m per unit "
+            f"{source}: every valid depth lies between {lo:.3g} and {hi:.3g} m "
             f"(expected some depth between {MIN_PLAUSIBLE_DEPTH:g} and {MAX_PLAUSIBLE_DEPTH:g} m; wrong depth scale?)"
         )
 

@@ -24,6 +24,7 @@ from scipy import ndimage
 
 from ..errors import DatasetError, InputTypeError, InputValueError
 from ..frames import CameraIntrinsics, Detection, ObjectAnnotation, RGBDFrame
+from ._io import check_plausible_depth
 from .labels import DatasetWarning, LabelMap
 
 __all__ = ["Sequence", "RawFrame", "detections_from_mask", "crop_intrinsics"]
@@ -42,6 +43,8 @@ class RawFrame:
         scores: instance id -> detector confidence (1.0 where absent).
         timestamp: seconds (or the frame number where the dataset has no clock).
         source: the frame's files, for error messages.
+        files: image role ("colour", "depth", "instance mask") -> its file, so
+            that an error names the image at fault (default: ``source``).
     """
 
     rgb: np.ndarray
@@ -52,6 +55,7 @@ class RawFrame:
     scores: dict[int, float] = field(default_factory=dict)
     timestamp: float = 0.0
     source: str = "frame"
+    files: dict[str, str] = field(default_factory=dict)
 
 
 def crop_intrinsics(intrinsics: CameraIntrinsics, crop: int) -> CameraIntrinsics:
@@ -177,6 +181,10 @@ class Sequence(abc.ABC):
         """Ground-truth objects; the default is none."""
         return []
 
+    def _calibration_source(self) -> str:
+        """The file the camera (intrinsics, image size) is read from, for error messages."""
+        return str(self.root)
+
     # --- the sequence interface ---------------------------------------------------
 
     def __len__(self) -> int:
@@ -217,15 +225,9 @@ class Sequence(abc.ABC):
         return positions
 
     def _finish(self, raw: RawFrame, position: int) -> RGBDFrame:
-        native = self.native_intrinsics
-        size = (native.height, native.width)
-        if raw.rgb.shape[:2] != size or raw.depth.shape != size:
-            raise DatasetError(
-                f"{raw.source}: colour {raw.rgb.shape[1]}x{raw.rgb.shape[0]} and depth "
-                f"{raw.depth.shape[1]}x{raw.depth.shape[0]} must both be {native.width}x{native.height}"
-            )
-        if raw.instance_mask is not None and raw.instance_mask.shape != size:
-            raise DatasetError(f"{raw.source}: instance mask {raw.instance_mask.shape[::-1]} must be {native.width}x{native.height}")
+        self._check_sizes(raw)
+        # After the sizes: a wrong-size image is reported as that, whatever its values.
+        check_plausible_depth(raw.files.get("depth", raw.source), raw.depth)
         crop = _crop_slices(self.edge_crop)
         rgb = np.ascontiguousarray(raw.rgb[crop])
         depth = np.ascontiguousarray(raw.depth[crop])
@@ -241,6 +243,21 @@ class Sequence(abc.ABC):
             return frame.validate(raw.source)
         except (InputValueError, InputTypeError) as error:
             raise DatasetError(str(error)) from error
+
+    def _check_sizes(self, raw: RawFrame) -> None:
+        """Colour, depth and mask must have the camera's size; the error names the image at fault."""
+        native = self.native_intrinsics
+        size = (native.height, native.width)
+        expected = f"{native.width}x{native.height} (the image size of {self._calibration_source()})"
+        if raw.rgb.shape[:2] != size or raw.depth.shape != size:
+            role = "colour" if raw.rgb.shape[:2] != size else "depth"
+            raise DatasetError(
+                f"{raw.files.get(role, raw.source)}: colour {raw.rgb.shape[1]}x{raw.rgb.shape[0]} and depth "
+                f"{raw.depth.shape[1]}x{raw.depth.shape[0]} must both be {expected}"
+            )
+        if raw.instance_mask is not None and raw.instance_mask.shape != size:
+            mask_size = f"{raw.instance_mask.shape[1]}x{raw.instance_mask.shape[0]}"
+            raise DatasetError(f"{raw.files.get('instance mask', raw.source)}: instance mask {mask_size} must be {expected}")
 
     def _map_labels(self, mask: np.ndarray, labels: Mapping[int, str]) -> dict[int, str]:
         """Map each id's label; ids without a category are zeroed in ``mask`` (in place)."""

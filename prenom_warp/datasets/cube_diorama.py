@@ -125,6 +125,9 @@ class CubeDioramaSequence(Sequence):
         T = rigid_pose(T_gl, f"{path} frames[{i}].transform_matrix", "camera pose")
         return _FrameFiles(rgb, self.root / entry["depth_path"], instance, T @ GL_TO_CV, i)
 
+    def _calibration_source(self) -> str:
+        return str(self.root / "transforms.json")
+
     def _native_intrinsics(self) -> CameraIntrinsics:
         m = self._meta
         # instant-ngp's principal point counts pixel centres at u + 0.5; ours at u.
@@ -140,7 +143,8 @@ class CubeDioramaSequence(Sequence):
         labels = {
             int(o["instance_id"]): str(o.get("category") or o.get("name", "")) for o in self.objects if "instance_id" in o
         }
-        return RawFrame(rgb, depth, files.T_world_camera, instance, labels, {}, float(files.number), f"{files.rgb}")
+        images = {"colour": str(files.rgb), "depth": str(files.depth), "instance mask": str(files.instance)}
+        return RawFrame(rgb, depth, files.T_world_camera, instance, labels, {}, float(files.number), f"{files.rgb}", images)
 
     def _load_geometry(self, files: _FrameFiles) -> tuple[np.ndarray, np.ndarray]:
         depth = read_depth_png(files.depth, self.depth_scale)

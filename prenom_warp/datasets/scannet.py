@@ -161,7 +161,8 @@ class ScanNetSequence(Sequence):
             require_dir(self.root / "instance-filt", "instance-filt/ beside label-filt/")
             require_dir(self.root / "label-filt", "label-filt/ beside instance-filt/")
             self.label_names = self._read_label_tsv()
-        self._depth_size = read_image(self.root / "depth" / f"{numbers[0]}.png", "a 16-bit depth PNG").shape[1::-1]
+        self._first_depth = self.root / "depth" / f"{numbers[0]}.png"
+        self._depth_size = read_image(self._first_depth, "a 16-bit depth PNG").shape[1::-1]
         records = [self._frame_files(n, with_labels) for n in numbers]
         skipped = [n for n, r in zip(numbers, records) if r is None]
         if skipped:
@@ -189,6 +190,9 @@ class ScanNetSequence(Sequence):
             label = require_file(self.root / "label-filt" / f"{number}.png", f"the label image of frame {number}")
         T = rigid_pose(T, str(pose_path), "camera pose")
         return _FrameFiles(number, color, self.root / "depth" / f"{number}.png", T, instance, label)
+
+    def _calibration_source(self) -> str:
+        return f"{self.root / 'intrinsic' / 'intrinsic_depth.txt'} and {self._first_depth}"
 
     def _native_intrinsics(self) -> CameraIntrinsics:
         K = self.K_depth
@@ -224,14 +228,16 @@ class ScanNetSequence(Sequence):
         size = self._depth_size
         if depth.shape[::-1] != size:
             raise DatasetError(
-                f"{files.depth}: depth is {depth.shape[1]}x{depth.shape[0]}, expected {size[0]}x{size[1]} like the first frame"
+                f"{files.depth}: depth is {depth.shape[1]}x{depth.shape[0]}, expected {size[0]}x{size[1]} "
+                f"like the first frame {self._first_depth.name}"
             )
         color = read_rgb(files.color, "a colour JPEG")
         rgb = resample_to_camera(color, self.K_color, self.K_depth, size)
         instance, labels = None, {}
         if files.instance is not None:
             instance, labels = self._load_labels(files, size, color.shape[1::-1])
-        return RawFrame(rgb, depth, files.T_world_camera, instance, labels, {}, files.number / SCANNET_FPS, str(files.depth))
+        images = {"colour": str(files.color), "depth": str(files.depth), "instance mask": str(files.instance)}
+        return RawFrame(rgb, depth, files.T_world_camera, instance, labels, {}, files.number / SCANNET_FPS, str(files.depth), images)
 
     def _load_labels(self, files: _FrameFiles, size: tuple[int, int], color_size: tuple[int, int]) -> tuple[np.ndarray, dict[int, str]]:
         instance_src = read_label_image(files.instance, "an 8-bit instance PNG")

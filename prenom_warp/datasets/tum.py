@@ -231,6 +231,11 @@ class TUMSequence(Sequence):
             raise DatasetError(f"{self.root}: no frame has a pose, cannot read the image size")
         return read_image(first.depth, "a 16-bit depth PNG").shape[1::-1]
 
+    def _calibration_source(self) -> str:
+        path = self.root / "config.yaml"
+        sized = any(key in self.config for key in ("Camera.width", "Camera.w"))
+        return str(path) if sized else f"{path} and the first depth image"
+
     def _native_intrinsics(self) -> CameraIntrinsics:
         path = self.root / "config.yaml"
         c = self.config
@@ -256,7 +261,8 @@ class TUMSequence(Sequence):
             instance, labels, scores = self._instances(classes, _read_bboxes(files.bbox))
         if np.any(self.distortion != 0):
             rgb, depth, instance = self._undistort(rgb, depth, instance)
-        return RawFrame(rgb, depth, files.T_world_camera, instance, labels, scores, files.timestamp, str(files.rgb))
+        images = {"colour": str(files.rgb), "depth": str(files.depth), "instance mask": str(files.instance)}
+        return RawFrame(rgb, depth, files.T_world_camera, instance, labels, scores, files.timestamp, str(files.rgb), images)
 
     def _instances(self, classes: np.ndarray, boxes: list[tuple[int, float, float, float, float, float]]):
         """One instance per box: its pixels are those of the box's class inside the box.
