@@ -370,7 +370,9 @@ def eval_markdown(result: dict) -> str:
     rule = "| " + " | ".join("---:" for _ in _COLUMNS) + " |"
 
     def cells(row):
-        return " | ".join(_fmt(row.get(key), digits) for key, _, digits in _COLUMNS)
+        # A rotationally symmetric object has no yaw to compare ('-', as in the means).
+        no_yaw = row.get("symmetry") == "continuous"
+        return " | ".join(_fmt(None if no_yaw and key == "rotation_error_deg" else row.get(key), digits) for key, _, digits in _COLUMNS)
 
     lines = ["# Evaluation", ""]
     if result.get("run_dir"):
