@@ -302,3 +302,34 @@ def test_colour_depth_size_mismatch(request, layout, damage, names):
     damage(root)
     with raises(DatasetError, *names):
         read_all(root)
+
+
+# intrinsics that do not match the image
+
+
+def set_intrinsic(root: pathlib.Path, name: str, r: int, c: int, value: float) -> None:
+    path = root / "intrinsic" / name
+    K4 = np.loadtxt(path)
+    K4[r, c] = value
+    path.write_text("\n".join(" ".join(repr(float(v)) for v in row) for row in K4))
+
+
+@pytest.mark.parametrize(
+    "layout, damage, names",
+    [
+        ("cube", lambda r: edit_json(r, lambda m: m.update(w=20)), ["must both be 20x12", "transforms.json"]),
+        # regression: a principal point outside the image (a camera of another image size) read silently
+        ("cube", lambda r: edit_json(r, lambda m: m.update(cx=80.0)), ["transforms.json", "principal point (79.5, 5.5) lies outside"]),
+        ("tum", lambda r: set_config(r, "Camera.cy", "-3.0"), ["config.yaml", "principal point (7.57, -3) lies outside the 16x12"]),
+        ("scannet", lambda r: set_intrinsic(r, "intrinsic_depth.txt", 0, 2, 31.5), ["intrinsic_depth.txt", "principal point (31.5, 5.5)"]),
+        # regression: CameraIntrinsics' own errors came out without the file
+        ("cube", lambda r: edit_json(r, lambda m: m.update(fl_y=0.0)), ["transforms.json", "focal lengths must be positive"]),
+        ("tum", lambda r: set_config(r, "Camera.height", "-12"), ["config.yaml", "image size must be positive"]),
+        ("scannet", lambda r: set_intrinsic(r, "intrinsic_depth.txt", 1, 1, -3.0), ["intrinsic_depth.txt", "expected a camera matrix"]),
+    ],
+)
+def test_intrinsics_that_do_not_match_the_image(request, layout, damage, names):
+    root = request.getfixturevalue(layout)
+    damage(root)
+    with raises(DatasetError, *names):
+        read_all(root)

@@ -156,7 +156,7 @@ class Sequence(abc.ABC):
         self.edge_crop = int(edge_crop)
         self._records = self._read_index()
         self._positions = self._select(len(self._records))
-        native = self._native_intrinsics()
+        native = self._checked_intrinsics()
         if not 0 <= self.edge_crop < min(native.width, native.height) // 2:
             raise InputValueError(f"edge_crop: {edge_crop} pixels does not fit a {native.width}x{native.height} image")
         self.native_intrinsics = native
@@ -215,6 +215,22 @@ class Sequence(abc.ABC):
         return f"{type(self).__name__}({str(self.root)!r}, {len(self)} frames, {self.intrinsics.width}x{self.intrinsics.height})"
 
     # --- shared steps -------------------------------------------------------------
+
+    def _checked_intrinsics(self) -> CameraIntrinsics:
+        """The native camera; an impossible one is a DatasetError naming the calibration file."""
+        try:
+            native = self._native_intrinsics()
+        except (InputValueError, InputTypeError) as error:
+            raise DatasetError(f"{self._calibration_source()}: {error}") from error
+        # A principal point outside the image is a calibration of another image
+        # size (a 640x480 camera with 320x240 images): every ray would be off.
+        k = native
+        if not (-0.5 <= k.cx <= k.width - 0.5 and -0.5 <= k.cy <= k.height - 0.5):
+            raise DatasetError(
+                f"{self._calibration_source()}: principal point ({k.cx:g}, {k.cy:g}) lies outside the {k.width}x{k.height} "
+                f"image (expected the camera of these images)"
+            )
+        return native
 
     def _select(self, n_frames: int) -> list[int]:
         start, stop = (None, None) if self.frame_range is None else self.frame_range
