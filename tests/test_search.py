@@ -357,8 +357,14 @@ def test_resumed_search_continues_exactly(tmp_path):
     assert key_set(read("whole")) == key_set(read("part"))
     assert resumed["chosen"]["key"] == whole["chosen"]["key"]
     # The resumed run evaluated only what the first part had not; a finished search evaluates nothing.
+    # (The cache also holds the default-architecture baseline, evaluated once, by the first part.)
     assert one_more["run"]["cache_before_run"] + one_more["run"]["evaluated_this_run"] + \
-        resumed["run"]["evaluated_this_run"] == whole["n_evaluations"]
+        resumed["run"]["evaluated_this_run"] == whole["n_evaluations"] + 1
+    assert not one_more["run"]["baseline_evaluated_this_run"] and whole["run"]["baseline_evaluated_this_run"]
+    versus = whole["versus_baseline"]["chamfer_mm"]
+    assert whole["baseline"]["values"] == space.default_values()
+    assert versus["change"] == (whole["chosen"]["chamfer_mm"] - versus["baseline"]) / versus["baseline"]
+    assert whole["baseline"]["key"] not in {r["key"] for r in whole["pareto"]}  # not a GA candidate
     assert again["run"]["evaluated_this_run"] == 0
 
 
@@ -372,10 +378,11 @@ def test_a_worker_that_dies_loses_only_its_evaluation(tmp_path):
     with cluster, Client(cluster) as client:
         summary = run_search(SearchSpace(), AnalyticEvaluator(die_once_at=str(marker)), tmp_path / "out",
                              population=4, generations=1, seed=0, client=client, log=lines.append)
-    # One worker process died mid-evaluation; Dask reran that evaluation on a live worker, and every
-    # candidate was recorded exactly once.
+    # One worker process died mid-evaluation (the baseline's, the first submitted); Dask reran that
+    # evaluation on a live worker, and the baseline and every candidate were recorded exactly once.
     assert marker.exists() and summary["n_evaluations"] == 4 and summary["run"]["evaluated_this_run"] == 4
-    assert sum(line.startswith("  evaluation") for line in lines) == 4
+    assert summary["baseline"] is not None
+    assert sum(line.startswith("  evaluation") for line in lines) == 5
 
 
 # ---- kill the CLI mid-generation and resume -------------------------------------------------------------

@@ -53,6 +53,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--shapes", default=None, help="a mesh folder (ShapeNet layout) instead of procedural shapes")
     group.add_argument("--n-rays", type=int, default=None, help="rays per training step")
     parser.add_argument("--knee", default="hyperbola", choices=["hyperbola", "chord"], help="how the knee is chosen")
+    parser.add_argument("--no-baseline", action="store_true",
+                        help="do not evaluate the default architecture for comparison")
+    group = parser.add_argument_group("then train the prior with the chosen architecture (prenom train-prior)")
+    group.add_argument("--train-prior", default=None, metavar="DIR",
+                       help="write <DIR>/<category>.safetensors trained with chosen_architecture.json")
+    group.add_argument("--prior-preset", default=None, choices=["paper", "cpu"],
+                       help="train-prior preset (default: paper for --preset paper, else cpu)")
+    group.add_argument("--prior-steps", default=None, choices=["full", "scaled"],
+                       help="N and q of the prior: the searched values in full, or scaled by --step-scale as in the "
+                            "evaluations (default: full for the paper prior preset, else scaled)")
     parser.add_argument("--quiet", action="store_true", help="no per-evaluation lines")
 
 
@@ -131,7 +141,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         summary = run_search(space, MetaLearningEvaluator(config, device=device), out, population=args.population,
                              generations=args.generations, seed=args.seed, client=client, resume=args.resume,
-                             category=category, knee_method=args.knee, command=command, log=log)
+                             category=category, knee_method=args.knee, baseline=not args.no_baseline,
+                             command=command, log=log)
     finally:
         if client is not None:
             client.close()
@@ -139,4 +150,24 @@ def run(args: argparse.Namespace) -> int:
             cluster.close()
     print(f"wrote {out}/pareto.json, pareto.png, chosen_architecture.json ({summary['n_evaluations']} evaluations, "
           f"Pareto set {len(summary['pareto'])}; {time.perf_counter() - start:.1f} s wall)", flush=True)
+    if args.train_prior:
+        _train_prior(args, category, out, command, config.step_scale)
     return 0
+
+
+def _train_prior(args, category: str, out: pathlib.Path, command: str, step_scale: float) -> None:
+    """``prenom train-prior --category C --config <out>/chosen_architecture.json``, in this process
+    (N and q scaled like the evaluations' when ``--prior-steps scaled``)."""
+    import json
+
+    from ..priors.training import run_config_for, train_prior
+    from ..search.evaluation import resolve_device, scaled_steps
+
+    preset = args.prior_preset or ("paper" if args.preset == "paper" else "cpu")
+    chosen = json.loads((out / "chosen_architecture.json").read_text())
+    if (args.prior_steps or ("full" if preset == "paper" else "scaled")) == "scaled":
+        chosen["reptile"] = {**chosen["reptile"], **{k: scaled_steps(chosen["reptile"][k], step_scale)
+                                                     for k in ("meta_steps", "inner_steps")}}
+    config = run_config_for(category, preset, chosen)
+    train_prior(config, args.train_prior, work_dir=out / "prior_run", device=resolve_device(args.device),
+                resume=args.resume, progress=not args.quiet, command=command)

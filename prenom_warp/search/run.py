@@ -45,7 +45,7 @@ import numpy as np
 from ..checkpoint import atomic_write_bytes, canonical_json
 from ..errors import InputValueError
 from .cache import ResultsCache, fingerprint_of
-from .knee import KNEE_METHODS, knee_point
+from .knee import KNEE_METHODS, knee_point, non_dominated
 from .problem import OBJECTIVES, ArchitectureProblem, CachedDaskRunner
 from .space import REPTILE_VARIABLES, SearchSpace
 
@@ -223,13 +223,12 @@ def _restore(algorithm, problem, state: dict) -> None:
     algorithm.n_iter = int(state["n_iter"])
 
 
-def _front_summary(cache: ResultsCache) -> dict:
-    records = cache.records()
+def _front_summary(cache: ResultsCache, baseline_key: Optional[str]) -> dict:
+    records = [r for r in cache.records() if r["key"] != baseline_key]
     if not records:
         return {"front_size": 0}
     F = np.array([r["F"] for r in records])
-    knee = knee_point(F)
-    return {"front_size": len(knee.pareto), "best_chamfer_mm": float(F[:, 0].min()),
+    return {"front_size": len(non_dominated(F)), "best_chamfer_mm": float(F[:, 0].min()),
             "best_ms_per_iteration": float(F[:, 1].min())}
 
 
@@ -248,6 +247,7 @@ def run_search(
     resume: bool = False,
     category: Optional[str] = None,
     knee_method: str = "hyperbola",
+    baseline: bool = True,
     command: Optional[str] = None,
     log: Callable = print,
 ) -> dict:
@@ -266,6 +266,10 @@ def run_search(
             state or cache is an error (nothing is overwritten).
         category: recorded in the results (chosen_architecture.json needs it).
         knee_method: see :func:`~prenom_warp.search.knee.knee_point`.
+        baseline: also evaluate the default architecture
+            (:meth:`SearchSpace.default_values`, when it lies in the space) and
+            compare the chosen one with it; it is not a GA candidate and not
+            part of the Pareto set.
         command: the command line recorded in pareto.json.
         log: one-line messages.
 
@@ -298,6 +302,9 @@ def run_search(
     algorithm = _algorithm(population)
     algorithm.setup(problem, termination=("n_gen", generations), seed=int(seed), verbose=False)
     history = list(state["history"]) if state else []
+    baseline_key = _evaluate_baseline(space, problem, runner, log) if baseline else None
+    baseline_evaluated = runner.n_submitted
+    runner.n_submitted = runner.n_cached = 0  # from here on, the GA's own counts
     if state:
         _restore(algorithm, problem, state)
         log(f"resuming after generation {state['generations_done']} of {generations} "
@@ -308,16 +315,32 @@ def run_search(
         algorithm.next()
         history.append({"generation": generation, "evaluated": runner.n_submitted - submitted,
                         "from_cache": runner.n_cached - cached, "seconds": time.perf_counter() - start,
-                        "evaluations_total": len(cache), **_front_summary(cache)})
+                        "evaluations_total": len(cache) - (baseline_key is not None),
+                        **_front_summary(cache, baseline_key)})
         atomic_write_bytes(state_path, canonical_json(_state_document(algorithm, settings, history)).encode("ascii"))
         h = history[-1]
         log(f"generation {generation}/{generations}: {h['evaluated']} evaluated, {h['from_cache']} from the cache, "
             f"{h['seconds']:.1f} s; Pareto set {h['front_size']} of {h['evaluations_total']}")
     run = {"population": population, "generations": generations, "seed": int(seed), "category": category,
            "evaluated_this_run": runner.n_submitted, "from_cache_this_run": runner.n_cached,
+           "baseline_evaluated_this_run": bool(baseline_evaluated),
            "cache_before_run": n_before, "wall_seconds_this_run": time.perf_counter() - wall_start,
-           "history": history, "command": command}
+           "history": history, "command": command, "baseline_key": baseline_key}
     return write_results(out_dir, cache.records(), space, run, knee_method=knee_method, log=log)
+
+
+def _evaluate_baseline(space: SearchSpace, problem, runner, log) -> Optional[str]:
+    """Evaluate the default architecture through the runner (and its cache); its key, or None."""
+    values = space.default_values()
+    if not space.contains(values):
+        log("baseline: the default architecture lies outside this search space; no comparison")
+        return None
+    x = {name: values[name] for name in space.free_variables}
+    runner(problem.elementwise_func(problem, (), {}), [x])
+    key = runner.cache.key(space.decode(x).values)
+    record = runner.cache.get(key)
+    log(f"baseline (default architecture): CD {record['chamfer_mm']:.3f} mm, {record['ms_per_iteration']:.2f} ms/it")
+    return key
 
 
 def _check_resume(state_path: pathlib.Path, cache_path: pathlib.Path, settings: dict, resume: bool) -> Optional[dict]:
@@ -366,6 +389,10 @@ def write_results(out_dir, records: list, space: SearchSpace, run: dict, *, knee
     if not records:
         raise InputValueError("the search has no finished evaluation")
     out_dir = pathlib.Path(out_dir)
+    baseline = next((r for r in records if r["key"] == run.get("baseline_key")), None)
+    records = [r for r in records if r is not baseline]
+    if not records:
+        raise InputValueError("the search has no finished evaluation of a GA candidate")
     F = np.array([r["F"] for r in records], dtype=np.float64)
     knee = knee_point(F, method=knee_method)
     chosen = records[knee.index]
@@ -382,6 +409,8 @@ def write_results(out_dir, records: list, space: SearchSpace, run: dict, *, knee
         "space": space.to_dict(),
         "knee": {**knee.to_dict(), "key": chosen["key"], "pareto_position": int(list(knee.pareto).index(knee.index))},
         "chosen": chosen,
+        "baseline": baseline,
+        "versus_baseline": _comparison(chosen, baseline),
         "pareto": pareto,
     }
     atomic_write_bytes(out_dir / PARETO_NAME, json.dumps({**document, "all_evaluations": records}, indent=1).encode())
@@ -392,7 +421,24 @@ def write_results(out_dir, records: list, space: SearchSpace, run: dict, *, knee
     c = chosen
     log(f"chosen architecture (knee, {knee.method}): CD {c['chamfer_mm']:.3f} mm, {c['ms_per_iteration']:.2f} ms/it -> "
         f"{out_dir / CHOSEN_NAME}")
+    versus = document["versus_baseline"]
+    if versus:
+        labels = {"chamfer_mm": "CD", "ms_per_iteration": "time per iteration", "n_parameters": "parameters"}
+        log("versus the default architecture: " + ", ".join(
+            f"{labels[name]} {100 * change['change']:+.1f}%" for name, change in versus.items()))
     return document
+
+
+def _comparison(chosen: dict, baseline: Optional[dict]) -> Optional[dict]:
+    """Relative change of each objective (and the parameter count) from the baseline to the chosen one."""
+    if baseline is None:
+        return None
+    out = {}
+    for name in (*OBJECTIVES, "n_parameters"):
+        if name in chosen and name in baseline and baseline[name]:
+            out[name] = {"baseline": baseline[name], "chosen": chosen[name],
+                         "change": (chosen[name] - baseline[name]) / baseline[name]}
+    return out
 
 
 def _git_commit() -> str:

@@ -254,6 +254,21 @@ class SearchSpace:
         values = {name: (arch[name] if name in ARCHITECTURE_VARIABLES else meta[name]) for name in VARIABLES}
         return {name: v for name, v in self.decode(values).values.items() if name in self.free_variables}
 
+    def default_values(self) -> dict:
+        """The eleven values of the project's defaults: NeRFArchitecture() (the paper's default
+        architecture for objects without a prior) and ReptileConfig() (the medians of the
+        authors' final settings) -- the baseline a searched architecture is compared with."""
+        arch, meta = NeRFArchitecture().to_dict(), ReptileConfig().to_dict()
+        return {name: (arch[name] if name in ARCHITECTURE_VARIABLES else meta[name]) for name in VARIABLES}
+
+    def contains(self, values: Mapping) -> bool:
+        """Whether ``values`` (a dict of the eleven variables) lies in the space."""
+        try:
+            self.decode(values)
+        except (InputValueError, InputTypeError):
+            return False
+        return True
+
     def _architecture(self, values: dict) -> NeRFArchitecture:
         return NeRFArchitecture(**dict(self.fixed_architecture), **{k: values[k] for k in ARCHITECTURE_VARIABLES})
 
