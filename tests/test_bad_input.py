@@ -333,3 +333,72 @@ def test_intrinsics_that_do_not_match_the_image(request, layout, damage, names):
     damage(root)
     with raises(DatasetError, *names):
         read_all(root)
+
+
+# missing keys and wrong types in transforms.json
+
+
+def _set(path: tuple, value):
+    def edit(meta):
+        for key in path[:-1]:
+            meta = meta[key]
+        meta[path[-1]] = value
+
+    return edit
+
+
+def _drop(path: tuple):
+    def edit(meta):
+        for key in path[:-1]:
+            meta = meta[key]
+        del meta[path[-1]]
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    "edit, names",
+    [
+        (_drop(("fl_x",)), ["missing keys ['fl_x']"]),
+        (_drop(("frames", 1, "depth_path")), ["frames[1] has no 'depth_path'"]),
+        (_drop(("objects", 0, "X_WO")), ["object 'cup': missing key 'X_WO'"]),
+        (_drop(("objects", 0, "instance_id")), ["object 'cup': missing key 'instance_id'"]),
+        # regression: each of these raised TypeError, ValueError or OverflowError
+        (lambda m: (m.clear(), m.update({"a": 1})), ["missing keys"]),
+        (_set(("fl_x",), "150"), ["fl_x: expected a number, got '150'"]),
+        (_set(("cy",), None), ["cy: expected a number, got None"]),
+        (_set(("w",), 16.5), ["w: expected an integer, got 16.5"]),
+        (_set(("h",), [12]), ["h: expected a number"]),
+        (_set(("integer_depth_scale",), True), ["integer_depth_scale: expected a number, got True"]),
+        (_set(("integer_depth_scale",), 10**400), ["integer_depth_scale: expected a finite number"]),
+        (_set(("integer_depth_scale",), "0.00005"), ["integer_depth_scale: expected a number"]),
+        (_set(("frames",), {"0": {}}), ["frames: expected a list"]),
+        (_set(("frames", 0), "images/1"), ["frames[0]: expected an object"]),
+        (_set(("frames", 0, "file_path"), 5), ["frames[0].file_path: expected a string, got 5"]),
+        (_set(("frames", 1, "transform_matrix"), "identity"), ["frames[1].transform_matrix: expected a 4x4 array"]),
+        (_set(("frames", 1, "transform_matrix"), [[1.0, 0.0], [0.0]]), ["frames[1].transform_matrix: expected a 4x4 array"]),
+        (_set(("frames", 1, "transform_matrix"), np.eye(4)[:3].tolist()), ["frames[1].transform_matrix: expected a 4x4 array"]),
+        (_set(("frames", 0, "transform_matrix", 2, 1), np.nan), ["frames[0].transform_matrix: expected a 4x4 array of finite"]),
+        (_set(("objects",), "cup"), ["objects: expected a list"]),
+        (_set(("objects", 0), 5), ["objects[0]: expected an object"]),
+        (_set(("objects", 0, "X_WO"), [[1.0, 0.0, 0.0, 0.0]] * 3 + [[0.0]]), ["objects[0].X_WO: expected a 4x4 array"]),
+        (_set(("objects", 0, "instance_id"), "150"), ["objects[0].instance_id: expected a number"]),
+        (_set(("objects", 0, "size"), ["a", 1, 2]), ["objects[0].size: expected a 3 array"]),
+        (_set(("objects", 0, "bound_box"), [[0, 0, 0]]), ["objects[0].bound_box: expected a 2x3 array"]),
+        (_set(("objects", 0, "mesh"), 5), ["objects[0].mesh: expected a string"]),
+        (_set(("objects", 0, "category"), ["mug"]), ["objects[0].category: expected a string"]),
+    ],
+)
+@pytest.mark.filterwarnings("ignore::prenom_warp.datasets.DatasetWarning")  # without instance_id: 'has no label'
+def test_missing_keys_and_wrong_types_in_transforms_json(cube, edit, names):
+    edit_json(cube, edit)
+    with raises(DatasetError, "transforms.json", *names):
+        read_all(cube)
+
+
+@pytest.mark.parametrize("text", ["", "[1, 2]", "null", '{"frames": [', "\ufeff{}"])
+def test_transforms_json_that_is_no_json_object(cube, text):
+    # Regression: a top-level list or number raised TypeError ('argument of type ... is not iterable').
+    (cube / "transforms.json").write_text(text)
+    with raises(DatasetError, "transforms.json"):
+        read_all(cube)

@@ -22,6 +22,7 @@ Conversions applied once on load:
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 import warnings
 from dataclasses import dataclass
@@ -104,34 +105,41 @@ class CubeDioramaSequence(Sequence):
             meta = json.loads(path.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as error:
             raise DatasetError(f"{path}: not valid JSON ({error})") from error
+        if not isinstance(meta, dict):
+            raise DatasetError(f"{path}: expected a JSON object with the camera and frames[], got {_short(meta)}")
         missing = [k for k in ("fl_x", "fl_y", "cx", "cy", "w", "h", "integer_depth_scale", "frames") if k not in meta]
         if missing:
             raise DatasetError(f"{path}: missing keys {missing} (expected an instant-ngp transforms.json with depth)")
         self._meta = meta
-        self.depth_scale = float(meta["integer_depth_scale"])
+        self.depth_scale = _json_number(meta["integer_depth_scale"], f"{path} integer_depth_scale")
         if not self.depth_scale > 0:
             raise DatasetError(f"{path}: integer_depth_scale must be positive, got {self.depth_scale}")
-        self.objects = list(meta.get("objects", []))
-        return [self._frame_files(i, entry, path) for i, entry in enumerate(meta["frames"])]
+        objects = _json_list(meta.get("objects", []), f"{path} objects")
+        self.objects = [_checked_object(obj, f"{path} objects[{k}]") for k, obj in enumerate(objects)]
+        return [self._frame_files(i, entry, path) for i, entry in enumerate(_json_list(meta["frames"], f"{path} frames"))]
 
     def _frame_files(self, i: int, entry: dict, path: pathlib.Path) -> _FrameFiles:
+        if not isinstance(entry, dict):
+            raise DatasetError(f"{path} frames[{i}]: expected an object with file_path, depth_path, transform_matrix, got {_short(entry)}")
         for key in ("file_path", "depth_path", "transform_matrix"):
             if key not in entry:
                 raise DatasetError(f"{path}: frames[{i}] has no {key!r}")
-        stem = self.root / entry["file_path"]
+        stem = self.root / _json_str(entry["file_path"], f"{path} frames[{i}].file_path")
         rgb = stem if stem.suffix == ".png" else stem.with_name(stem.name + ".png")
         instance = rgb.with_name(rgb.name[: -len(".png")] + ".instance.png")
-        T_gl = np.asarray(entry["transform_matrix"], dtype=np.float64)
-        T = rigid_pose(T_gl, f"{path} frames[{i}].transform_matrix", "camera pose")
-        return _FrameFiles(rgb, self.root / entry["depth_path"], instance, T @ GL_TO_CV, i)
+        where = f"{path} frames[{i}].transform_matrix"
+        T = rigid_pose(_json_array(entry["transform_matrix"], (4, 4), where), where, "camera pose")
+        depth = self.root / _json_str(entry["depth_path"], f"{path} frames[{i}].depth_path")
+        return _FrameFiles(rgb, depth, instance, T @ GL_TO_CV, i)
 
     def _calibration_source(self) -> str:
         return str(self.root / "transforms.json")
 
     def _native_intrinsics(self) -> CameraIntrinsics:
-        m = self._meta
+        m, where = self._meta, self.root / "transforms.json"
+        fx, fy, cx, cy = (_json_number(m[key], f"{where} {key}") for key in ("fl_x", "fl_y", "cx", "cy"))
         # instant-ngp's principal point counts pixel centres at u + 0.5; ours at u.
-        return CameraIntrinsics(float(m["fl_x"]), float(m["fl_y"]), float(m["cx"]) - 0.5, float(m["cy"]) - 0.5, int(m["w"]), int(m["h"]))
+        return CameraIntrinsics(fx, fy, cx - 0.5, cy - 0.5, _json_int(m["w"], f"{where} w"), _json_int(m["h"], f"{where} h"))
 
     # --- frames ---------------------------------------------------------------------
 
@@ -153,6 +161,10 @@ class CubeDioramaSequence(Sequence):
     # --- ground truth ---------------------------------------------------------------
 
     def _read_annotations(self) -> list[ObjectAnnotation]:
+        for obj in self.objects:
+            for key in ("name", "X_WO", "instance_id"):
+                if key not in obj:
+                    raise DatasetError(f"{self.root / 'transforms.json'} object {obj.get('name')!r}: missing key {key!r}")
         need_fusion = [o for o in self.objects if "size" not in o]
         fused = self._fuse_objects([int(o["instance_id"]) for o in need_fusion]) if need_fusion else {}
         annotations = []
@@ -174,9 +186,6 @@ class CubeDioramaSequence(Sequence):
 
     def _annotation(self, obj: dict, fused: dict[int, np.ndarray]) -> Optional[ObjectAnnotation]:
         where = f"{self.root / 'transforms.json'} object {obj.get('name')!r}"
-        for key in ("name", "X_WO", "instance_id"):
-            if key not in obj:
-                raise DatasetError(f"{where}: missing key {key!r}")
         category = obj.get("category") or self.label_map(obj["name"])
         if category is None:
             return None
@@ -261,3 +270,85 @@ def _check_inside(T: np.ndarray, size: np.ndarray, bound_box: np.ndarray, where:
     excess = max((bound_box[0] - corners).max(), (corners - bound_box[1]).max())
     if excess > _BOUND_BOX_TOLERANCE:
         warnings.warn(f"{where}: the ground-truth box sticks {excess * 1000:.1f} mm out of bound_box", DatasetWarning, stacklevel=4)
+
+
+# --- transforms.json values -----------------------------------------------------------
+# json.loads gives any JSON type anywhere; each value is checked before use so that a
+# string, null or nested list is a DatasetError naming the key, not a TypeError.
+
+# The types of the optional keys of objects[] that are checked when present.
+_OBJECT_KEYS = {"name": "string", "category": "string", "mesh": "string", "instance_id": "integer", "X_WO": (4, 4),
+                "bound_box": (2, 3), "size": (3,)}  # fmt: skip
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _json_number(value, where: str) -> float:
+    """A finite JSON number; a bool (JSON true) is not one."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise DatasetError(f"{where}: expected a number, got {_short(value)}")
+    try:
+        number = float(value)
+    except OverflowError:  # an integer beyond float range
+        number = math.inf
+    if not math.isfinite(number):
+        raise DatasetError(f"{where}: expected a finite number, got {_short(value)}")
+    return number
+
+
+def _json_int(value, where: str) -> int:
+    number = _json_number(value, where)
+    if number != int(number):
+        raise DatasetError(f"{where}: expected an integer, got {_short(value)}")
+    return int(number)
+
+
+def _json_str(value, where: str) -> str:
+    if not isinstance(value, str):
+        raise DatasetError(f"{where}: expected a string, got {_short(value)}")
+    return value
+
+
+def _json_list(value, where: str) -> list:
+    if not isinstance(value, list):
+        raise DatasetError(f"{where}: expected a list, got {_short(value)}")
+    return value
+
+
+def _is_numbers(value) -> bool:
+    if isinstance(value, list):
+        return all(_is_numbers(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _json_array(value, shape: tuple[int, ...], where: str) -> np.ndarray:
+    """A finite float64 array of ``shape`` from nested JSON lists of numbers."""
+    expected = f"a {'x'.join(map(str, shape))} array of finite numbers"
+    if not _is_numbers(value):
+        raise DatasetError(f"{where}: expected {expected}, got {_short(value)}")
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (ValueError, OverflowError):  # ragged lists, integers beyond float range
+        raise DatasetError(f"{where}: expected {expected}, got {_short(value)}") from None
+    if array.shape != shape or not np.all(np.isfinite(array)):
+        raise DatasetError(f"{where}: expected {expected}, got {_short(value)}")
+    return array
+
+
+def _checked_object(obj, where: str) -> dict:
+    """An objects[] entry whose present keys have the documented types (presence is checked later)."""
+    if not isinstance(obj, dict):
+        raise DatasetError(f"{where}: expected an object with name, X_WO, instance_id, got {_short(obj)}")
+    for key, kind in _OBJECT_KEYS.items():
+        if key not in obj:
+            continue
+        if kind == "string":
+            _json_str(obj[key], f"{where}.{key}")
+        elif kind == "integer":
+            _json_int(obj[key], f"{where}.{key}")
+        else:
+            _json_array(obj[key], kind, f"{where}.{key}")
+    return obj
