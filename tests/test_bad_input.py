@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 import pytest
 
-from prenom_warp.datasets import detect_format, open_sequence
+from prenom_warp.datasets import DatasetWarning, detect_format, open_sequence
 from prenom_warp.errors import DatasetError, InputTypeError, InputValueError, PrenomError
 from prenom_warp.frames import CameraIntrinsics, Detection, RGBDFrame, check_rigid_transform
 
@@ -402,3 +402,13 @@ def test_transforms_json_that_is_no_json_object(cube, text):
     (cube / "transforms.json").write_text(text)
     with raises(DatasetError, "transforms.json"):
         read_all(cube)
+
+
+def test_fused_annotation_of_a_sparse_object_is_skipped_with_a_warning(cube):
+    # Regression: at 16x12 px each fused point of the box is isolated (a pixel
+    # covers ~4 cm); fit_box then had no points and raised InputValueError
+    # 'robust_bounds: no points', which names no file.
+    edit_json(cube, _drop(("objects", 0, "size")))
+    with pytest.warns(DatasetWarning, match=r"transforms.json object 'cup': instance 150 has 0 fused points with neighbours"):
+        _, frames, annotations = read_all(cube)
+    assert annotations == [] and all(f.detections for f in frames)

@@ -46,6 +46,8 @@ GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 # warning: the depth PNG quantises at 0.05 mm and bound_box is float32, so
 # 5 mm only flags a wrong frame, id or convention, not noise.
 _BOUND_BOX_TOLERANCE = 0.005
+# Fused points with fewer neighbours within 3 voxels are flying pixels (fusion.fit_box's default).
+_MIN_NEIGHBORS = 3
 
 
 @dataclass(frozen=True)
@@ -199,12 +201,17 @@ class CubeDioramaSequence(Sequence):
         if "size" in obj:
             T, size = _explicit_box(frame, np.asarray(obj["size"], dtype=np.float64), bound_box, where)
         else:
-            points = fused[int(obj["instance_id"])]
+            # Isolated points are removed before counting: in small images an
+            # object's points can all be isolated, and fit_box would get none.
+            points = fusion.remove_isolated(fused[int(obj["instance_id"])], 3 * self.voxel_size, _MIN_NEIGHBORS)
             if len(points) < 10:
-                message = f"{where}: instance {obj['instance_id']} is not visible in the frames; no ground truth box"
+                message = (
+                    f"{where}: instance {obj['instance_id']} has {len(points)} fused points with neighbours "
+                    f"(not visible in the frames, or too few pixels); no ground truth box"
+                )
                 warnings.warn(message, DatasetWarning, stacklevel=3)
                 return None
-            T, size = fusion.fit_box(points, frame, tail=self.size_tail, isolated_radius=3 * self.voxel_size)
+            T, size = fusion.fit_box(points, frame, tail=self.size_tail, isolated_radius=None)
         if bound_box is not None:
             _check_inside(T, size, bound_box, where)
         mesh = obj.get("mesh")
