@@ -14,7 +14,6 @@ import pathlib
 import sys
 import time
 
-import numpy as np
 
 from ..errors import InputValueError
 
@@ -119,33 +118,24 @@ def _source_label(sequence, category: str) -> str:
 def evaluate(objects, annotations) -> list[dict]:
     """Pose and size errors of mapped objects against ground truth of the same category.
 
-    Objects are paired with annotations of their category by the Hungarian
-    assignment on centre distance. The yaw is compared modulo the
-    category's symmetry when the object was canonicalised by a prior, and
-    modulo 90 degrees (a box's own symmetry) when its yaw only comes from the
-    coarse state; rotationally symmetric categories ignore yaw.
+    Pairing and yaw symmetry are those of ``prenom eval``
+    (:func:`prenom_warp.evaluation.match_objects` and
+    :func:`~prenom_warp.evaluation.yaw_symmetry`): the Hungarian assignment on
+    centre distance per category; yaw modulo the category's symmetry when a
+    prior canonicalised the object, modulo 90 degrees (a box's own symmetry)
+    when it only comes from the coarse state.
     """
-    from scipy.optimize import linear_sum_assignment
-
+    from ..evaluation import match_objects, yaw_symmetry
     from ..metrics import pose_errors
 
+    records = [{"category": o.category, "T_world_object": o.state.T_world_object} for o in objects]
     rows = []
-    for category in sorted({o.category for o in objects}):
-        mine = [o for o in objects if o.category == category]
-        theirs = [a for a in annotations if a.category == category]
-        if not theirs:
-            continue
-        cost = np.array([[np.linalg.norm(o.state.T_world_object[:3, 3] - a.T_world_object[:3, 3]) for a in theirs] for o in mine])
-        for i, j in zip(*linear_sum_assignment(cost)):
-            obj, ann = mine[i], theirs[j]
-            if obj.info.get("symmetric"):
-                symmetry = "continuous"
-            elif obj.info.get("canonicalisation", {}).get("yaw_search"):
-                symmetry = "none"
-            else:
-                symmetry = "rot4"
-            errors = pose_errors(obj.state.T_world_object, obj.state.size, ann.T_world_object, ann.size, symmetry)
-            rows.append(dict(id=obj.id, category=category, annotation=ann.name, symmetry=symmetry, **errors))
+    for i, j in match_objects(records, annotations):
+        obj, ann = objects[i], annotations[j]
+        canonicalised = bool(obj.info.get("canonicalisation", {}).get("yaw_search"))
+        symmetry = "continuous" if obj.info.get("symmetric") else yaw_symmetry(obj.category, canonicalised)
+        errors = pose_errors(obj.state.T_world_object, obj.state.size, ann.T_world_object, ann.size, symmetry)
+        rows.append(dict(id=obj.id, category=obj.category, annotation=ann.name, symmetry=symmetry, **errors))
     return rows
 
 
