@@ -385,6 +385,24 @@ def test_a_worker_that_dies_loses_only_its_evaluation(tmp_path):
     assert sum(line.startswith("  evaluation") for line in lines) == 5
 
 
+def test_local_cluster_pins_one_worker_per_gpu(monkeypatch):
+    from distributed import Client
+
+    from prenom_warp.search import run as search_run
+
+    # Pretend two GPUs are visible (ids 3 and 5 of the machine): only the pinning is under test here.
+    monkeypatch.setattr(search_run, "_visible_gpus", lambda: ["3", "5"])
+    assert search_run._worker_gpus("cuda") == ["3", "5"] and search_run._worker_gpus("cuda:1") == ["5"]
+    assert search_run._worker_gpus("cpu") == [] and search_run.worker_device("auto") == "cuda"
+    assert search_run.worker_device("cuda:1", processes=False) == "cuda:1"
+    with pytest.raises(InputValueError):
+        search_run._worker_gpus("cuda:2")
+    cluster, description = search_run.start_local_cluster(device="cuda")  # default: one worker per GPU
+    with cluster, Client(cluster) as client:
+        seen = client.run(lambda: os.environ.get("CUDA_VISIBLE_DEVICES"))
+    assert sorted(seen.values()) == ["3", "5"] and "GPUs 3,5" in description
+
+
 # ---- kill the CLI mid-generation and resume -------------------------------------------------------------
 
 
@@ -439,6 +457,16 @@ def test_killed_search_resumes_without_redoing_finished_evaluations(tmp_path):
     assert result["run"]["evaluated_this_run"] == len(after) - len(before)
     assert result["run"]["from_cache_this_run"] >= len(before) - state["n_eval"]
     assert json.loads((out / "search_state.json").read_text())["generations_done"] == 2
+    # A resume with other settings is refused at once (exit 2, one line naming the difference).
+    refused = subprocess.run(_cli(out, space, "--resume", "--seed", "2"), env=_env(), capture_output=True, text=True,
+                             timeout=120)
+    assert refused.returncode == 2 and "seed" in refused.stderr and "Traceback" not in refused.stderr
+
+
+def test_import_loads_neither_dask_nor_the_ga():
+    code = ("import sys, prenom_warp.search, prenom_warp.commands.search_arch; "
+            "assert not {'distributed', 'dask', 'pymoo.core.mixed', 'open3d'} & set(sys.modules), sys.modules.keys()")
+    subprocess.run([sys.executable, "-c", code], env=_env(), check=True, timeout=120)
 
 
 def test_results_cache_refuses_other_settings(tmp_path):

@@ -124,7 +124,7 @@ def _client(args):
 
 def run(args: argparse.Namespace) -> int:
     from ..search import EvaluationConfig, MetaLearningEvaluator, SearchSpace
-    from ..search.run import run_search
+    from ..search.run import check_search, run_search
     from ..shapes import category_spec
 
     category = category_spec(args.category).name
@@ -133,6 +133,9 @@ def run(args: argparse.Namespace) -> int:
     out = pathlib.Path(args.out) if args.out else pathlib.Path("arch_search") / category
     command = shlex.join(["prenom", *sys.argv[1:]]) if pathlib.Path(sys.argv[0]).name == "prenom" else shlex.join(sys.argv)
     start = time.perf_counter()
+    # A user mistake (an existing search without --resume, other settings) fails before any worker starts.
+    check_search(space, MetaLearningEvaluator(config), out, population=args.population, generations=args.generations,
+                 seed=args.seed, resume=args.resume, category=category, knee_method=args.knee)
     client, cluster, device, where = _client(args)
     log = (lambda line: None if line.startswith("  evaluation") else print(line, flush=True)) if args.quiet \
         else (lambda line: print(line, flush=True))

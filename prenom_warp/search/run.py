@@ -49,7 +49,7 @@ from .knee import KNEE_METHODS, knee_point, non_dominated
 from .problem import OBJECTIVES, ArchitectureProblem, CachedDaskRunner
 from .space import REPTILE_VARIABLES, SearchSpace
 
-__all__ = ["run_search", "start_local_cluster", "worker_device", "write_results", "chosen_config", "load_state", "STATE_NAME", "CACHE_NAME",
+__all__ = ["run_search", "check_search", "start_local_cluster", "worker_device", "write_results", "chosen_config", "load_state", "STATE_NAME", "CACHE_NAME",
            "PARETO_NAME", "PLOT_NAME", "CHOSEN_NAME"]
 
 STATE_FORMAT = "prenom_warp.search.state"
@@ -276,22 +276,11 @@ def run_search(
     Returns:
         The summary written to pareto.json (without the full records).
     """
-    for name, value in (("population", population), ("generations", generations)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise InputValueError(f"{name}: expected an integer >= 1, got {value!r}")
-    if population < 2:
-        raise InputValueError("population: the GA needs at least 2 candidates to mate")
-    if knee_method not in KNEE_METHODS:
-        raise InputValueError(f"knee_method: expected one of {KNEE_METHODS}, got {knee_method!r}")
-    describe = getattr(evaluator, "describe", None)
-    evaluator_settings = describe() if callable(describe) else {"kind": type(evaluator).__qualname__}
+    state, settings, fingerprint = check_search(space, evaluator, out_dir, population=population,
+                                                generations=generations, seed=seed, resume=resume,
+                                                category=category, knee_method=knee_method)
     out_dir = pathlib.Path(out_dir)
     state_path, cache_path = out_dir / STATE_NAME, out_dir / CACHE_NAME
-    # Everything but the variables that decides a result: the cache key's fingerprint.
-    fingerprint = fingerprint_of({"evaluator": evaluator_settings, "fixed_architecture": dict(space.fixed_architecture)})
-    settings = {"space": space.to_dict(), "evaluator": evaluator_settings, "population": population,
-                "seed": int(seed), "category": category}
-    state = _check_resume(state_path, cache_path, settings, resume)
 
     wall_start = time.perf_counter()
     cache = ResultsCache(cache_path, fingerprint)
@@ -327,6 +316,36 @@ def run_search(
            "cache_before_run": n_before, "wall_seconds_this_run": time.perf_counter() - wall_start,
            "history": history, "command": command, "baseline_key": baseline_key}
     return write_results(out_dir, cache.records(), space, run, knee_method=knee_method, log=log)
+
+
+def check_search(space: SearchSpace, evaluator: Callable, out_dir, *, population: int, generations: int, seed: int,
+                 resume: bool, category: Optional[str], knee_method: str = "hyperbola") -> tuple:
+    """Validate a search's arguments and its output folder before any worker starts.
+
+    Returns:
+        (state to resume or None, the settings a resume must match, the cache fingerprint).
+
+    Raises:
+        InputValueError: bad P or M, an existing search without ``resume``, a
+            resume with other settings, an unreadable state or cache.
+    """
+    for name, value in (("population", population), ("generations", generations)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise InputValueError(f"{name}: expected an integer >= 1, got {value!r}")
+    if population < 2:
+        raise InputValueError("population: the GA needs at least 2 candidates to mate")
+    if knee_method not in KNEE_METHODS:
+        raise InputValueError(f"knee_method: expected one of {KNEE_METHODS}, got {knee_method!r}")
+    describe = getattr(evaluator, "describe", None)
+    evaluator_settings = describe() if callable(describe) else {"kind": type(evaluator).__qualname__}
+    out_dir = pathlib.Path(out_dir)
+    # Everything but the variables that decides a result: the cache key's fingerprint.
+    fingerprint = fingerprint_of({"evaluator": evaluator_settings, "fixed_architecture": dict(space.fixed_architecture)})
+    settings = {"space": space.to_dict(), "evaluator": evaluator_settings, "population": population,
+                "seed": int(seed), "category": category}
+    state = _check_resume(out_dir / STATE_NAME, out_dir / CACHE_NAME, settings, resume)
+    ResultsCache(out_dir / CACHE_NAME, fingerprint)  # refuses a cache of other settings now, not later
+    return state, settings, fingerprint
 
 
 def _evaluate_baseline(space: SearchSpace, problem, runner, log) -> Optional[str]:
