@@ -412,3 +412,30 @@ def test_fused_annotation_of_a_sparse_object_is_skipped_with_a_warning(cube):
     with pytest.warns(DatasetWarning, match=r"transforms.json object 'cup': instance 150 has 0 fused points with neighbours"):
         _, frames, annotations = read_all(cube)
     assert annotations == [] and all(f.detections for f in frames)
+
+
+@pytest.mark.parametrize(
+    "damage, names",
+    [
+        # regression: a colour image of another resolution than intrinsic_color.txt was
+        # resampled into the depth camera silently (misplaced, its border replicated)
+        (lambda r: _resized(r / "color/1.jpg", (16, 12)), ["color/1.jpg", "16x12 colour image does not match", "intrinsic_color.txt"]),
+        (lambda r: _resized(r / "color/0.jpg", (22, 25)), ["color/0.jpg", "22x25 colour image does not match", "49% of its size"]),
+        # regression: a skew was dropped silently (CameraIntrinsics has none)
+        (lambda r: set_intrinsic(r, "intrinsic_depth.txt", 0, 1, 0.5), ["intrinsic_depth.txt", "expected a camera matrix [[fx, 0, cx]"]),
+        (lambda r: set_intrinsic(r, "intrinsic_color.txt", 1, 0, -2.0), ["intrinsic_color.txt", "expected a camera matrix"]),
+    ],
+)
+def test_scannet_colour_camera_that_does_not_match_the_colour_image(scannet, damage, names):
+    damage(scannet)
+    with raises(DatasetError, *names):
+        read_all(scannet)
+
+
+def test_scannet_colour_of_about_the_right_size_reads(scannet):
+    # One pixel wider than intrinsic_color.txt's image: read. (A larger colour
+    # image whose top-left part covers the depth view cannot be told from a
+    # wide colour camera: the export does not record the colour size.)
+    _resized(scannet / "color/0.jpg", (34, 25))
+    _, frames, _ = read_all(scannet)
+    assert frames[0].rgb.shape == (10, 14, 3)

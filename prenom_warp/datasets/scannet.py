@@ -52,6 +52,13 @@ LABEL_TSV_NAME = "scannetv2-labels.combined.tsv"
 MILLIMETRE = 1e-3
 # The SensReader export keeps no timestamps; ScanNet's sensor streams at 30 Hz.
 SCANNET_FPS = 30.0
+# How far the depth camera's view may reach beyond the colour image, as a
+# fraction of the colour image's size. ScanNet's two cameras see the same field
+# of view to within a pixel; a colour image of another resolution than the one
+# intrinsic_color.txt describes misses by far more (half or double size: > 50 %).
+COLOUR_COVERAGE_MARGIN = 0.05
+# Largest skew (pixels) printed in an intrinsic file that still reads as 0.
+_MAX_SKEW = 1e-3
 
 
 @dataclass(frozen=True)
@@ -174,7 +181,9 @@ class ScanNetSequence(Sequence):
         path = self.root / "intrinsic" / name
         K4 = read_matrix(path, (4, 4), "a 4x4 intrinsic matrix")
         K = K4[:3, :3]
-        if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1])):
+        # Skew must be 0: CameraIntrinsics cannot hold it, and dropping it would shift every ray.
+        skewed = abs(K[0, 1]) > _MAX_SKEW or abs(K[1, 0]) > _MAX_SKEW
+        if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1])) or skewed:
             raise DatasetError(f"{path}: expected a camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
         return K
 
@@ -232,12 +241,31 @@ class ScanNetSequence(Sequence):
                 f"like the first frame {self._first_depth.name}"
             )
         color = read_rgb(files.color, "a colour JPEG")
+        self._check_colour_covers_depth(files.color, color.shape[1::-1])
         rgb = resample_to_camera(color, self.K_color, self.K_depth, size)
         instance, labels = None, {}
         if files.instance is not None:
             instance, labels = self._load_labels(files, size, color.shape[1::-1])
         images = {"colour": str(files.color), "depth": str(files.depth), "instance mask": str(files.instance)}
         return RawFrame(rgb, depth, files.T_world_camera, instance, labels, {}, files.number / SCANNET_FPS, str(files.depth), images)
+
+    def _check_colour_covers_depth(self, path: pathlib.Path, colour_size: tuple[int, int]) -> None:
+        """The depth image's corners, seen through K_color K_depth^-1, must land on the colour image.
+
+        Otherwise the colour image is not the one intrinsic_color.txt describes, and
+        the resampled colour would be silently misplaced (its border replicated).
+        """
+        w, h = self._depth_size
+        corners = np.array([[-0.5, w - 0.5, -0.5, w - 0.5], [-0.5, -0.5, h - 0.5, h - 0.5], [1.0, 1.0, 1.0, 1.0]])
+        p = self.K_color @ np.linalg.inv(self.K_depth) @ corners
+        uv, size = p[:2] / p[2], np.array(colour_size, dtype=np.float64)[:, None]
+        outside = float((np.maximum(-0.5 - uv, uv - (size - 0.5)) / size).max())
+        if outside > COLOUR_COVERAGE_MARGIN:
+            raise DatasetError(
+                f"{path}: the {colour_size[0]}x{colour_size[1]} colour image does not match "
+                f"{self.root / 'intrinsic' / 'intrinsic_color.txt'}: the depth camera's view reaches {outside:.0%} of its size "
+                f"beyond it (expected the colour image that intrinsic_color.txt describes)"
+            )
 
     def _load_labels(self, files: _FrameFiles, size: tuple[int, int], color_size: tuple[int, int]) -> tuple[np.ndarray, dict[int, str]]:
         instance_src = read_label_image(files.instance, "an 8-bit instance PNG")
