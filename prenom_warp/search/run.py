@@ -201,8 +201,6 @@ def _restore(algorithm, problem, state: dict) -> None:
     in the results cache, so nothing runs) so pymoo sets them as after a real
     evaluation; then the checkpoint's F is checked against them.
     """
-    import time as _time
-
     from pymoo.core.population import Population
 
     pop = Population.new(X=[dict(member["X"]) for member in state["population"]])
@@ -214,7 +212,7 @@ def _restore(algorithm, problem, state: dict) -> None:
     algorithm.evaluator.n_eval = int(state["n_eval"])
     algorithm.random_state.bit_generator.state = state["rng"]
     algorithm.is_initialized = True
-    algorithm.start_time = _time.time()
+    algorithm.start_time = time.time()
     # pymoo's bookkeeping at the end of a generation (Algorithm._post_advance): the optimum and the
     # termination are updated at the finished generation's number, then the counter moves on.
     algorithm.n_iter = int(state["n_iter"]) - 1
