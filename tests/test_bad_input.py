@@ -223,11 +223,13 @@ def tum(tmp_path) -> pathlib.Path:
 
 
 READ_OPTIONS = {"scannet": {"edge_crop": 1}}  # vMAP's 10 px do not fit 16x12
+FORMAT = {"cube": "cube_diorama", "scannet": "scannet", "tum": "tum"}
 
 
 def read_all(root: pathlib.Path, **options):
     """Open, decode every frame, read the annotations (warnings are let through)."""
-    seq = open_sequence(root, **{**READ_OPTIONS.get(detect_format(root), {}), **options})
+    layout = options.get("format") or detect_format(root)
+    seq = open_sequence(root, **{**READ_OPTIONS.get(layout, {}), **options})
     return seq, [seq[i] for i in range(len(seq))], seq.annotations
 
 
@@ -439,3 +441,63 @@ def test_scannet_colour_of_about_the_right_size_reads(scannet):
     _resized(scannet / "color/0.jpg", (34, 25))
     _, frames, _ = read_all(scannet)
     assert frames[0].rgb.shape == (10, 14, 3)
+
+
+# unreadable files
+
+
+@pytest.mark.parametrize(
+    "layout, name",
+    [
+        ("cube", "transforms.json"),
+        ("tum", "config.yaml"),
+        ("tum", "img.txt"),
+        ("tum", "groundtruth.txt"),
+        ("tum", "bbox/1.100000.txt"),
+        ("scannet", "pose/1.txt"),
+        ("scannet", "intrinsic/intrinsic_color.txt"),
+        ("scannet", "../scannetv2-labels.combined.tsv"),
+    ],
+)
+def test_text_file_that_is_not_utf8(request, layout, name):
+    # Regression: UnicodeDecodeError escaped from every text file but transforms.json.
+    root = request.getfixturevalue(layout)
+    path = root / name
+    path.write_bytes(path.read_bytes() + b"\n\xff\xfe\x80 binary\n")
+    with raises(DatasetError, pathlib.Path(name).name, "not UTF-8 text"):
+        read_all(root)
+
+
+@pytest.mark.parametrize(
+    "layout, name, what",
+    [
+        ("cube", "images/2.depth.png", "missing file"),
+        ("cube", "transforms.json", "missing file"),
+        ("tum", "groundtruth.txt", "missing file"),
+        ("tum", "rgb/1.100000.png", "missing file"),
+        ("scannet", "pose/1.txt", "missing file"),
+        ("scannet", "instance-filt/0.png", "missing file"),
+    ],
+)
+def test_missing_or_unreadable_file(request, layout, name, what):
+    root = request.getfixturevalue(layout)
+    path = root / name
+    path.unlink()
+    with raises(DatasetError, name, what):
+        read_all(root, format=FORMAT[layout])
+    path.mkdir()  # a folder where the file should be: unreadable as a file
+    with raises(DatasetError, name):
+        read_all(root, format=FORMAT[layout])
+
+
+@pytest.mark.parametrize("layout, name", [("cube", "images/1.png"), ("tum", "depth/1.000000.png"), ("scannet", "color/1.jpg")])
+def test_truncated_or_garbage_image(request, layout, name):
+    root = request.getfixturevalue(layout)
+    path = root / name
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with raises(DatasetError, name, "truncated"):
+        read_all(root)
+    path.write_bytes(b"GIF89a not really")
+    with raises(DatasetError, name, "cannot decode"):
+        read_all(root)

@@ -45,6 +45,16 @@ def require_dir(path: pathlib.Path, what: str) -> pathlib.Path:
     return path
 
 
+def read_text(path: pathlib.Path, what: str) -> str:
+    """The UTF-8 text of a file; DatasetError when it is missing or not text (a binary file,
+    another encoding), where ``Path.read_text`` would raise UnicodeDecodeError."""
+    require_file(path, what)
+    try:
+        return path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise DatasetError(f"{path}: not UTF-8 text ({error.reason} at byte {error.start}; expected {what})") from None
+
+
 def _check_complete(path: pathlib.Path, data: bytes) -> None:
     """Reject PNG and JPEG files that stop before their end marker."""
     tail = data[-32:]
@@ -126,9 +136,8 @@ def read_label_image(path: pathlib.Path, what: str) -> np.ndarray:
 
 def read_matrix(path: pathlib.Path, shape: tuple[int, int], what: str) -> np.ndarray:
     """A whitespace-separated float matrix of the given shape (NaN/inf are kept for the caller)."""
-    require_file(path, what)
     try:
-        values = np.array(path.read_text().split(), dtype=np.float64)
+        values = np.array(read_text(path, what).split(), dtype=np.float64)
     except ValueError as error:
         raise DatasetError(f"{path}: expected {what} as numbers ({error})") from error
     if values.size != shape[0] * shape[1]:

@@ -33,7 +33,7 @@ import numpy as np
 from ..errors import DatasetError
 from ..frames import CameraIntrinsics, ObjectAnnotation
 from . import fusion
-from ._io import read_depth_png, read_image, read_rgb, require_file, rigid_pose
+from ._io import read_depth_png, read_image, read_rgb, read_text, require_file, rigid_pose
 from .base import RawFrame, Sequence
 from .labels import CUBE_DIORAMA_LABELS, DatasetWarning
 
@@ -104,7 +104,7 @@ class CubeDioramaSequence(Sequence):
     def _read_index(self) -> list[_FrameFiles]:
         path = require_file(self.root / "transforms.json", "the scene description transforms.json")
         try:
-            meta = json.loads(path.read_text())
+            meta = json.loads(read_text(path, "the scene description transforms.json"))
         except (json.JSONDecodeError, UnicodeDecodeError) as error:
             raise DatasetError(f"{path}: not valid JSON ({error})") from error
         if not isinstance(meta, dict):

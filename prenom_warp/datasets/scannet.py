@@ -21,6 +21,7 @@ Optional Scan2CAD ``full_annotations.json`` gives reference CAD boxes.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import pathlib
 import warnings
@@ -39,6 +40,7 @@ from ._io import (
     read_label_image,
     read_matrix,
     read_rgb,
+    read_text,
     require_dir,
     require_file,
     rigid_pose,
@@ -209,7 +211,7 @@ class ScanNetSequence(Sequence):
 
     def _read_label_tsv(self) -> dict[int, str]:
         path = self._find_label_tsv()
-        with path.open(newline="") as f:
+        with io.StringIO(read_text(path, "the ScanNet label table"), newline="") as f:
             reader = csv.DictReader(f, delimiter="\t")
             columns = reader.fieldnames or []
             if "id" not in columns or self.label_column not in columns:
@@ -338,7 +340,7 @@ def scan2cad_annotations(path: Union[str, pathlib.Path], scene_id: str, label_ma
     label_map = label_map or LabelMap(SCAN2CAD_LABELS)
     require_file(path, "Scan2CAD full_annotations.json")
     try:
-        entries = json.loads(path.read_text())
+        entries = json.loads(read_text(path, "Scan2CAD full_annotations.json"))
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise DatasetError(f"{path}: not valid JSON ({error})") from error
     scans = [e for e in entries if e.get("id_scan") == scene_id]

@@ -32,7 +32,7 @@ import yaml
 
 from ..errors import DatasetError
 from ..frames import CameraIntrinsics
-from ._io import quaternion_rotation, read_depth_png, read_image, read_rgb, require_file, rigid_pose
+from ._io import quaternion_rotation, read_depth_png, read_image, read_rgb, read_text, require_file, rigid_pose
 from .base import RawFrame, Sequence
 from .labels import COCO_CLASSES, COCO_LABELS, DatasetWarning
 
@@ -62,7 +62,7 @@ def read_opencv_yaml(path: pathlib.Path) -> dict:
     ``yaml.safe_load``; a tagged matrix reads as a mapping (rows, cols, dt, data).
     """
     require_file(path, "the sequence config.yaml")
-    lines = [line for line in path.read_text().splitlines() if not line.lstrip().startswith("%YAML")]
+    lines = [line for line in read_text(path, "the sequence config.yaml").splitlines() if not line.lstrip().startswith("%YAML")]
     text = "\n".join(lines).replace("!!opencv-matrix", "")
     try:
         data = yaml.safe_load(text)
@@ -92,7 +92,7 @@ def read_trajectory(path: pathlib.Path) -> tuple[np.ndarray, np.ndarray]:
     """TUM trajectory: (n,) timestamps (sorted) and (n, 4, 4) camera-to-world poses."""
     require_file(path, "groundtruth.txt (timestamp tx ty tz qx qy qz qw)")
     times, poses = [], []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text(path, "a TUM trajectory").splitlines(), start=1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         where = f"{path}:{number}"
@@ -179,7 +179,7 @@ class TUMSequence(Sequence):
     def _read_image_list(self) -> list[tuple[float, str, str]]:
         path = require_file(self.root / "img.txt", "img.txt (timestamp filename per line)")
         entries = []
-        for number, line in enumerate(path.read_text().splitlines(), start=1):
+        for number, line in enumerate(read_text(path, "img.txt").splitlines(), start=1):
             fields = line.split()
             if not fields or fields[0].startswith("#"):
                 continue
@@ -308,7 +308,7 @@ def _read_class_image(path: pathlib.Path) -> np.ndarray:
 
 def _read_bboxes(path: pathlib.Path) -> list[tuple[int, float, float, float, float, float]]:
     boxes = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text(path, "detections 'class x y w h confidence'").splitlines(), start=1):
         if not line.strip():
             continue
         try:
