@@ -501,3 +501,39 @@ def test_truncated_or_garbage_image(request, layout, name):
     path.write_bytes(b"GIF89a not really")
     with raises(DatasetError, name, "cannot decode"):
         read_all(root)
+
+
+# NaN/inf in TUM-style text files
+
+
+@pytest.mark.parametrize(
+    "name, line_number, line, what",
+    [
+        # regression: NaN/inf box values raised ValueError/OverflowError; a NaN confidence passed
+        ("bbox/1.000000.txt", 0, "41 nan 3 4 4 0.9", "expected an integer class, finite numbers"),
+        ("bbox/1.000000.txt", 0, "inf 3 3 4 4 0.9", "expected an integer class, finite numbers"),
+        ("bbox/1.000000.txt", 0, "41 3 3 4 inf 0.9", "expected an integer class, finite numbers"),
+        ("bbox/1.000000.txt", 0, "41 3 3 4 4 nan", "expected an integer class, finite numbers"),
+        ("bbox/1.000000.txt", 0, "41.5 3 3 4 4 0.9", "expected an integer class"),
+        # regression: a NaN image time was matched to an arbitrary pose, inf skipped the frame
+        ("img.txt", 1, "nan 1.000000.png", "expected a finite timestamp"),
+        ("img.txt", 2, "inf 1.100000.png", "expected a finite timestamp"),
+        # regression: a NaN pose time was sorted and matched arbitrarily
+        ("groundtruth.txt", 1, "nan 0.1 0.2 0.3 0 0 0 1", "expected a finite timestamp"),
+        ("groundtruth.txt", 3, "1.105 0.1 nan 0.3 0 0 0 1", "NaN or inf"),
+        ("groundtruth.txt", 1, "1.005 0.1 0.2 0.3 0 0 inf 1", "quaternion has norm inf"),
+    ],
+)
+def test_non_finite_numbers_in_tum_text_files(tum, name, line_number, line, what):
+    path = tum / name
+    lines = path.read_text().splitlines()
+    lines[line_number] = line
+    path.write_text("\n".join(lines) + "\n")
+    with raises(DatasetError, name, what):
+        read_all(tum)
+
+
+def test_tum_groundtruth_without_poses(tum):
+    (tum / "groundtruth.txt").write_text("# timestamp tx ty tz qx qy qz qw\n")
+    with raises(DatasetError, "groundtruth.txt", "no poses (expected lines 'timestamp tx ty tz qx qy qz qw')"):
+        read_all(tum)

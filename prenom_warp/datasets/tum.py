@@ -100,13 +100,15 @@ def read_trajectory(path: pathlib.Path) -> tuple[np.ndarray, np.ndarray]:
             t, tx, ty, tz, qx, qy, qz, qw = (float(v) for v in line.split())
         except ValueError as error:
             raise DatasetError(f"{where}: expected 'timestamp tx ty tz qx qy qz qw' ({error})") from error
+        if not math.isfinite(t):  # a NaN time would be matched to some frame by _nearest
+            raise DatasetError(f"{where}: expected a finite timestamp, got {t}")
         T = np.eye(4)
         T[:3, :3] = quaternion_rotation(qw, qx, qy, qz, where)
         T[:3, 3] = (tx, ty, tz)
         times.append(t)
         poses.append(rigid_pose(T, where))
     if not times:
-        raise DatasetError(f"{path}: no poses")
+        raise DatasetError(f"{path}: no poses (expected lines 'timestamp tx ty tz qx qy qz qw')")
     order = np.argsort(times)
     return np.asarray(times)[order], np.asarray(poses)[order]
 
@@ -189,6 +191,9 @@ class TUMSequence(Sequence):
                 if not entries and number == 1:
                     continue  # a header line, which PRENOM's reader skips too
                 raise DatasetError(f"{path}:{number}: expected 'timestamp filename', got {line!r}") from None
+            # NaN would be matched to an arbitrary pose (every comparison with it is False).
+            if not math.isfinite(t):
+                raise DatasetError(f"{path}:{number}: expected a finite timestamp, got {fields[0]!r}")
             if len(fields) < 2:
                 raise DatasetError(f"{path}:{number}: expected 'timestamp filename', got {line!r}")
             entries.append((t, fields[0], fields[1]))
@@ -315,7 +320,8 @@ def _read_bboxes(path: pathlib.Path) -> list[tuple[int, float, float, float, flo
             cls, x, y, w, h, conf = (float(v) for v in line.split())
         except ValueError as error:
             raise DatasetError(f"{path}:{number}: expected 'class x y w h confidence' ({error})") from error
-        if cls != int(cls) or w < 0 or h < 0:
-            raise DatasetError(f"{path}:{number}: expected an integer class and a non-negative box size, got {line!r}")
+        # Finite first: int(nan) and math.floor(inf) raise, and a NaN confidence would pass silently.
+        if not all(math.isfinite(v) for v in (cls, x, y, w, h, conf)) or cls != int(cls) or w < 0 or h < 0:
+            raise DatasetError(f"{path}:{number}: expected an integer class, finite numbers and a non-negative box size, got {line!r}")
         boxes.append((int(cls), x, y, w, h, conf))
     return boxes
