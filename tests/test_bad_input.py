@@ -537,3 +537,24 @@ def test_tum_groundtruth_without_poses(tum):
     (tum / "groundtruth.txt").write_text("# timestamp tx ty tz qx qy qz qw\n")
     with raises(DatasetError, "groundtruth.txt", "no poses (expected lines 'timestamp tx ty tz qx qy qz qw')"):
         read_all(tum)
+
+
+@pytest.mark.parametrize(
+    "key, value, what",
+    [
+        # regression: YAML's yes/true read as 1.0 (here a depth 5000 times too far)
+        ("DepthMapFactor", "yes", "setting 'DepthMapFactor' must be a number, got True"),
+        ("Camera.fx", "true", "setting 'Camera.fx' must be a number, got True"),
+        # regression: a fractional image size was truncated silently
+        ("Camera.width", "16.5", "setting 'Camera.width' must be a whole number of pixels"),
+        # regression: an integer beyond float range raised OverflowError
+        ("Camera.cx", "1" + "0" * 400, "setting 'Camera.cx' must be finite"),
+        ("Camera.fy", "abc", "setting 'Camera.fy' must be a number, got 'abc'"),
+        ("DepthMapFactor", ".nan", "setting 'DepthMapFactor' must be finite"),
+        ("DepthMapFactor", "-5000", "DepthMapFactor must be positive"),
+    ],
+)
+def test_tum_config_setting_of_a_wrong_type_or_value(tum, key, value, what):
+    set_config(tum, key, value)
+    with raises(DatasetError, "config.yaml", what):
+        read_all(tum)

@@ -79,13 +79,26 @@ def _number(config: dict, key: str, path: pathlib.Path, default: Optional[float]
         if default is None:
             raise DatasetError(f"{path}: missing setting {key!r}")
         return default
+    # YAML reads 'yes'/'true' as a bool, which float() would take for 1.0.
+    if isinstance(config[key], bool):
+        raise DatasetError(f"{path}: setting {key!r} must be a number, got {config[key]!r}")
     try:
         value = float(config[key])
     except (TypeError, ValueError) as error:
         raise DatasetError(f"{path}: setting {key!r} must be a number, got {config[key]!r}") from error
+    except OverflowError:  # an integer beyond float range
+        value = math.inf
     if not math.isfinite(value):
         raise DatasetError(f"{path}: setting {key!r} must be finite, got {value}")
     return value
+
+
+def _pixels(config: dict, key: str, path: pathlib.Path) -> int:
+    """An image size setting: a whole number (int() would turn 640.5 into 640 silently)."""
+    value = _number(config, key, path)
+    if value != int(value):
+        raise DatasetError(f"{path}: setting {key!r} must be a whole number of pixels, got {value}")
+    return int(value)
 
 
 def read_trajectory(path: pathlib.Path) -> tuple[np.ndarray, np.ndarray]:
@@ -231,7 +244,7 @@ class TUMSequence(Sequence):
     def _camera_size(self, config_path: pathlib.Path, first: Optional[_FrameFiles]) -> tuple[int, int]:
         for width_key, height_key in (("Camera.width", "Camera.height"), ("Camera.w", "Camera.h")):
             if width_key in self.config:
-                return int(_number(self.config, width_key, config_path)), int(_number(self.config, height_key, config_path))
+                return _pixels(self.config, width_key, config_path), _pixels(self.config, height_key, config_path)
         if first is None:
             raise DatasetError(f"{self.root}: no frame has a pose, cannot read the image size")
         return read_image(first.depth, "a 16-bit depth PNG").shape[1::-1]
