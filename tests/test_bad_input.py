@@ -558,3 +558,24 @@ def test_tum_config_setting_of_a_wrong_type_or_value(tum, key, value, what):
     set_config(tum, key, value)
     with raises(DatasetError, "config.yaml", what):
         read_all(tum)
+
+
+@pytest.mark.parametrize(
+    "k1, names",
+    [
+        # regression: the undistortion map overflowed to NaN and the colour came out NaN
+        ("1e300", ["config.yaml", "k1=1e+300", "give a non-finite undistortion map"]),
+        # regression: every depth pixel was mapped out of the image, silently
+        ("1e10", ["depth/1.000000.png", "k1=1e+10", "maps every valid depth pixel out of the image"]),
+    ],
+)
+def test_tum_distortion_that_breaks_undistortion(tum, k1, names):
+    set_config(tum, "Camera.k1", k1)
+    with raises(DatasetError, *names):
+        read_all(tum)
+
+
+def test_tum_plausible_distortion_reads(tum):
+    set_config(tum, "Camera.k1", "-0.25")
+    _, frames, _ = read_all(tum)
+    assert all(np.all(np.isfinite(f.rgb)) and np.any(f.depth > 0) for f in frames)

@@ -279,6 +279,11 @@ class TUMSequence(Sequence):
             instance, labels, scores = self._instances(classes, _read_bboxes(files.bbox))
         if np.any(self.distortion != 0):
             rgb, depth, instance = self._undistort(rgb, depth, instance)
+            if not np.any(depth > 0):
+                raise DatasetError(
+                    f"{files.depth}: undistortion with {self._distortion_text()} of {self.root / 'config.yaml'} maps every "
+                    f"valid depth pixel out of the image (expected a lens distortion model)"
+                )
         images = {"colour": str(files.rgb), "depth": str(files.depth), "instance mask": str(files.instance)}
         return RawFrame(rgb, depth, files.T_world_camera, instance, labels, scores, files.timestamp, str(files.rgb), images)
 
@@ -301,11 +306,21 @@ class TUMSequence(Sequence):
             scores[k] = conf
         return instance, labels, scores
 
+    def _distortion_text(self) -> str:
+        return "the distortion coefficients " + ", ".join(f"{k}={v:g}" for k, v in zip(("k1", "k2", "p1", "p2", "k3"), self.distortion))
+
     def _undistort(self, rgb, depth, instance):
         if not hasattr(self, "_undistort_maps"):
             K = self.native_intrinsics.K
             size = (self.native_intrinsics.width, self.native_intrinsics.height)
-            self._undistort_maps = cv2.initUndistortRectifyMap(K, self.distortion, None, K, size, cv2.CV_32FC1)
+            maps = cv2.initUndistortRectifyMap(K, self.distortion, None, K, size, cv2.CV_32FC1)
+            # Coefficients like 1e300 overflow the map to inf/NaN: remap would give NaN colour.
+            if not all(np.all(np.isfinite(m)) for m in maps):
+                raise DatasetError(
+                    f"{self.root / 'config.yaml'}: {self._distortion_text()} give a non-finite undistortion map "
+                    f"(expected a lens distortion model)"
+                )
+            self._undistort_maps = maps
         mx, my = self._undistort_maps
         rgb = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         # Depth and ids must not be blended across object edges: nearest neighbour.
