@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import json
 import pathlib
+import warnings
 
 import cv2
 import numpy as np
@@ -579,3 +580,27 @@ def test_tum_plausible_distortion_reads(tum):
     set_config(tum, "Camera.k1", "-0.25")
     _, frames, _ = read_all(tum)
     assert all(np.all(np.isfinite(f.rgb)) and np.any(f.depth > 0) for f in frames)
+
+
+def test_scannet_subnormal_focal_length(scannet):
+    # Regression: fx = 5e-324 passed (positive, finite), its inverse is inf, and
+    # the resampled colour came out NaN (caught only by RGBDFrame.validate, naming
+    # the depth image).
+    set_intrinsic(scannet, "intrinsic_depth.txt", 0, 0, 5e-324)
+    with raises(DatasetError, "intrinsic_depth.txt", "expected a camera matrix"):
+        read_all(scannet)
+
+
+def test_scannet_coverage_error_names_both_intrinsic_files(scannet):
+    set_intrinsic(scannet, "intrinsic_depth.txt", 0, 0, 3.0)  # a depth camera of 4x the colour camera's view
+    with raises(DatasetError, "color/0.jpg", "intrinsic_color.txt and intrinsic_depth.txt"):
+        read_all(scannet)
+
+
+def test_scannet_tiny_colour_focal_length_gives_no_numpy_warning(scannet):
+    # Regression: RuntimeWarning 'overflow encountered in scalar divide' (an error under -W error).
+    set_intrinsic(scannet, "intrinsic_color.txt", 0, 0, 1e-308)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        _, frames, _ = read_all(scannet)  # every depth pixel sees the colour image's centre
+    assert all(np.all(np.isfinite(f.rgb)) for f in frames)

@@ -103,7 +103,8 @@ def resample_to_camera(
 
 
 def _area_shrink(image: np.ndarray, K: np.ndarray, K_dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    scale = min(K_dst[0, 0] / K[0, 0], K_dst[1, 1] / K[1, 1])
+    with np.errstate(over="ignore"):  # a tiny source focal length: scale inf, no shrinking
+        scale = min(K_dst[0, 0] / K[0, 0], K_dst[1, 1] / K[1, 1])
     if scale >= 1.0:
         return image, K
     h, w = image.shape[:2]
@@ -185,7 +186,10 @@ class ScanNetSequence(Sequence):
         K = K4[:3, :3]
         # Skew must be 0: CameraIntrinsics cannot hold it, and dropping it would shift every ray.
         skewed = abs(K[0, 1]) > _MAX_SKEW or abs(K[1, 0]) > _MAX_SKEW
-        if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1])) or skewed:
+        valid = np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and not skewed
+        # A subnormal focal length passes the test above, but its inverse is inf and
+        # the colour homography K_color K_depth^-1 would turn the colour into NaN.
+        if not valid or not _finite_inverse(K):
             raise DatasetError(f"{path}: expected a camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
         return K
 
@@ -262,11 +266,12 @@ class ScanNetSequence(Sequence):
         p = self.K_color @ np.linalg.inv(self.K_depth) @ corners
         uv, size = p[:2] / p[2], np.array(colour_size, dtype=np.float64)[:, None]
         outside = float((np.maximum(-0.5 - uv, uv - (size - 0.5)) / size).max())
-        if outside > COLOUR_COVERAGE_MARGIN:
+        if not outside <= COLOUR_COVERAGE_MARGIN:  # NaN included
+            reach = f"{outside:.0%} of its size" if outside < 10 else "more than ten times its size"
             raise DatasetError(
-                f"{path}: the {colour_size[0]}x{colour_size[1]} colour image does not match "
-                f"{self.root / 'intrinsic' / 'intrinsic_color.txt'}: the depth camera's view reaches {outside:.0%} of its size "
-                f"beyond it (expected the colour image that intrinsic_color.txt describes)"
+                f"{path}: the {colour_size[0]}x{colour_size[1]} colour image does not match the cameras of "
+                f"{self.root / 'intrinsic'}/intrinsic_color.txt and intrinsic_depth.txt: the depth camera's view reaches "
+                f"{reach} beyond it (expected the colour image that intrinsic_color.txt describes)"
             )
 
     def _load_labels(self, files: _FrameFiles, size: tuple[int, int], color_size: tuple[int, int]) -> tuple[np.ndarray, dict[int, str]]:
@@ -297,6 +302,11 @@ class ScanNetSequence(Sequence):
         if self.scan2cad is None:
             return []
         return scan2cad_annotations(self.scan2cad, self.scene_id, self.scan2cad_label_map)
+
+
+def _finite_inverse(K: np.ndarray) -> bool:
+    with np.errstate(all="ignore"):
+        return bool(np.all(np.isfinite(np.linalg.inv(K))))
 
 
 def _scale_K(K: np.ndarray, size: tuple[int, int], reference_size: tuple[int, int]) -> np.ndarray:
