@@ -597,10 +597,16 @@ def test_scannet_coverage_error_names_both_intrinsic_files(scannet):
         read_all(scannet)
 
 
-def test_scannet_tiny_colour_focal_length_gives_no_numpy_warning(scannet):
-    # Regression: RuntimeWarning 'overflow encountered in scalar divide' (an error under -W error).
-    set_intrinsic(scannet, "intrinsic_color.txt", 0, 0, 1e-308)
+@pytest.mark.parametrize("fx, reads", [(1e-308, False), (1e-300, True)])
+def test_scannet_tiny_colour_focal_length(scannet, fx, reads):
+    # Regression: fx = 1e-308 gave RuntimeWarning 'overflow encountered in scalar
+    # divide' (an error under -W error); its inverse overflows, so it is refused now.
+    set_intrinsic(scannet, "intrinsic_color.txt", 0, 0, fx)
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
-        _, frames, _ = read_all(scannet)  # every depth pixel sees the colour image's centre
+        if not reads:
+            with raises(DatasetError, "intrinsic_color.txt", "expected a camera matrix"):
+                read_all(scannet)
+            return
+        _, frames, _ = read_all(scannet)  # a degenerate camera: every depth pixel sees the colour centre
     assert all(np.all(np.isfinite(f.rgb)) for f in frames)

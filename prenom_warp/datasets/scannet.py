@@ -103,8 +103,7 @@ def resample_to_camera(
 
 
 def _area_shrink(image: np.ndarray, K: np.ndarray, K_dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    with np.errstate(over="ignore"):  # a tiny source focal length: scale inf, no shrinking
-        scale = min(K_dst[0, 0] / K[0, 0], K_dst[1, 1] / K[1, 1])
+    scale = min(K_dst[0, 0] / K[0, 0], K_dst[1, 1] / K[1, 1])
     if scale >= 1.0:
         return image, K
     h, w = image.shape[:2]
