@@ -259,9 +259,9 @@ def test_the_fixtures_read(cube, scannet, tum):
     "layout, damage, name, what",
     [
         # regression: these read as frames 13 km away or 0.05 mm away
-        ("cube", lambda r: edit_json(r, lambda m: m.update(integer_depth_scale=1.0)), "1.depth.png", "every valid depth lies between"),
+        ("cube", lambda r: edit_json(r, lambda m: m.update(integer_depth_scale=1.0)), "1.depth.png", "integer_depth_scale 1 m per unit of"),
         ("cube", lambda r: edit_json(r, lambda m: m.update(integer_depth_scale=1e-9)), "1.depth.png", "every valid depth lies between"),
-        ("tum", lambda r: set_config(r, "DepthMapFactor", "1.0"), "depth/1.000000.png", "wrong depth scale"),
+        ("tum", lambda r: set_config(r, "DepthMapFactor", "1.0"), "depth/1.000000.png", "DepthMapFactor 1 units per metre of"),
         ("tum", lambda r: set_config(r, "DepthMapFactor", "5.0e+08"), "depth/1.000000.png", "wrong depth scale"),
         ("tum", lambda r: write_png(r / "depth/1.100000.png", np.ones((12, 16), np.uint16)), "depth/1.100000.png", "wrong depth scale"),
         # regression: a scale that underflows float32 gave depth zero everywhere, silently
@@ -273,7 +273,9 @@ def test_the_fixtures_read(cube, scannet, tum):
 def test_depth_scale_that_makes_every_depth_zero_or_absurd(request, layout, damage, name, what):
     root = request.getfixturevalue(layout)
     damage(root)
-    with raises(DatasetError, name, what):
+    # The message names the depth image and, for a scale from a file, that file.
+    scale_file = {"cube": "transforms.json", "tum": "config.yaml", "scannet": "depth"}[layout]
+    with raises(DatasetError, name, what, scale_file):
         read_all(root)
 
 

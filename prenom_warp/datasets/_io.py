@@ -105,19 +105,20 @@ def read_depth_png(path: pathlib.Path, metres_per_unit: float, what: str = "a 16
     return depth
 
 
-def check_plausible_depth(source, depth: np.ndarray) -> None:
-    """Refuse metric depth with no valid pixel (a scale that underflows float32, an undistortion
-    that maps every pixel out) or with every valid pixel outside [MIN_PLAUSIBLE_DEPTH, MAX_PLAUSIBLE_DEPTH].
+def check_plausible_depth(source, depth: np.ndarray, scale: str = "the depth scale") -> None:
+    """Refuse metric depth with no valid pixel (a scale that underflows float32) or with every
+    valid pixel outside [MIN_PLAUSIBLE_DEPTH, MAX_PLAUSIBLE_DEPTH].
 
-    Readers call it on a frame's depth once its size has been checked.
+    Readers call it on a frame's depth once its size has been checked; ``scale``
+    says where the depth scale comes from (the file to fix).
     """
     valid = depth[depth > 0]
     if valid.size == 0:
-        raise DatasetError(f"{source}: depth is zero everywhere in metres (expected some valid depth; wrong depth scale?)")
+        raise DatasetError(f"{source}: depth is zero everywhere in metres with {scale} (expected some valid depth)")
     lo, hi = float(valid.min()), float(valid.max())
     if hi < MIN_PLAUSIBLE_DEPTH or lo > MAX_PLAUSIBLE_DEPTH:
         raise DatasetError(
-            f"{source}: every valid depth lies between {lo:.3g} and {hi:.3g} m "
+            f"{source}: every valid depth lies between {lo:.3g} and {hi:.3g} m with {scale} "
             f"(expected some depth between {MIN_PLAUSIBLE_DEPTH:g} and {MAX_PLAUSIBLE_DEPTH:g} m; wrong depth scale?)"
         )
 

@@ -185,6 +185,10 @@ class Sequence(abc.ABC):
         """The file the camera (intrinsics, image size) is read from, for error messages."""
         return str(self.root)
 
+    def _depth_scale_source(self) -> str:
+        """The depth scale and the file it is read from, for error messages."""
+        return "the depth scale"
+
     # --- the sequence interface ---------------------------------------------------
 
     def __len__(self) -> int:
@@ -243,7 +247,7 @@ class Sequence(abc.ABC):
     def _finish(self, raw: RawFrame, position: int) -> RGBDFrame:
         self._check_sizes(raw)
         # After the sizes: a wrong-size image is reported as that, whatever its values.
-        check_plausible_depth(raw.files.get("depth", raw.source), raw.depth)
+        check_plausible_depth(raw.files.get("depth", raw.source), raw.depth, self._depth_scale_source())
         crop = _crop_slices(self.edge_crop)
         rgb = np.ascontiguousarray(raw.rgb[crop])
         depth = np.ascontiguousarray(raw.depth[crop])

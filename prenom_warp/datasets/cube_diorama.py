@@ -137,6 +137,9 @@ class CubeDioramaSequence(Sequence):
     def _calibration_source(self) -> str:
         return str(self.root / "transforms.json")
 
+    def _depth_scale_source(self) -> str:
+        return f"integer_depth_scale {self.depth_scale:g} m per unit of {self.root / 'transforms.json'}"
+
     def _native_intrinsics(self) -> CameraIntrinsics:
         m, where = self._meta, self.root / "transforms.json"
         fx, fy, cx, cy = (_json_number(m[key], f"{where} {key}") for key in ("fl_x", "fl_y", "cx", "cy"))

@@ -208,6 +208,9 @@ class ScanNetSequence(Sequence):
     def _calibration_source(self) -> str:
         return f"{self.root / 'intrinsic' / 'intrinsic_depth.txt'} and {self._first_depth}"
 
+    def _depth_scale_source(self) -> str:
+        return "ScanNet's millimetre depth units"
+
     def _native_intrinsics(self) -> CameraIntrinsics:
         K = self.K_depth
         return CameraIntrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], *self._depth_size)

@@ -254,6 +254,9 @@ class TUMSequence(Sequence):
         sized = any(key in self.config for key in ("Camera.width", "Camera.w"))
         return str(path) if sized else f"{path} and the first depth image"
 
+    def _depth_scale_source(self) -> str:
+        return f"DepthMapFactor {self.depth_factor:g} units per metre of {self.root / 'config.yaml'}"
+
     def _native_intrinsics(self) -> CameraIntrinsics:
         path = self.root / "config.yaml"
         c = self.config
