@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import pathlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Iterator, Optional
 
 import numpy as np
@@ -87,6 +87,25 @@ class TaskConfig:
     @property
     def intrinsics(self) -> CameraIntrinsics:
         return intrinsics_from_fov(self.width, self.height, self.vertical_fov_deg)
+
+    def to_dict(self) -> dict:
+        """JSON-safe dict (tuples as lists); :meth:`from_dict` reads it back."""
+        return json.loads(json.dumps(asdict(self)))
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "TaskConfig":
+        """The config of a JSON/YAML dict; unknown keys are an InputValueError."""
+        data = dict(data)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InputValueError(f"tasks: unknown keys {unknown}; expected a subset of {sorted(known)}")
+        for key in ("n_train_views", "n_test_views", "radius_factor"):
+            if key in data:
+                data[key] = tuple(data[key])
+        if data.get("noise") is not None:
+            data["noise"] = SensorNoise(**data["noise"])
+        return cls(**data)
 
 
 @dataclass

@@ -37,7 +37,6 @@ from ..errors import InputValueError
 from ..field import NeRFArchitecture, ObjectField
 from ..mesh import DEFAULT_MESH_THRESHOLD
 from ..meta_learning import NeRFTaskTrainer, Reptile, ReptileConfig, TaskPool, paper_settings
-from ..render import SensorNoise
 from ..tasks import TaskConfig
 from ..trainer import TrainerConfig
 from .collection import prior_filename
@@ -50,20 +49,6 @@ PRESETS = ("paper", "cpu")
 CHECKPOINT_NAME = "checkpoint.safetensors"
 CURVE_NAME = "curve.png"
 SUMMARY_NAME = "summary.json"
-
-
-def _task_config_from_dict(data: dict) -> TaskConfig:
-    data = dict(data)
-    known = {f.name for f in dataclasses.fields(TaskConfig)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise InputValueError(f"tasks: unknown keys {unknown}; expected a subset of {sorted(known)}")
-    for key in ("n_train_views", "n_test_views", "radius_factor"):
-        if key in data:
-            data[key] = tuple(data[key])
-    if data.get("noise") is not None:
-        data["noise"] = SensorNoise(**data["noise"])
-    return TaskConfig(**data)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,7 +98,7 @@ class PriorRunConfig:
             "architecture": self.architecture.to_dict(),
             "reptile": self.reptile.to_dict(),
             "trainer": self.trainer.to_dict(),
-            "tasks": json.loads(json.dumps(dataclasses.asdict(self.tasks))),
+            "tasks": self.tasks.to_dict(),
             "n_tasks": self.n_tasks,
             "n_instances": self.n_instances,
             "shapes": self.shapes,
@@ -136,7 +121,7 @@ class PriorRunConfig:
         if "trainer" in data:
             data["trainer"] = TrainerConfig.from_dict(data["trainer"])
         if "tasks" in data:
-            data["tasks"] = _task_config_from_dict(data["tasks"])
+            data["tasks"] = TaskConfig.from_dict(data["tasks"])
         return cls(**data)
 
 

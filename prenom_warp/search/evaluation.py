@@ -60,16 +60,6 @@ __all__ = ["EvaluationConfig", "Evaluator", "MetaLearningEvaluator", "evaluate_c
 EVALUATION_PRESETS = ("paper", "cpu", "tiny")
 
 
-def _task_config_to_dict(config: TaskConfig) -> dict:
-    return json.loads(json.dumps(dataclasses.asdict(config)))
-
-
-def _task_config_from_dict(data: dict) -> TaskConfig:
-    from ..priors.training import _task_config_from_dict as parse  # the one TaskConfig reader
-
-    return parse(data)
-
-
 @dataclasses.dataclass(frozen=True)
 class EvaluationConfig:
     """What one evaluation runs (all candidates of a search share it).
@@ -163,7 +153,7 @@ class EvaluationConfig:
 
     def to_dict(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        out.update(tasks=_task_config_to_dict(self.tasks), trainer=self.trainer.to_dict(), budgets=list(self.budgets))
+        out.update(tasks=self.tasks.to_dict(), trainer=self.trainer.to_dict(), budgets=list(self.budgets))
         return out
 
     @classmethod
@@ -174,7 +164,7 @@ class EvaluationConfig:
         if unknown:
             raise InputValueError(f"evaluation config: unknown keys {unknown}; expected a subset of {sorted(known)}")
         if isinstance(data.get("tasks"), dict):
-            data["tasks"] = _task_config_from_dict(data["tasks"])
+            data["tasks"] = TaskConfig.from_dict(data["tasks"])
         if isinstance(data.get("trainer"), dict):
             data["trainer"] = TrainerConfig.from_dict(data["trainer"])
         if "budgets" in data:
