@@ -21,7 +21,6 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import environment, time_median_ms, write_json  # noqa: E402
 
-from prenom_warp import ops, reference  # noqa: E402,F401
 from prenom_warp.ops import density_grid as grid_ops  # noqa: E402
 from prenom_warp.ops import hash_encoding as hash_ops  # noqa: E402
 from prenom_warp.ops import sampling as sampling_ops  # noqa: E402

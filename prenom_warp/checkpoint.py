@@ -39,7 +39,7 @@ from typing import Mapping, Type, Union
 
 import numpy as np
 
-from .errors import CheckpointError, InputTypeError, InputValueError, PrenomError
+from .errors import CheckpointError, InputTypeError, InputValueError
 
 __all__ = [
     "CheckpointError",
