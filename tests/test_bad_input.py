@@ -595,7 +595,7 @@ def test_scannet_subnormal_focal_length(scannet):
 
 def test_scannet_coverage_error_names_both_intrinsic_files(scannet):
     set_intrinsic(scannet, "intrinsic_depth.txt", 0, 0, 3.0)  # a depth camera of 4x the colour camera's view
-    with raises(DatasetError, "color/0.jpg", "intrinsic_color.txt and intrinsic_depth.txt"):
+    with raises(DatasetError, "color/0.jpg", "intrinsic_color.txt and", "intrinsic_depth.txt and", "depth/0.png (16x12 depth)"):
         read_all(scannet)
 
 

@@ -272,8 +272,8 @@ class ScanNetSequence(Sequence):
             reach = f"{outside:.0%} of its size" if outside < 10 else "more than ten times its size"
             raise DatasetError(
                 f"{path}: the {colour_size[0]}x{colour_size[1]} colour image does not match the cameras of "
-                f"{self.root / 'intrinsic'}/intrinsic_color.txt and intrinsic_depth.txt: the depth camera's view reaches "
-                f"{reach} beyond it (expected the colour image that intrinsic_color.txt describes)"
+                f"{self.root / 'intrinsic' / 'intrinsic_color.txt'} and {self._calibration_source()} ({w}x{h} depth): "
+                f"the depth camera's view reaches {reach} beyond it (expected the colour image that intrinsic_color.txt describes)"
             )
 
     def _load_labels(self, files: _FrameFiles, size: tuple[int, int], color_size: tuple[int, int]) -> tuple[np.ndarray, dict[int, str]]:
