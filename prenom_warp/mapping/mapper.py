@@ -57,7 +57,7 @@ __all__ = ["MapperConfig", "MappedObject", "Mapper", "MapperWarning", "lookup_pr
 
 
 class MapperWarning(UserWarning):
-    """Something the mapper could not do for one object (no surface for a mesh, ...)."""
+    """Something the mapper could not do for one object (no surface for a mesh, no prior, ...)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -281,6 +281,14 @@ class Mapper:
             over ``config.prior_paths``; tests pass their own).
 
     Use :meth:`process_frame` per frame, then :meth:`finish`; or :meth:`run`.
+
+    Attributes:
+        skipped: what was passed over, one dict per case, for run.json:
+            ``kind="frame"`` (no detections: step, frame_index),
+            ``kind="detection"`` (no usable cloud: step, frame_index,
+            instance_id, label, n_mask_pixels, n_depth_pixels) and
+            ``kind="track"`` (dropped at the end: id, label,
+            n_observations, frame_indices); each with a ``reason``.
     """
 
     def __init__(self, config: MapperConfig = MapperConfig(), prior_lookup: Optional[Callable[[str], Any]] = None):
@@ -294,6 +302,10 @@ class Mapper:
         self._priors: dict[str, Any] = {}
         self._prior_lookup = prior_lookup or (lambda category: lookup_prior(category, config.prior_paths))
         self._rotation = 0
+        # What the mapper passed over, one JSON-safe dict per case (``kind``
+        # "frame", "detection" or "track", and a ``reason``), for run.json:
+        # degenerate input must be reported, never dropped silently (issue 12).
+        self.skipped: list[dict] = []
 
     # ---- per frame ------------------------------------------------------------------
 
@@ -310,7 +322,15 @@ class Mapper:
         step = self.step_count
         self.step_count += 1
         start = time.perf_counter()
-        observations = [o for d in frame.detections if (o := observe(step, frame, d, self.config.association)) is not None]
+        if not frame.detections:
+            self.skipped.append(dict(kind="frame", step=step, frame_index=frame.index, reason="no detections"))
+        observations = []
+        for detection in frame.detections:
+            observation = observe(step, frame, detection, self.config.association)
+            if observation is None:
+                self._skip_detection(frame, step, detection)
+            else:
+                observations.append(observation)
         results = self.associator.associate(observations)
         self.timings["association"] += time.perf_counter() - start
         start = time.perf_counter()
@@ -329,6 +349,30 @@ class Mapper:
             objects=len(self.objects),
             training=sum(o.initialised for o in self.objects.values()),
             iterations=n_steps,
+        )
+
+    def _skip_detection(self, frame: RGBDFrame, step: int, detection) -> None:
+        """Report a detection whose cloud is too small to use (observe returned None)."""
+        mask = frame.instance_mask == detection.instance_id
+        n_pixels = int(np.count_nonzero(mask))
+        n_depth = int(np.count_nonzero(mask & (frame.depth > 0)))
+        if n_pixels == 0:
+            reason = "empty mask"
+        elif n_depth == 0:
+            reason = "no valid depth under its mask"
+        else:
+            reason = f"fewer than min_points ({self.config.association.min_points}) cloud points: small, distant or truncated"
+        self.skipped.append(
+            dict(
+                kind="detection",
+                step=step,
+                frame_index=frame.index,
+                instance_id=int(detection.instance_id),
+                label=detection.label,
+                n_mask_pixels=n_pixels,
+                n_depth_pixels=n_depth,
+                reason=reason,
+            )
         )
 
     def _collect_keyframes(self, frame: RGBDFrame, step: int, results) -> None:
@@ -365,7 +409,15 @@ class Mapper:
         if not self.config.use_priors:
             return None
         if category not in self._priors:
-            self._priors[category] = self._prior_lookup(category)
+            prior = self._priors[category] = self._prior_lookup(category)
+            if prior is None:  # once per category: the lookup is cached
+                unknown = "" if category in CATEGORIES else " (unknown category)"
+                warnings.warn(
+                    f"no prior for category {category!r}{unknown}: its objects get the default architecture "
+                    "and a random initialisation",
+                    MapperWarning,
+                    stacklevel=3,
+                )
         return self._priors[category]
 
     def _initialise(self, obj: MappedObject, reason: str) -> None:
@@ -375,7 +427,15 @@ class Mapper:
         points = obj.track.points()
         state, coarse = coarse_state(points, [k.lines for k in obj.keyframes], self._state_config)
         prior = self.prior(obj.category)
-        info = dict(ready=reason, ready_step=self.step_count - 1, coarse=coarse, symmetric=_symmetric(obj.category, prior))
+        info = dict(
+            ready=reason,
+            ready_step=self.step_count - 1,
+            coarse=coarse,
+            symmetric=_symmetric(obj.category, prior),
+            initialisation="prior" if prior is not None else (
+                "random: no prior for this category" if cfg.use_priors else "random: priors off"
+            ),
+        )
         if prior is not None:
             result = canonicalise(points, state, prior, cfg.canonicalisation, self._state_config, self.device)
             state = result.state
@@ -431,7 +491,8 @@ class Mapper:
         """Initialise the remaining objects, train each to its budget, extract meshes.
 
         Tracks seen fewer than ``min_output_observations`` times are dropped
-        (spurious detections). ``progress`` is called after each object.
+        (spurious detections) and listed in :attr:`skipped`. ``progress`` is
+        called after each object.
 
         Returns:
             The mapped objects, by id.
@@ -440,6 +501,7 @@ class Mapper:
         self._merge_tracks()
         for object_id, obj in list(self.objects.items()):
             if obj.n_observations < cfg.min_output_observations or not obj.keyframes:
+                self._skip_track(obj)
                 del self.objects[object_id]
             elif not obj.initialised:
                 self._initialise(obj, reason="ready" if self._ready(obj) else "end of sequence")
@@ -455,6 +517,23 @@ class Mapper:
             if progress is not None:
                 progress(obj)
         return [self.objects[i] for i in sorted(self.objects)]
+
+    def _skip_track(self, obj: MappedObject) -> None:
+        """Report a track dropped at the end (seen too rarely: a spurious detection or a glimpse)."""
+        if obj.n_observations < self.config.min_output_observations:
+            reason = f"seen {obj.n_observations} time(s), fewer than min_output_observations ({self.config.min_output_observations})"
+        else:
+            reason = "no keyframe"
+        self.skipped.append(
+            dict(
+                kind="track",
+                id=obj.id,
+                label=obj.category,
+                n_observations=obj.n_observations,
+                frame_indices=[s.frame_index for s in obj.track.sightings],
+                reason=reason,
+            )
+        )
 
     def _mesh(self, obj: MappedObject):
         from ..mesh import extract_mesh
