@@ -432,9 +432,7 @@ class Mapper:
             ready_step=self.step_count - 1,
             coarse=coarse,
             symmetric=_symmetric(obj.category, prior),
-            initialisation="prior" if prior is not None else (
-                "random: no prior for this category" if cfg.use_priors else "random: priors off"
-            ),
+            initialisation=self._initialisation(prior),
         )
         if prior is not None:
             result = canonicalise(points, state, prior, cfg.canonicalisation, self._state_config, self.device)
@@ -447,6 +445,12 @@ class Mapper:
         trainer_config = dataclasses.replace(cfg.trainer, seed=cfg.trainer.seed + cfg.seed * 1000 + obj.id)
         obj.trainer = ObjectTrainer(field, [k.view for k in obj.keyframes], self.nerf_state(state), trainer_config, density_grid=grid)
         self.timings["initialisation"] += time.perf_counter() - start
+
+    def _initialisation(self, prior) -> str:
+        """How the object's field starts, for objects.json (a random start says why)."""
+        if prior is not None:
+            return "prior"
+        return "random: no prior for this category" if self.config.use_priors else "random: priors off"
 
     def _field(self, prior, object_id: int) -> ObjectField:
         if prior is None:
