@@ -197,3 +197,22 @@ def test_sequence_of_empty_frames_maps_nothing(mapped):
     mapper = Mapper(MapperConfig(iterations=1), prior_lookup=lambda category: None)
     assert mapper.run(empty) == []
     assert [s["kind"] for s in mapper.skipped] == ["frame"] * 3
+
+
+def test_prenom_map_writes_the_skipped_list_into_run_json(tmp_path, cube_diorama_room):
+    """The command, not just the Mapper, reports what it skipped."""
+    import json
+
+    from prenom_warp.cli import main
+
+    out = tmp_path / "map"
+    rc = main([
+        "map", str(cube_diorama_room), "--format", "cube-diorama", "--out", str(out), "--device", "cpu",
+        "--no-priors", "--stride", "25", "--rays", "64", "--iterations", "2", "--frame-iterations", "1",
+        "--mesh-resolution", "16",
+    ])
+    assert rc == 0
+    run = json.loads((out / "run.json").read_text())
+    assert isinstance(run["skipped"], list)
+    for entry in run["skipped"]:
+        assert entry["kind"] in ("frame", "detection", "track") and entry["reason"]

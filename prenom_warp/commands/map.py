@@ -207,9 +207,14 @@ def run(args: argparse.Namespace) -> int:
         timings=dict(mapper.timings, frames_seconds=frames_seconds, mapping_seconds=mapping_seconds, wall_seconds=wall),
         versions=versions(),
         evaluation=evaluation,
+        skipped=mapper.skipped,  # degenerate frames, detections and tracks, with reasons
     )
     written = write_output(args.out, records, [o.mesh for o in objects], run_info)
     _print_summary(objects, written, evaluation)
+    kinds = [entry["kind"] for entry in mapper.skipped]
+    if kinds:
+        counts = ", ".join(f"{kinds.count(k)} {k}s" for k in sorted(set(kinds)))
+        print(f"\nskipped: {counts} (reasons in run.json)")
     print(f"\n{len(objects)} objects from {n_frames} frames, mapped in {mapping_seconds:.1f} s on {device}; wrote {args.out}")
     return 0
 
