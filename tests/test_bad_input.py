@@ -52,7 +52,8 @@ def raises(error_type: type, *names: str):
 
 @pytest.mark.parametrize(
     "field, value",
-    [("fx", "15"), ("fy", None), ("cx", [7.5]), ("cy", 1j), ("fx", True), ("width", 16.0), ("height", "12"), ("width", None), ("height", False)],
+    [("fx", "15"), ("fy", None), ("cx", [7.5]), ("cy", 1j), ("fx", True),
+     ("width", 16.0), ("height", "12"), ("width", None), ("height", False)],  # fmt: skip
 )
 def test_intrinsics_of_the_wrong_type(field, value):
     # Regression: strings, None and complex numbers failed inside numpy with a
@@ -612,3 +613,42 @@ def test_scannet_tiny_colour_focal_length(scannet, fx, reads):
             return
         _, frames, _ = read_all(scannet)  # a degenerate camera: every depth pixel sees the colour centre
     assert all(np.all(np.isfinite(f.rgb)) for f in frames)
+
+
+# reader arguments
+
+
+@pytest.mark.parametrize(
+    "options, error_type, name",
+    [
+        (dict(stride=0), InputValueError, "stride"),
+        (dict(stride=1.5), InputValueError, "stride"),
+        (dict(max_depth=-1.0), InputValueError, "max_depth"),
+        (dict(max_depth=float("nan")), InputValueError, "max_depth"),
+        (dict(edge_crop=6), InputValueError, "edge_crop: 6 pixels does not fit a 16x12 image"),
+        (dict(frame_range=(5, 9)), DatasetError, "no frames selected"),
+        # regression: these raised bare TypeError / ValueError, or were truncated silently (2.7)
+        (dict(edge_crop="a"), InputTypeError, "edge_crop"),
+        (dict(edge_crop=2.7), InputTypeError, "edge_crop"),
+        (dict(edge_crop=None), InputTypeError, "edge_crop"),
+        (dict(max_depth="6"), InputTypeError, "max_depth"),
+        (dict(label_map=["mug"]), InputTypeError, "label_map"),
+        (dict(frame_range="ab"), InputTypeError, "frame_range"),
+        (dict(frame_range=(0.5, 1)), InputTypeError, "frame_range"),
+        (dict(frame_range=3), InputTypeError, "frame_range"),
+        (dict(annotation_stride=0), InputValueError, "annotation_stride"),
+        (dict(voxel_size=float("nan")), InputValueError, "voxel_size"),
+        (dict(size_tail=0.5), InputValueError, "size_tail"),
+        (dict(format="bogus"), DatasetError, "unknown format 'bogus'"),
+    ],
+)
+def test_reader_arguments(cube, options, error_type, name):
+    with raises(error_type, name):
+        read_all(cube, **options)
+
+
+def test_tum_reader_arguments(tum):
+    with raises(InputValueError, "max_time_difference"):
+        read_all(tum, max_time_difference=float("inf"))
+    with raises(InputTypeError, "max_time_difference"):
+        read_all(tum, max_time_difference="0.02")

@@ -12,6 +12,7 @@ Conventions: docs/design.md; formats and conversions: docs/datasets.md.
 from __future__ import annotations
 
 import abc
+import math
 import pathlib
 import warnings
 from collections.abc import Iterator, Mapping
@@ -147,12 +148,13 @@ class Sequence(abc.ABC):
         if not self.root.is_dir():
             raise DatasetError(f"{self.root}: missing folder (expected a {self.format} sequence)")
         self.stride = _positive_int(stride, "stride")
-        self.frame_range = frame_range
+        self.frame_range = _frame_range(frame_range)
         self.label_map = LabelMap.coerce(label_map, self.default_labels)
         self.label_map.name = f"{self.root.name} label map"
-        if max_depth is not None and not max_depth > 0:
-            raise InputValueError(f"max_depth: expected a positive number of metres or None, got {max_depth}")
-        self.max_depth = max_depth
+        self.max_depth = None if max_depth is None else positive_number(max_depth, "max_depth", "metres or None")
+        # Types first: int() would turn 2.7 into 2 and fail on "a" with a bare ValueError.
+        if not _is_int(edge_crop):
+            raise InputTypeError(f"edge_crop: expected an integer number of pixels, got {edge_crop!r}")
         self.edge_crop = int(edge_crop)
         self._records = self._read_index()
         self._positions = self._select(len(self._records))
@@ -309,7 +311,29 @@ def _crop_slices(crop: int) -> tuple[slice, slice]:
     return (slice(crop, -crop), slice(crop, -crop)) if crop else (slice(None), slice(None))
 
 
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
 def _positive_int(value, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+    if not _is_int(value) or value < 1:
         raise InputValueError(f"{name}: expected a positive integer, got {value!r}")
     return int(value)
+
+
+def positive_number(value, name: str, what: str = "") -> float:
+    """A reader option that must be a positive finite number: InputTypeError / InputValueError naming it."""
+    expected = f"a positive number{' of ' + what if what else ''}"
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise InputTypeError(f"{name}: expected {expected}, got {type(value).__name__} {value!r}")
+    if not (math.isfinite(value) and value > 0):
+        raise InputValueError(f"{name}: expected {expected}, got {value!r}")
+    return float(value)
+
+
+def _frame_range(value) -> Optional[tuple[Optional[int], Optional[int]]]:
+    if value is None:
+        return None
+    if not (isinstance(value, (tuple, list)) and len(value) == 2 and all(v is None or _is_int(v) for v in value)):
+        raise InputTypeError(f"frame_range: expected (start, stop) of integers or None, got {value!r}")
+    return tuple(value)

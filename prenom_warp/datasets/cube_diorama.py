@@ -30,11 +30,11 @@ from typing import Optional, Union
 
 import numpy as np
 
-from ..errors import DatasetError
+from ..errors import DatasetError, InputValueError
 from ..frames import CameraIntrinsics, ObjectAnnotation
 from . import fusion
 from ._io import read_depth_png, read_image, read_rgb, read_text, require_file, rigid_pose
-from .base import RawFrame, Sequence
+from .base import RawFrame, Sequence, _positive_int, positive_number
 from .labels import CUBE_DIORAMA_LABELS, DatasetWarning
 
 __all__ = ["CubeDioramaSequence", "GL_TO_CV"]
@@ -94,8 +94,11 @@ class CubeDioramaSequence(Sequence):
         root = pathlib.Path(root)
         if root.name == "transforms.json":
             root = root.parent
-        self.annotation_stride = int(annotation_stride)
-        self.voxel_size = float(voxel_size)
+        # Checked here: a stride of 0 or a NaN voxel failed only when the annotations were read.
+        self.annotation_stride = _positive_int(annotation_stride, "annotation_stride")
+        self.voxel_size = positive_number(voxel_size, "voxel_size", "metres")
+        if not (isinstance(size_tail, (int, float)) and not isinstance(size_tail, bool) and 0 <= size_tail < 0.5):
+            raise InputValueError(f"size_tail: expected a fraction in [0, 0.5), got {size_tail!r}")
         self.size_tail = float(size_tail)
         super().__init__(root, **options)
 

@@ -14,6 +14,8 @@ import warnings
 from collections.abc import Mapping
 from typing import Optional, Union
 
+from ..errors import InputTypeError
+
 __all__ = [
     "DatasetWarning",
     "LabelMap",
@@ -149,7 +151,7 @@ class LabelMap:
             return cls(value.mapping, passthrough=value.passthrough, name=value.name)
         if isinstance(value, Mapping):
             return cls(value)
-        raise TypeError(f"label_map: expected a LabelMap, a dict or None, got {type(value).__name__}")
+        raise InputTypeError(f"label_map: expected a LabelMap, a dict or None, got {type(value).__name__}")
 
     def __call__(self, label) -> Optional[str]:
         key = self._key(label)

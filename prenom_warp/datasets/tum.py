@@ -33,7 +33,7 @@ import yaml
 from ..errors import DatasetError
 from ..frames import CameraIntrinsics
 from ._io import quaternion_rotation, read_depth_png, read_image, read_rgb, read_text, require_file, rigid_pose
-from .base import RawFrame, Sequence
+from .base import RawFrame, Sequence, positive_number
 from .labels import COCO_CLASSES, COCO_LABELS, DatasetWarning
 
 __all__ = ["TUMSequence", "read_opencv_yaml", "read_trajectory"]
@@ -154,7 +154,7 @@ class TUMSequence(Sequence):
         class_names: Seq[str] = COCO_CLASSES,
         **options,
     ):
-        self.max_time_difference = float(max_time_difference)
+        self.max_time_difference = positive_number(max_time_difference, "max_time_difference", "seconds")
         self.class_names = tuple(class_names)
         super().__init__(root, **options)
 
