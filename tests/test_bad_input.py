@@ -652,3 +652,99 @@ def test_tum_reader_arguments(tum):
         read_all(tum, max_time_difference=float("inf"))
     with raises(InputTypeError, "max_time_difference"):
         read_all(tum, max_time_difference="0.02")
+
+
+# NaN/inf or non-rigid poses
+
+
+def _scaled_pose(root: pathlib.Path, frame: int) -> None:
+    def edit(meta):
+        T = np.array(meta["frames"][frame]["transform_matrix"])
+        T[:3, :3] *= 1.05
+        meta["frames"][frame]["transform_matrix"] = T.tolist()
+
+    edit_json(root, edit)
+
+
+def _pose_file(root: pathlib.Path, frame: int, edit) -> None:
+    path = root / "pose" / f"{frame}.txt"
+    T = np.loadtxt(path)
+    edit(T)
+    path.write_text("\n".join(" ".join(repr(float(v)) for v in row) for row in T))
+
+
+@pytest.mark.parametrize(
+    "layout, damage, names",
+    [
+        ("cube", lambda r: _scaled_pose(r, 1), ["transforms.json frames[1].transform_matrix", "not a rigid transform"]),
+        ("cube", lambda r: edit_json(r, _set(("frames", 0, "transform_matrix", 0, 3), np.inf)), ["frames[0].transform_matrix", "finite"]),
+        ("scannet", lambda r: _pose_file(r, 1, lambda T: T[:3, :3].__imul__(0.9)), ["pose/1.txt", "not a rigid transform"]),
+        ("scannet", lambda r: _pose_file(r, 0, lambda T: T.__setitem__((3, 2), 0.5)), ["pose/0.txt", "last row"]),
+        ("tum", lambda r: (r / "groundtruth.txt").write_text("1.005 0 0 0 0 0 0 2\n"), ["groundtruth.txt:1", "norm 2"]),
+    ],
+)
+def test_non_rigid_or_non_finite_pose(request, layout, damage, names):
+    root = request.getfixturevalue(layout)
+    damage(root)
+    with raises(DatasetError, *names):
+        read_all(root)
+
+
+def test_scannet_lost_tracking_pose_is_skipped_with_a_warning(scannet):
+    _pose_file(scannet, 1, lambda T: T.fill(-np.inf))  # what ScanNet writes for lost tracking
+    with pytest.warns(DatasetWarning, match=r"skipped 1 frames with -inf/NaN poses \(frames \[1\]\)"):
+        seq, frames, _ = read_all(scannet)
+    assert seq.frame_numbers == [0] and len(frames) == 1
+
+
+# empty or all-foreground masks (these read), unknown labels (skipped with a warning)
+
+
+def _fill_mask(path: pathlib.Path, value: int) -> None:
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    write_png(path, np.full_like(image, value))
+
+
+@pytest.mark.parametrize(
+    "layout, mask_file, value, detections",
+    [
+        ("cube", "images/1.instance.png", 0, []),
+        ("cube", "images/1.instance.png", 150, [Detection(150, "mug", (0, 0, 16, 12))]),
+        ("tum", "instance/1.000000.png", 0, []),
+        ("scannet", "instance-filt/0.png", 0, []),
+    ],
+)
+def test_empty_or_all_foreground_mask_reads(request, layout, mask_file, value, detections):
+    root = request.getfixturevalue(layout)
+    _fill_mask(root / mask_file, value)
+    _, frames, _ = read_all(root)
+    frame = frames[0]
+    assert frame.detections == detections
+    assert np.all(frame.instance_mask == value)
+
+
+def test_all_foreground_class_image_gives_the_detection_box(tum):
+    _fill_mask(tum / "instance/1.000000.png", 41)  # every pixel of class "cup"
+    _, frames, _ = read_all(tum)
+    x, y, w, h = (float(v) for v in (tum / "bbox/1.000000.txt").read_text().split()[1:5])
+    (det,) = frames[0].detections
+    # The instance is the bbox's pixels of the box's class: the whole (clipped) box.
+    assert det.box == (max(0, int(x)), max(0, int(y)), min(16, int(np.ceil(x + w))), min(12, int(np.ceil(y + h))))
+    assert frames[0].instance_mask.sum() == (det.box[2] - det.box[0]) * (det.box[3] - det.box[1])
+
+
+@pytest.mark.parametrize(
+    "layout, damage, label",
+    [
+        ("cube", lambda r: edit_json(r, _set(("objects", 0, "category"), "teapot")), "teapot"),
+        ("tum", lambda r: (r / "bbox/1.000000.txt").write_text("0 0 0 16 12 0.9\n"), "person"),  # COCO person: no prior
+        ("scannet", lambda r: (r.parent / "scannetv2-labels.combined.tsv").write_text(
+            "id\traw_category\n1\twall\n2\tfloor\n5\tteapot\n"), "teapot"),
+    ],
+)  # fmt: skip
+def test_unknown_label_is_skipped_with_a_warning(request, layout, damage, label):
+    root = request.getfixturevalue(layout)
+    damage(root)
+    with pytest.warns(DatasetWarning, match=f"unknown label '{label}'"):
+        _, frames, _ = read_all(root)
+    assert frames[0].detections == [] and not frames[0].instance_mask.any()
