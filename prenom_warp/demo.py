@@ -434,7 +434,8 @@ def _map(cfg: DemoConfig, scene_dir: pathlib.Path, map_dir: pathlib.Path, device
     return write_output(map_dir, records, meshes, run_info), meshes, mapper.timings
 
 
-def _print_summary(doc: dict, out: pathlib.Path, stream=sys.stdout) -> None:
+def _print_summary(doc: dict, out: pathlib.Path, stream=None) -> None:
+    stream = stream or sys.stdout  # resolved at call time: sys.stdout may be redirected
     print(f"\n{'id':>3} {'category':<9} {'prior':<5} {'Chamfer cm':>10} {'CR<1cm':>7} {'pos cm':>7} {'yaw deg':>8} {'mod':<10} {'size %':>7}", file=stream)
     for r in doc["evaluation"]["objects"]:
         yaw = "-" if r["symmetry"] == "continuous" else _f(r["rotation_error_deg"])

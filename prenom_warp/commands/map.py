@@ -139,7 +139,9 @@ def evaluate(objects, annotations) -> list[dict]:
     return rows
 
 
-def _print_summary(objects, records, evaluation, out=sys.stdout) -> None:
+def _print_summary(objects, records, evaluation, out=None) -> None:
+    # Resolve sys.stdout at call time, not import time (it may be redirected).
+    out = out or sys.stdout
     header = f"{'id':>3} {'category':<9} {'label':<9} {'obs':>4} {'kf':>3} {'iters':>6} {'train s':>8}  {'size x, y, z (mm)':<22} {'yaw from':<10} {'prior':<5} mesh"
     print(header, file=out)
     for obj, record in zip(objects, records):
