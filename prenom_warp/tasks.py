@@ -22,7 +22,7 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-from .errors import DatasetError, InputValueError
+from .errors import DatasetError, InputTypeError, InputValueError
 from .frames import CameraIntrinsics, RGBDFrame, check_rigid_transform
 from .render import RaycastRenderer, RenderObject, SensorNoise, detections_from_mask, intrinsics_from_fov, look_at
 
@@ -330,7 +330,7 @@ def load_task(folder) -> ReconstructionTask:
                     index=i,
                 ).validate(f"{folder} view {i}")
             )
-    except InputValueError as exc:
+    except (InputValueError, InputTypeError) as exc:
         raise DatasetError(f"{folder}: {exc}") from exc
     mesh_path = folder / meta.get("files", {}).get("mesh", "mesh.ply")
     try:
