@@ -38,6 +38,15 @@ def time_median_ms(fn: Callable[[], object], device: torch.device, warmup: int, 
     return statistics.median(samples)
 
 
+def select_devices(choice: str) -> list[str]:
+    """Device names for a --device flag: cpu, cuda, all, or auto (cuda if present, else cpu)."""
+    if choice == "auto":
+        return ["cuda" if torch.cuda.is_available() else "cpu"]
+    if choice == "all":
+        return ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    return [choice]
+
+
 def git_commit() -> str:
     try:
         here = os.path.dirname(os.path.abspath(__file__))

@@ -19,7 +19,7 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _timing import environment, time_median_ms, write_json  # noqa: E402
+from _timing import select_devices, environment, time_median_ms, write_json  # noqa: E402
 
 from prenom_warp.ops import density_grid as grid_ops  # noqa: E402
 from prenom_warp.ops import hash_encoding as hash_ops  # noqa: E402
@@ -220,12 +220,7 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="4096 x 32 only, table 2^15 only (CPU-friendly)")
     args = parser.parse_args(argv)
 
-    if args.device == "auto":
-        devices = ["cuda" if torch.cuda.is_available() else "cpu"]
-    elif args.device == "all":
-        devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-    else:
-        devices = [args.device]
+    devices = select_devices(args.device)
 
     sizes = [(4096, 32)] if args.quick else [(4096, 32), (65536, 32)]
     tables = [15] if args.quick else [15, 19]

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _timing import environment, time_median_ms, write_json  # noqa: E402
+from _timing import select_devices, environment, time_median_ms, write_json  # noqa: E402
 
 from prenom_warp.field import NeRFArchitecture, ObjectField  # noqa: E402
 from prenom_warp.frames import CameraIntrinsics  # noqa: E402
@@ -135,12 +135,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="build/bench/train_step.json", help="output JSON file")
     args = parser.parse_args(argv)
 
-    if args.device == "auto":
-        devices = ["cuda" if torch.cuda.is_available() else "cpu"]
-    elif args.device == "all":
-        devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-    else:
-        devices = [args.device]
+    devices = select_devices(args.device)
     results = {name: bench_device(torch.device(name), args) for name in devices}
     write_json(args.out, {"benchmark": "train_step", "n_rays": args.n_rays, "n_samples": args.n_samples, "results": results})
     print(f"wrote {args.out}")
