@@ -19,6 +19,7 @@ from typing import Optional
 
 import torch
 
+from .configs import check_known_keys
 from .errors import InputTypeError, InputValueError
 from .ops.hash_encoding import HashGridConfig, HashGridEncoding
 
@@ -107,10 +108,7 @@ class NeRFArchitecture:
         """Inverse of :meth:`to_dict`; missing keys take the defaults, unknown keys are an error."""
         if not isinstance(data, dict):
             raise InputTypeError(f"architecture: expected a dict, got {type(data).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputValueError(f"architecture: unknown keys {unknown}; expected a subset of {sorted(known)}")
+        check_known_keys("architecture", data, cls)
         return cls(**data)
 
 

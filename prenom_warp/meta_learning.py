@@ -39,6 +39,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 import torch
 
+from .configs import check_known_keys
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .errors import InputTypeError, InputValueError
 from .field import NeRFArchitecture, ObjectField
@@ -115,10 +116,7 @@ class ReptileConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "ReptileConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputValueError(f"reptile config: unknown keys {unknown}; expected a subset of {sorted(known)}")
+        check_known_keys("reptile config", data, cls)
         return cls(**data)
 
 

@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import json
 import pathlib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from typing import Iterator, Optional
 
 import numpy as np
 
+from .configs import check_known_keys
 from .errors import DatasetError, InputTypeError, InputValueError
 from .frames import CameraIntrinsics, RGBDFrame, check_rigid_transform
 from .render import RaycastRenderer, RenderObject, SensorNoise, detections_from_mask, intrinsics_from_fov, look_at
@@ -96,10 +97,7 @@ class TaskConfig:
     def from_dict(cls, data: dict) -> "TaskConfig":
         """The config of a JSON/YAML dict; unknown keys are an InputValueError."""
         data = dict(data)
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputValueError(f"tasks: unknown keys {unknown}; expected a subset of {sorted(known)}")
+        check_known_keys("tasks", data, cls)
         for key in ("n_train_views", "n_test_views", "radius_factor"):
             if key in data:
                 data[key] = tuple(data[key])

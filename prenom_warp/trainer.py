@@ -32,6 +32,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
+from .configs import check_known_keys
 from .errors import InputTypeError, InputValueError
 from .field import ObjectField
 from .frames import CameraIntrinsics, Detection, RGBDFrame, check_rigid_transform
@@ -185,10 +186,7 @@ class TrainerConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "TrainerConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputValueError(f"trainer config: unknown keys {unknown}")
+        check_known_keys("trainer config", data, cls)
         data = dict(data)
         if "adam_betas" in data:
             data["adam_betas"] = tuple(data["adam_betas"])

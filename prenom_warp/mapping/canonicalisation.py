@@ -30,7 +30,6 @@ normalised object frame ``[0, 1]^3`` (docs/design.md).
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
 
 import numpy as np
 

@@ -33,6 +33,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from ..configs import check_known_keys
 from ..errors import InputValueError
 from ..field import NeRFArchitecture, ObjectField
 from ..mesh import DEFAULT_MESH_THRESHOLD
@@ -112,10 +113,7 @@ class PriorRunConfig:
     @classmethod
     def from_dict(cls, data: dict) -> "PriorRunConfig":
         data = dict(data)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputValueError(f"run config: unknown keys {unknown}; expected a subset of {sorted(known)}")
+        check_known_keys("run config", data, cls)
         data["architecture"] = NeRFArchitecture.from_dict(data["architecture"])
         data["reptile"] = ReptileConfig.from_dict(data["reptile"])
         if "trainer" in data:

@@ -48,6 +48,7 @@ from typing import Optional, Protocol
 
 import numpy as np
 
+from ..configs import check_known_keys
 from ..errors import InputTypeError, InputValueError
 from ..mesh import DEFAULT_MESH_THRESHOLD
 from ..tasks import TaskConfig
@@ -159,10 +160,7 @@ class EvaluationConfig:
     @classmethod
     def from_dict(cls, data: dict) -> "EvaluationConfig":
         data = dict(data)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputValueError(f"evaluation config: unknown keys {unknown}; expected a subset of {sorted(known)}")
+        check_known_keys("evaluation config", data, cls)
         if isinstance(data.get("tasks"), dict):
             data["tasks"] = TaskConfig.from_dict(data["tasks"])
         if isinstance(data.get("trainer"), dict):

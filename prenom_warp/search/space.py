@@ -42,6 +42,7 @@ import math
 import pathlib
 from typing import Mapping, Optional
 
+from ..configs import check_known_keys
 from ..errors import InputTypeError, InputValueError
 from ..field import NeRFArchitecture
 from ..meta_learning import ReptileConfig
@@ -289,10 +290,7 @@ class SearchSpace:
         """Inverse of :meth:`to_dict`; missing keys keep the authors' ranges, unknown keys are an error."""
         if not isinstance(data, Mapping):
             raise InputTypeError(f"search space: expected a mapping, got {type(data).__name__}")
-        known = set(VARIABLES) | {"fixed_architecture"}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputValueError(f"search space: unknown keys {unknown}; expected a subset of {sorted(known)}")
+        check_known_keys("search space", data, set(VARIABLES) | {"fixed_architecture"})
         kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items() if k != "fixed_architecture"}
         if "fixed_architecture" in data:
             fixed = data["fixed_architecture"]
