@@ -41,6 +41,8 @@ __all__ = [
 ]
 
 _DEFAULT_GREY = (0.7, 0.7, 0.7)
+# Pixels of one launch: 24 bytes each on the device (~400 MB), ~54 views at 640x480.
+MAX_PIXELS_PER_LAUNCH = 1 << 24
 
 
 @dataclass(frozen=True)
@@ -185,6 +187,18 @@ def mesh_face_colors(mesh) -> np.ndarray:
     return (np.asarray(colors)[:, :3].astype(np.float32) / 255.0).reshape(n_faces, 3)
 
 
+def _instance_ids(mask: np.ndarray) -> np.ndarray:
+    """Sorted ids > 0 present in ``mask``; a histogram when ids are small (5-10x faster than np.unique)."""
+    if mask.size == 0:
+        return np.zeros(0, dtype=mask.dtype)
+    lo, hi = int(mask.min()), int(mask.max())
+    if lo >= 0 and hi < (1 << 16):
+        ids = np.flatnonzero(np.bincount(mask.ravel(), minlength=hi + 1))
+    else:
+        ids = np.unique(mask)
+    return ids[ids > 0]
+
+
 def detections_from_mask(mask: np.ndarray, labels: dict) -> list:
     """One :class:`Detection` per instance id > 0 in ``mask`` (H, W) int32.
 
@@ -192,11 +206,11 @@ def detections_from_mask(mask: np.ndarray, labels: dict) -> list:
     ``labels`` maps instance id -> category label ("" if absent).
     """
     detections = []
-    for instance_id in np.unique(mask):
-        if instance_id <= 0:
-            continue
-        rows, cols = np.nonzero(mask == instance_id)
-        box = (int(cols.min()), int(rows.min()), int(cols.max()) + 1, int(rows.max()) + 1)
+    for instance_id in _instance_ids(mask):
+        pixels = mask == instance_id
+        rows = np.flatnonzero(pixels.any(axis=1))
+        cols = np.flatnonzero(pixels.any(axis=0))
+        box = (int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1)
         detections.append(Detection(int(instance_id), labels.get(int(instance_id), ""), box))
     return detections
 
@@ -222,7 +236,7 @@ def _erode_instances(mask: np.ndarray, radius: int) -> np.ndarray:
 
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
     out = np.zeros_like(mask)
-    for instance_id in np.unique(mask):
+    for instance_id in _instance_ids(mask):
         if instance_id <= 0:
             continue
         kept = cv2.erode((mask == instance_id).astype(np.uint8), kernel, borderType=cv2.BORDER_REPLICATE)
@@ -323,14 +337,16 @@ class RaycastRenderer:
         noise: Optional[SensorNoise] = None,
         seed: int = 0,
         max_depth: float = 1.0e4,
-        chunk_views: int = 8,
+        chunk_views: Optional[int] = None,
     ) -> RenderResult:
         """Render views for camera-to-world poses (4, 4) or (n_views, 4, 4).
 
         ``noise`` (optional) is applied per view with the generator
         ``default_rng([seed, view])``, so a view's noise does not depend on
         which other views are rendered with it. ``chunk_views`` bounds the
-        device memory of one launch.
+        views of one launch (device memory: 24 bytes per pixel); None fits
+        as many as :data:`MAX_PIXELS_PER_LAUNCH` allows, so a task's views go
+        in one launch.
         """
         poses = np.asarray(T_world_camera, dtype=np.float64)
         if poses.ndim == 2:
@@ -346,9 +362,9 @@ class RaycastRenderer:
             instance_mask=np.empty((n, h, w), np.int32),
             face_index=np.empty((n, h, w), np.int32),
         )
-        for start in range(0, n, max(1, int(chunk_views))):
-            stop = min(n, start + max(1, int(chunk_views)))
-            self._launch(intrinsics, poses[start:stop], max_depth, out, start)
+        chunk = max(1, MAX_PIXELS_PER_LAUNCH // (h * w)) if chunk_views is None else max(1, int(chunk_views))
+        for start in range(0, n, chunk):
+            self._launch(intrinsics, poses[start : start + chunk], max_depth, out, start)
         if noise is not None:
             for i in range(n):
                 rng = np.random.default_rng([int(seed), i])
@@ -356,15 +372,25 @@ class RaycastRenderer:
         return out
 
     def _launch(self, intrinsics: CameraIntrinsics, poses: np.ndarray, max_depth: float, out: RenderResult, start: int):
+        """Render ``poses`` (n, 4, 4) into ``out``'s views ``start .. start + n`` in one launch.
+
+        The host outputs are wrapped as Warp arrays without a copy: on the CPU
+        the kernel writes straight into them, on CUDA each output is one
+        device-to-host copy (no intermediate host array).
+        """
         from .kernels.raycast import raycast_views_kernel
 
         wp = _warp()
         n, h, w = len(poses), intrinsics.height, intrinsics.width
         dev = self.device
-        rgb = wp.empty((n, h, w), dtype=wp.vec3, device=dev)
-        depth = wp.empty((n, h, w), dtype=wp.float32, device=dev)
-        instance = wp.empty((n, h, w), dtype=wp.int32, device=dev)
-        face = wp.empty((n, h, w), dtype=wp.int32, device=dev)
+        sl = slice(start, start + n)
+        host = [
+            wp.array(out.rgb[sl], dtype=wp.vec3, device="cpu", copy=False),
+            wp.array(out.depth[sl], dtype=wp.float32, device="cpu", copy=False),
+            wp.array(out.instance_mask[sl], dtype=wp.int32, device="cpu", copy=False),
+            wp.array(out.face_index[sl], dtype=wp.int32, device="cpu", copy=False),
+        ]
+        outputs = host if dev.is_cpu else [wp.empty((n, h, w), dtype=a.dtype, device=dev) for a in host]
         s = self.shading
         light = np.asarray(s.light_dir, dtype=np.float64)
         light = light / np.linalg.norm(light)
@@ -388,14 +414,13 @@ class RaycastRenderer:
                 float(s.headlight),
                 wp.vec3(*np.asarray(s.background, dtype=np.float32)),
             ],
-            outputs=[rgb, depth, instance, face],
+            outputs=outputs,
             device=dev,
         )
-        sl = slice(start, start + n)
-        out.rgb[sl] = rgb.numpy().reshape(n, h, w, 3)
-        out.depth[sl] = depth.numpy()
-        out.instance_mask[sl] = instance.numpy()
-        out.face_index[sl] = face.numpy()
+        if not dev.is_cpu:
+            for dst, src in zip(host, outputs):
+                wp.copy(dst, src)  # synchronous for pageable host memory
+            wp.synchronize_device(dev)
 
     def render_frames(
         self,
