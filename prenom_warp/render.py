@@ -37,6 +37,7 @@ __all__ = [
     "intrinsics_from_fov",
     "detections_from_mask",
     "apply_sensor_noise",
+    "add_sensor_noise",
     "mesh_face_colors",
 ]
 
@@ -218,16 +219,15 @@ def detections_from_mask(mask: np.ndarray, labels: dict) -> list:
 def _depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
     """(H, W) bool: pixels next to a depth jump > ``jump`` or to a missing pixel."""
     edges = np.zeros(depth.shape, dtype=bool)
-    for axis in (0, 1):
-        a = np.take(depth, np.arange(depth.shape[axis] - 1), axis=axis)
-        b = np.take(depth, np.arange(1, depth.shape[axis]), axis=axis)
-        jumps = (np.abs(a - b) > jump) & ((a > 0) | (b > 0))
-        lo = [slice(None)] * 2
-        hi = [slice(None)] * 2
-        lo[axis] = slice(0, -1)
-        hi[axis] = slice(1, None)
-        edges[tuple(lo)] |= jumps
-        edges[tuple(hi)] |= jumps
+    valid = depth > 0
+    # Neighbours along rows (axis 0), then along columns (axis 1); both pixels of a jump are marked.
+    for a, b, ea, eb in (
+        (np.s_[:-1, :], np.s_[1:, :], np.s_[:-1, :], np.s_[1:, :]),
+        (np.s_[:, :-1], np.s_[:, 1:], np.s_[:, :-1], np.s_[:, 1:]),
+    ):
+        jumps = (np.abs(depth[a] - depth[b]) > jump) & (valid[a] | valid[b])
+        edges[ea] |= jumps
+        edges[eb] |= jumps
     return edges
 
 
@@ -259,17 +259,36 @@ def apply_sensor_noise(depth: np.ndarray, mask: np.ndarray, noise: SensorNoise, 
         size = 2 * noise.edge_missing_px + 1
         edges = cv2.dilate(edges, np.ones((size, size), np.uint8)) > 0
         valid &= ~edges
-    sigma = noise.depth_sigma + noise.depth_sigma_quadratic * depth**2
+    # Draws only for the valid pixels (raster order): the cost follows the object, not the image.
+    idx = np.flatnonzero(valid)
+    z = depth.reshape(-1)[idx]
+    keep = np.ones(len(idx), dtype=bool)
     if noise.depth_sigma > 0 or noise.depth_sigma_quadratic > 0:
-        depth = depth + (rng.standard_normal(depth.shape) * sigma).astype(np.float32)
+        # float32 draws: half the cost of float64 ones, far finer than the noise itself.
+        z = z + rng.standard_normal(len(idx), dtype=np.float32) * (
+            np.float32(noise.depth_sigma) + np.float32(noise.depth_sigma_quadratic) * z * z
+        )
         # A noisy sample can never cross the camera; a non-positive one is a dropout.
-        valid &= depth > 0
+        keep &= z > 0
     if noise.missing_fraction > 0:
-        valid &= rng.random(depth.shape) >= noise.missing_fraction
-    depth = np.where(valid, depth, 0.0).astype(np.float32)
+        keep &= rng.random(len(idx), dtype=np.float32) >= np.float32(noise.missing_fraction)
+    depth = np.zeros_like(depth)
+    depth.reshape(-1)[idx[keep]] = z[keep]
     if noise.mask_erosion_px > 0:
         mask = _erode_instances(mask, noise.mask_erosion_px)
     return depth, mask
+
+
+def add_sensor_noise(result: RenderResult, noise: SensorNoise, seed: int = 0) -> RenderResult:
+    """Apply ``noise`` to every view of ``result`` in place (depth and instance masks).
+
+    View ``i`` uses ``default_rng([seed, i])``, so its noise does not depend
+    on the other views rendered with it.
+    """
+    for i in range(len(result.depth)):
+        rng = np.random.default_rng([int(seed), i])
+        result.depth[i], result.instance_mask[i] = apply_sensor_noise(result.depth[i], result.instance_mask[i], noise, rng)
+    return result
 
 
 def _warp():
@@ -366,9 +385,7 @@ class RaycastRenderer:
         for start in range(0, n, chunk):
             self._launch(intrinsics, poses[start : start + chunk], max_depth, out, start)
         if noise is not None:
-            for i in range(n):
-                rng = np.random.default_rng([int(seed), i])
-                out.depth[i], out.instance_mask[i] = apply_sensor_noise(out.depth[i], out.instance_mask[i], noise, rng)
+            add_sensor_noise(out, noise, seed)
         return out
 
     def _launch(self, intrinsics: CameraIntrinsics, poses: np.ndarray, max_depth: float, out: RenderResult, start: int):
@@ -434,21 +451,22 @@ class RaycastRenderer:
         """Render views as :class:`~prenom_warp.frames.RGBDFrame` with detections."""
         poses = np.asarray(T_world_camera, dtype=np.float64).reshape(-1, 4, 4)
         result = self.render(intrinsics, poses, noise=noise, seed=seed, **kwargs)
-        frames = []
-        for i in range(len(poses)):
-            mask = result.instance_mask[i]
-            frames.append(
-                RGBDFrame(
-                    rgb=result.rgb[i],
-                    depth=result.depth[i],
-                    T_world_camera=poses[i].copy(),
-                    intrinsics=intrinsics,
-                    instance_mask=mask,
-                    detections=detections_from_mask(mask, self.labels),
-                    index=first_index + i,
-                )
+        return self.frames(result, intrinsics, poses, first_index)
+
+    def frames(self, result: RenderResult, intrinsics: CameraIntrinsics, poses: np.ndarray, first_index: int = 0) -> list:
+        """:class:`~prenom_warp.frames.RGBDFrame` views (arrays shared with ``result``) with detections."""
+        return [
+            RGBDFrame(
+                rgb=result.rgb[i],
+                depth=result.depth[i],
+                T_world_camera=np.array(poses[i], dtype=np.float64),
+                intrinsics=intrinsics,
+                instance_mask=result.instance_mask[i],
+                detections=detections_from_mask(result.instance_mask[i], self.labels),
+                index=first_index + i,
             )
-        return frames
+            for i in range(len(poses))
+        ]
 
 
 def render_rgbd(

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import time
 from dataclasses import asdict, dataclass, field
 from typing import Iterator, Optional
 
@@ -25,7 +26,15 @@ import numpy as np
 from .configs import check_known_keys
 from .errors import DatasetError, InputTypeError, InputValueError
 from .frames import CameraIntrinsics, RGBDFrame, check_rigid_transform
-from .render import RaycastRenderer, RenderObject, SensorNoise, detections_from_mask, intrinsics_from_fov, look_at
+from .render import (
+    RaycastRenderer,
+    RenderObject,
+    SensorNoise,
+    add_sensor_noise,
+    detections_from_mask,
+    intrinsics_from_fov,
+    look_at,
+)
 
 __all__ = [
     "TaskConfig",
@@ -149,6 +158,32 @@ def sphere_camera_poses(center, radius_range, n_views: int, rng: np.random.Gener
     return np.stack([look_at(center + r * d, center) for r, d in zip(radii, directions)])
 
 
+class _Stages:
+    """Wall time per stage into ``timings`` (seconds, added up); a no-op when it is None.
+
+    The Warp device is synchronised at the end of each stage so that
+    asynchronous device work is charged to the stage that queued it.
+    """
+
+    def __init__(self, timings: Optional[dict], device: str):
+        self.timings, self.device, self._name, self._t0 = timings, device, None, 0.0
+
+    def __call__(self, name: str) -> "_Stages":
+        self._name = name
+        return self
+
+    def __enter__(self):
+        self._t0 = time.perf_counter()
+
+    def __exit__(self, *exc):
+        if self.timings is not None:
+            if not str(self.device).startswith("cpu"):
+                import warp as wp
+
+                wp.synchronize_device(self.device)
+            self.timings[self._name] = self.timings.get(self._name, 0.0) + time.perf_counter() - self._t0
+
+
 def make_task(
     source,
     instance_id: str,
@@ -156,6 +191,7 @@ def make_task(
     config: TaskConfig = TaskConfig(),
     device: str = "cpu",
     T_world_object: Optional[np.ndarray] = None,
+    timings: Optional[dict] = None,
 ) -> ReconstructionTask:
     """Render one task of ``source``'s instance ``instance_id``.
 
@@ -165,20 +201,33 @@ def make_task(
         config: image size, FoV, view counts, camera distances, noise.
         device: Warp device of the renderer ("cpu", "cuda", ...).
         T_world_object: object pose (default identity: the world is the object frame).
+        timings: if a dict, receives the seconds of each stage ("shape", "cameras",
+            "bvh", "raycast", "noise", "frames"; docs/performance_tasks.md).
     """
+    stage = _Stages(timings, device)
     rng = np.random.default_rng([int(seed), 0x7A5C])
-    mesh = source.mesh(instance_id)
-    factor = rng.uniform(1.0 - config.scale_jitter, 1.0 + config.scale_jitter)
-    mesh.apply_scale(source.spec.mean_diagonal * factor / float(np.linalg.norm(mesh.extents)))
-    size = np.asarray(mesh.extents, dtype=np.float64)
-    T = np.eye(4) if T_world_object is None else check_rigid_transform(T_world_object, "T_world_object")
-    n_train = int(rng.integers(config.n_train_views[0], config.n_train_views[1] + 1))
-    n_test = int(rng.integers(config.n_test_views[0], config.n_test_views[1] + 1))
-    largest = float(size.max())
-    radius = (config.radius_factor[0] * largest, config.radius_factor[1] * largest)
-    poses = sphere_camera_poses(T[:3, 3], radius, n_train + n_test, rng)
-    renderer = RaycastRenderer([RenderObject(mesh, T, _INSTANCE_ID, source.category)], device=device)
-    frames = renderer.render_frames(config.intrinsics, poses, noise=config.noise, seed=int(rng.integers(2**31)))
+    with stage("shape"):  # generated on first use, then a cached copy
+        mesh = source.mesh(instance_id)
+        factor = rng.uniform(1.0 - config.scale_jitter, 1.0 + config.scale_jitter)
+        mesh.apply_scale(source.spec.mean_diagonal * factor / float(np.linalg.norm(mesh.extents)))
+        size = np.asarray(mesh.extents, dtype=np.float64)
+    with stage("cameras"):
+        T = np.eye(4) if T_world_object is None else check_rigid_transform(T_world_object, "T_world_object")
+        n_train = int(rng.integers(config.n_train_views[0], config.n_train_views[1] + 1))
+        n_test = int(rng.integers(config.n_test_views[0], config.n_test_views[1] + 1))
+        largest = float(size.max())
+        radius = (config.radius_factor[0] * largest, config.radius_factor[1] * largest)
+        poses = sphere_camera_poses(T[:3, 3], radius, n_train + n_test, rng)
+        noise_seed = int(rng.integers(2**31))
+    with stage("bvh"):
+        renderer = RaycastRenderer([RenderObject(mesh, T, _INSTANCE_ID, source.category)], device=device)
+    with stage("raycast"):
+        result = renderer.render(config.intrinsics, poses)
+    with stage("noise"):
+        if config.noise is not None:
+            add_sensor_noise(result, config.noise, noise_seed)
+    with stage("frames"):
+        frames = renderer.frames(result, config.intrinsics, poses)
     return ReconstructionTask(
         category=source.category,
         instance_id=instance_id,
