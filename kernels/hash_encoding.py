@@ -1,9 +1,11 @@
 """Multiresolution hash encoding kernels (Instant-NGP, tiny-cuda-nn layout).
 
-One thread per (level, point): ``wp.tid()`` gives ``(level, point)`` so the
-threads of a warp work on consecutive points of *one* level and their table
-reads stay inside that level's table, the cache-friendly order tiny-cuda-nn
-uses. The index arithmetic follows tiny-cuda-nn's ``grid_index``: uint32
+One thread per (level, object, point): ``wp.tid()`` gives ``(level, k,
+point)`` so the threads of a warp work on consecutive points of *one* level
+of one object and their table reads stay inside that level's table, the
+cache-friendly order tiny-cuda-nn uses. Object k (of n_objects trained
+together, one launch for all) reads and writes only row k of the stacked
+tables; a single grid is the case n_objects = 1. The index arithmetic follows tiny-cuda-nn's ``grid_index``: uint32
 throughout, wrap-around on overflow, then ``% n_entries``.
 
 The kernels are generic over the feature vector type ``vector(F, float32)``
@@ -13,9 +15,12 @@ compiled cache entry, does not depend on which F is launched first.
 Declaring overloads compiles nothing.
 
 Layouts (see ``prenom_warp/ops/hash_encoding.py``):
-    params: (n_entries_total,) of vector(F), entry ``offset_l + e`` of level l.
-    out, grad_out: (n_points, n_levels) of vector(F), i.e. the float tensor
-    (n_points, n_levels * F) with feature f of level l at column l * F + f.
+    points: (n_objects, n_points) of vec3.
+    params: (n_objects, n_entries_total) of vector(F), entry ``offset_l + e``
+    of level l in row k for object k.
+    out, grad_out: (n_objects, n_points, n_levels) of vector(F), i.e. the
+    float tensor (n_objects, n_points, n_levels * F) with feature f of level l
+    at column l * F + f.
 """
 
 from __future__ import annotations
@@ -127,67 +132,133 @@ def corner_entry(level: HashLevel, cell: wp.vec3ui, corner: int) -> wp.int32:
     )
 
 
-# Atomic add of a feature vector: on sm_90+ one vector reduction per 2 or 4
-# floats (red.global.v2/v4.f32.add: half or a quarter of the atomic
-# transactions of per-float atomics), elsewhere Warp's per-component atomics.
-# The target entry must be aligned to its size (up to 16 bytes): the backward
-# pass adds into a freshly allocated gradient, so it is.
+# Atomic add of a feature vector into row k of a 2D table: on sm_90+ one
+# vector reduction per 2 or 4 floats (red.global.v2/v4.f32.add: half or a
+# quarter of the atomic transactions of per-float atomics), elsewhere Warp's
+# per-component atomics. The target entry must be aligned to its size (up to
+# 16 bytes): the backward pass adds into a freshly allocated gradient whose
+# rows hold a multiple of 8 entries, so it is.
 @wp.func_native("""
 #if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
-    float* p = reinterpret_cast<float*>(&wp::index(target, i));
+    float* p = reinterpret_cast<float*>(&wp::index(target, k, i));
     constexpr int n = sizeof(value) / sizeof(float);
     if constexpr (n % 4 == 0) {
-        for (int k = 0; k < n; k += 4)
+        for (int c = 0; c < n; c += 4)
             asm volatile("red.global.v4.f32.add [%0], {%1, %2, %3, %4};"
-                         :: "l"(p + k), "f"(value.c[k]), "f"(value.c[k + 1]), "f"(value.c[k + 2]), "f"(value.c[k + 3])
+                         :: "l"(p + c), "f"(value.c[c]), "f"(value.c[c + 1]), "f"(value.c[c + 2]), "f"(value.c[c + 3])
                          : "memory");
     } else if constexpr (n == 2) {
         asm volatile("red.global.v2.f32.add [%0], {%1, %2};" :: "l"(p), "f"(value.c[0]), "f"(value.c[1]) : "memory");
     } else {
-        wp::atomic_add(target, i, value);
+        wp::atomic_add(target, k, i, value);
     }
 #else
-    wp::atomic_add(target, i, value);
+    wp::atomic_add(target, k, i, value);
 #endif
 """)
-def atomic_add_features(target: wp.array(dtype=Any), i: int, value: Any):
-    """target[i] += value, atomically (per float), no return value."""
+def atomic_add_features(target: wp.array2d(dtype=Any), k: int, i: int, value: Any):
+    """target[k, i] += value, atomically (per float), no return value."""
+    ...
+
+
+# Atomic add into the aligned entry pair (lo, lo + 1) of row k, lo even, for
+# F = 1 or 2 (2F floats = 8 or 16 bytes): on sm_90+ one red.global.v2/v4 for
+# both entries, elsewhere per-component atomics. Alignment: as above, an even
+# entry of a row starts at a multiple of 2F floats.
+@wp.func_native("""
+#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 900)
+    float* p = reinterpret_cast<float*>(&wp::index(target, k, lo));
+    constexpr int n = sizeof(value_lo) / sizeof(float);
+    static_assert(n <= 2, "entry pairs are merged for 1 or 2 features only");
+    if constexpr (n == 2) {
+        asm volatile("red.global.v4.f32.add [%0], {%1, %2, %3, %4};"
+                     :: "l"(p), "f"(value_lo.c[0]), "f"(value_lo.c[1]), "f"(value_hi.c[0]), "f"(value_hi.c[1])
+                     : "memory");
+    } else {
+        asm volatile("red.global.v2.f32.add [%0], {%1, %2};" :: "l"(p), "f"(value_lo.c[0]), "f"(value_hi.c[0]) : "memory");
+    }
+#else
+    wp::atomic_add(target, k, lo, value_lo);
+    wp::atomic_add(target, k, lo + 1, value_hi);
+#endif
+""")
+def atomic_add_entry_pair(target: wp.array2d(dtype=Any), k: int, lo: int, value_lo: Any, value_hi: Any):
+    """target[k, lo] += value_lo and target[k, lo + 1] += value_hi, atomically, lo even."""
     ...
 
 
 @wp.kernel
 def hash_grid_forward(
-    points: wp.array(dtype=wp.vec3),
-    params: wp.array(dtype=Any),
+    points: wp.array2d(dtype=wp.vec3),
+    params: wp.array2d(dtype=Any),
     levels: wp.array(dtype=HashLevel),
-    out: wp.array2d(dtype=Any),
+    out: wp.array3d(dtype=Any),
 ):
-    """out[i, l] = sum_corners w * params[entry]; zero where the point is out of range."""
-    l, i = wp.tid()
+    """out[k, i, l] = sum_corners w * params[k, entry]; zero where the point is out of range."""
+    l, k, i = wp.tid()
     level = levels[l]
-    valid, cell, frac = locate(level, points[i])
+    valid, cell, frac = locate(level, points[k, i])
     acc = params.dtype()
     if valid:
         for corner in range(8):
-            acc += corner_weight(frac, corner) * params[corner_entry(level, cell, corner)]
-    out[i, l] = acc
+            acc += corner_weight(frac, corner) * params[k, corner_entry(level, cell, corner)]
+    out[k, i, l] = acc
 
 
 @wp.kernel
 def hash_grid_backward(
-    points: wp.array(dtype=wp.vec3),
-    grad_out: wp.array2d(dtype=Any),
+    points: wp.array2d(dtype=wp.vec3),
+    grad_out: wp.array3d(dtype=Any),
     levels: wp.array(dtype=HashLevel),
-    grad_params: wp.array(dtype=Any),
+    grad_params: wp.array2d(dtype=Any),
 ):
-    """grad_params[entry] += w * grad_out[i, l] for the 8 corners (atomic: entries collide)."""
-    l, i = wp.tid()
+    """grad_params[k, entry] += w * grad_out[k, i, l] for the 8 corners (atomic: entries collide)."""
+    l, k, i = wp.tid()
     level = levels[l]
-    valid, cell, frac = locate(level, points[i])
+    valid, cell, frac = locate(level, points[k, i])
     if valid:
-        g = grad_out[i, l]
+        g = grad_out[k, i, l]
         for corner in range(8):
-            atomic_add_features(grad_params, corner_entry(level, cell, corner), corner_weight(frac, corner) * g)
+            atomic_add_features(grad_params, k, corner_entry(level, cell, corner), corner_weight(frac, corner) * g)
+
+
+@wp.func
+def add_corner_pair(target: wp.array2d(dtype=Any), k: int, e0: int, e1: int, v0: Any, v1: Any):
+    """Add v0 at entry e0 and v1 at e1 (the x-lower and x-upper corners of one
+    cell edge), as one vector reduction where the two entries form an aligned
+    pair: on hashed levels whenever the cell's x is even (tcnn's hash has x
+    prime 1, so x and x + 1 differ in bit 0 only), on dense levels whenever
+    e0 is even."""
+    if (e0 ^ e1) == 1:
+        if e0 < e1:
+            atomic_add_entry_pair(target, k, e0, v0, v1)
+        else:
+            atomic_add_entry_pair(target, k, e1, v1, v0)
+    else:
+        atomic_add_features(target, k, e0, v0)
+        atomic_add_features(target, k, e1, v1)
+
+
+@wp.kernel
+def hash_grid_backward_paired(
+    points: wp.array2d(dtype=wp.vec3),
+    grad_out: wp.array3d(dtype=Any),
+    levels: wp.array(dtype=HashLevel),
+    grad_params: wp.array2d(dtype=Any),
+):
+    """hash_grid_backward with the corners taken as 4 x-edges, each pair of
+    entries merged into one reduction where aligned (F = 1, 2 only): about 6
+    instead of 8 atomic transactions per (point, level)."""
+    l, k, i = wp.tid()
+    level = levels[l]
+    valid, cell, frac = locate(level, points[k, i])
+    if valid:
+        g = grad_out[k, i, l]
+        for edge in range(4):
+            c0 = edge << 1  # bit 0 (x) clear: the x-lower corner
+            e0 = corner_entry(level, cell, c0)
+            e1 = corner_entry(level, cell, c0 | 1)
+            add_corner_pair(grad_params, k, e0, e1, corner_weight(frac, c0) * g, corner_weight(frac, c0 | 1) * g)
 
 
 def feature_vector(n_features: int):
@@ -195,14 +266,17 @@ def feature_vector(n_features: int):
     return wp.types.vector(length=n_features, dtype=wp.float32)
 
 
-for _f in SUPPORTED_FEATURES:
-    _vec = feature_vector(_f)
-    wp.overload(
-        hash_grid_forward,
-        [wp.array(dtype=wp.vec3), wp.array(dtype=_vec), wp.array(dtype=HashLevel), wp.array2d(dtype=_vec)],
-    )
-    wp.overload(
-        hash_grid_backward,
-        [wp.array(dtype=wp.vec3), wp.array2d(dtype=_vec), wp.array(dtype=HashLevel), wp.array(dtype=_vec)],
-    )
-del _f, _vec
+def _declare_overloads() -> None:
+    for f in SUPPORTED_FEATURES:
+        vec = feature_vector(f)
+        grid_args = [wp.array2d(dtype=wp.vec3), wp.array2d(dtype=vec), wp.array(dtype=HashLevel)]
+        wp.overload(hash_grid_forward, [*grid_args, wp.array3d(dtype=vec)])
+        backward_args = [wp.array2d(dtype=wp.vec3), wp.array3d(dtype=vec), wp.array(dtype=HashLevel), wp.array2d(dtype=vec)]
+        wp.overload(hash_grid_backward, backward_args)
+        if f in PAIRED_FEATURES:
+            wp.overload(hash_grid_backward_paired, backward_args)
+
+
+# Entry pairs fit one vector reduction (<= 16 bytes) for these feature counts.
+PAIRED_FEATURES = (1, 2)
+_declare_overloads()

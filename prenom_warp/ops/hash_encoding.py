@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
 from typing import Optional
 
 import numpy as np
@@ -45,7 +46,10 @@ __all__ = [
     "HashGridLayout",
     "HashGridEncoding",
     "hash_grid_encode",
+    "hash_grid_encode_batched",
     "init_hash_grid_params",
+    "set_backward_variant",
+    "BACKWARD_VARIANTS",
 ]
 
 # tiny-cuda-nn supports these feature counts per level (vectorised loads).
@@ -209,8 +213,9 @@ def init_hash_grid_params(
     return params.to(device) if device is not None else params
 
 
-def check_hash_grid_inputs(points, params, config, *, dtypes=(torch.float32,)) -> None:
-    """Validate the arguments of hash_grid_encode (shared with the torch twin).
+def check_hash_grid_inputs(points, params, config, *, dtypes=(torch.float32,), batched: bool = False) -> None:
+    """Validate the arguments of hash_grid_encode, or of hash_grid_encode_batched
+    when ``batched`` (shared with the torch twins).
 
     Raises InputTypeError / InputValueError naming the argument.
     """
@@ -222,8 +227,10 @@ def check_hash_grid_inputs(points, params, config, *, dtypes=(torch.float32,)) -
     if isinstance(points, torch.Tensor) and isinstance(params, torch.Tensor):
         if points.dtype == params.dtype and points.dtype in dtypes:
             dtype = points.dtype
-    check_tensor("params", params, dtype=dtype, shape=(config.n_params,))
-    check_tensor("points", points, dtype=dtype, shape=(None, 3), device=params.device)
+    objects = ("n_objects",) if batched else ()
+    sizes: dict = {}
+    check_tensor("params", params, dtype=dtype, shape=(*objects, config.n_params), sizes=sizes)
+    check_tensor("points", points, dtype=dtype, shape=(*objects, None, 3), sizes=sizes, device=params.device)
     if points.requires_grad:
         raise InputValueError(
             "points: gradients with respect to the points are not supported; pass points.detach()"
@@ -265,14 +272,41 @@ def _level_table_cached(config: HashGridConfig, device: str):
     return table
 
 
-def _launch_pass(kernel, points, source, target, config) -> None:
-    """One (n_levels, n_points) launch of ``kernel(points, source, levels, target)``.
+# Backward kernels: "atomic" adds each corner's gradient with one vector
+# reduction; "paired" merges the two x-corners of a cell edge into one
+# reduction where their entries form an aligned pair (F = 1, 2; other F use
+# "atomic"). Both give the same sums up to the order of float additions.
+BACKWARD_VARIANTS = ("atomic", "paired")
+_backward_variant = os.environ.get("PRENOM_HASH_BACKWARD", "paired")
 
-    ``source`` and ``target`` are float32 tensors whose last dim is F, viewed as
-    arrays of vector(F): the table (n_entries_total, F) or the features
-    (n_points, n_levels, F).
+
+def set_backward_variant(name: str) -> str:
+    """Select the backward kernel (one of BACKWARD_VARIANTS, default "paired",
+    or the environment variable PRENOM_HASH_BACKWARD); returns the previous one."""
+    global _backward_variant
+    if name not in BACKWARD_VARIANTS:
+        raise InputValueError(f"backward variant: expected one of {BACKWARD_VARIANTS}, got {name!r}")
+    previous, _backward_variant = _backward_variant, name
+    return previous
+
+
+def _backward_kernel(config: HashGridConfig):
+    kernels = _kernels()
+    if _backward_variant == "paired" and config.n_features_per_level in kernels.PAIRED_FEATURES:
+        return kernels.hash_grid_backward_paired
+    return kernels.hash_grid_backward
+
+
+def _launch_pass(kernel, points, source, target, config) -> None:
+    """One (n_levels, n_objects, n_points) launch of ``kernel(points, source, levels, target)``.
+
+    ``points`` is (n_objects, n_points, 3); ``source`` and ``target`` are
+    float32 tensors whose last dim is F, viewed as arrays of vector(F): the
+    tables (n_objects, n_entries_total, F) or the features (n_objects,
+    n_points, n_levels, F).
     """
-    if points.shape[0] == 0:
+    n_objects, n_points = points.shape[:2]
+    if n_objects == 0 or n_points == 0:
         return  # empty batch: nothing to launch
     wp = warp()
     vec = _kernels().feature_vector(config.n_features_per_level)
@@ -282,18 +316,21 @@ def _launch_pass(kernel, points, source, target, config) -> None:
         _level_table(config, points.device),
         warp_array(target, dtype=vec),
     ]
-    launch(kernel, dim=(config.n_levels, points.shape[0]), inputs=inputs, device=points.device)
+    launch(kernel, dim=(config.n_levels, n_objects, n_points), inputs=inputs, device=points.device)
 
 
 class _HashGridEncode(torch.autograd.Function):
+    """Batched over objects: points (n_objects, n_points, 3), params (n_objects, n_params)."""
+
     @staticmethod
     def forward(ctx, points, params, config):
         F = config.n_features_per_level
-        out = torch.empty(points.shape[0], config.n_levels, F, dtype=torch.float32, device=points.device)
-        _launch_pass(_kernels().hash_grid_forward, points, params.view(-1, F), out, config)
+        n_objects, n_points = points.shape[:2]
+        out = torch.empty(n_objects, n_points, config.n_levels, F, dtype=torch.float32, device=points.device)
+        _launch_pass(_kernels().hash_grid_forward, points, params.view(n_objects, -1, F), out, config)
         ctx.save_for_backward(points)
         ctx.config = config
-        return out.view(points.shape[0], config.n_output_dims)
+        return out.view(n_objects, n_points, config.n_output_dims)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -301,9 +338,10 @@ class _HashGridEncode(torch.autograd.Function):
         (points,) = ctx.saved_tensors
         config = ctx.config
         F = config.n_features_per_level
-        grad_params = torch.zeros(config.n_params, dtype=torch.float32, device=points.device)
-        grad_out = grad_out.contiguous().view(points.shape[0], config.n_levels, F)
-        _launch_pass(_kernels().hash_grid_backward, points, grad_out, grad_params.view(-1, F), config)
+        n_objects, n_points = points.shape[:2]
+        grad_params = torch.zeros(n_objects, config.n_params, dtype=torch.float32, device=points.device)
+        grad_out = grad_out.contiguous().view(n_objects, n_points, config.n_levels, F)
+        _launch_pass(_backward_kernel(config), points, grad_out, grad_params.view(n_objects, -1, F), config)
         return None, grad_params, None
 
 
@@ -322,6 +360,28 @@ def hash_grid_encode(points: torch.Tensor, params: torch.Tensor, config: HashGri
         level l in column ``l * F + f``.
     """
     check_hash_grid_inputs(points, params, config)
+    return _HashGridEncode.apply(points[None], params[None], config)[0]
+
+
+def hash_grid_encode_batched(points: torch.Tensor, params: torch.Tensor, config: HashGridConfig) -> torch.Tensor:
+    """Encode the points of n_objects objects, each with its own tables, in one launch.
+
+    Object k's points are encoded with its tables ``params[k]`` exactly as
+    ``hash_grid_encode(points[k], params[k], config)`` would (same arithmetic,
+    bit-identical features), and its gradient lands in ``params.grad[k]``
+    only. All objects share the architecture ``config`` (group objects of
+    different architectures and call once per group) and the point count
+    (equal-size contiguous groups: no per-point object index to read).
+
+    Args:
+        points: (n_objects, n_points, 3) float32, normalised object frames; no gradient.
+        params: (n_objects, n_params) float32 stacked tables; differentiable.
+        config: the objects' HashGridConfig.
+
+    Returns:
+        (n_objects, n_points, n_levels * F) float32 features.
+    """
+    check_hash_grid_inputs(points, params, config, batched=True)
     return _HashGridEncode.apply(points, params, config)
 
 

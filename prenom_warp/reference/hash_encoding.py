@@ -16,7 +16,7 @@ import torch
 
 from ..ops.hash_encoding import HashGridConfig, check_hash_grid_inputs
 
-__all__ = ["hash_grid_encode"]
+__all__ = ["hash_grid_encode", "hash_grid_encode_batched"]
 
 _MASK32 = 0xFFFFFFFF
 # tiny-cuda-nn's spatial hash primes (coherent_prime_hash; the x prime is 1).
@@ -100,3 +100,22 @@ def hash_grid_encode(points: torch.Tensor, params: torch.Tensor, config: HashGri
     features = (weights[..., None] * values).sum(dim=2)
     features = torch.where(valid[..., None], features, 0.0)
     return features.reshape(n_points, config.n_output_dims)
+
+
+def hash_grid_encode_batched(points: torch.Tensor, params: torch.Tensor, config: HashGridConfig) -> torch.Tensor:
+    """Encode each object's points with its own tables (pure torch).
+
+    Args:
+        points: (n_objects, n_points, 3) float32 or float64; no gradient.
+        params: (n_objects, n_params) stacked tables of the same dtype; differentiable.
+        config: the objects' HashGridConfig.
+
+    Returns:
+        (n_objects, n_points, n_levels * F) features: object k's are
+        ``hash_grid_encode(points[k], params[k], config)``.
+    """
+    check_hash_grid_inputs(points, params, config, dtypes=(torch.float32, torch.float64), batched=True)
+    features = [hash_grid_encode(points[k], params[k], config) for k in range(points.shape[0])]
+    if not features:
+        return points.new_zeros(0, points.shape[1], config.n_output_dims)
+    return torch.stack(features)
