@@ -10,10 +10,13 @@ import torch
 
 from prenom_warp.errors import InputTypeError, InputValueError
 from prenom_warp.ops.hash_encoding import (
+    BACKWARD_VARIANTS,
     HashGridConfig,
     HashGridEncoding,
     hash_grid_encode,
+    hash_grid_encode_batched,
     init_hash_grid_params,
+    set_backward_variant,
 )
 from prenom_warp.reference import hash_encoding as reference
 
@@ -133,8 +136,15 @@ def test_init_params_range_and_generator():
 # --- op vs twin ---------------------------------------------------------------
 
 
+@pytest.fixture(params=BACKWARD_VARIANTS)
+def backward_variant(request):
+    previous = set_backward_variant(request.param)
+    yield request.param
+    set_backward_variant(previous)
+
+
 @pytest.mark.parametrize("name", list(CONFIGS))
-def test_op_matches_twin(device, name):
+def test_op_matches_twin(device, name, backward_variant):
     config = CONFIGS[name]
     points = _points(500, device)
     params = _params(config, device)
@@ -188,7 +198,7 @@ def _expected_entries(x, config: HashGridConfig, level: int) -> dict:
 
 
 @pytest.mark.parametrize("config, level", [(BOUNDARY, 2), (BOUNDARY, 3), (HIGH_RES, 0), (HIGH_RES, 1)])
-def test_corner_indices_match_tcnn_formula(device, config, level):
+def test_corner_indices_match_tcnn_formula(device, config, level, backward_variant):
     # A one-hot cotangent makes the op's gradient the (entry, weight) list of
     # one point's corners at one level.
     F = config.n_features_per_level
@@ -311,3 +321,118 @@ def test_module_op_and_reference_agree(device):
     torch.testing.assert_close(out, out_ref, rtol=1e-5, atol=1e-10)
     out.sum().backward()
     assert encoding.params.grad is not None and encoding.params.grad.abs().sum() > 0
+
+
+# --- several objects, one launch ---------------------------------------------
+
+# Odd point count: the last warp of each object is partial.
+N_BATCH = 301
+
+
+def _stacked(config, n_objects: int, device, seed: int = 7):
+    g = torch.Generator().manual_seed(seed)
+    points = torch.rand(n_objects, N_BATCH, 3, generator=g).to(device)
+    params = (torch.rand(n_objects, config.n_params, generator=g) * 2 - 1).to(device).requires_grad_()
+    cotangent = torch.randn(n_objects, N_BATCH, config.n_output_dims, generator=g).to(device)
+    return points, params, cotangent
+
+
+@pytest.mark.parametrize("name", ["boundary", "fractional", "f8"])
+def test_batched_equals_one_launch_per_object(device, name, backward_variant):
+    config = CONFIGS[name]
+    points, params, cotangent = _stacked(config, 3, device)
+    out = hash_grid_encode_batched(points, params, config)
+    (grad,) = torch.autograd.grad(out, params, cotangent)
+    for k in range(3):
+        single = params.detach()[k].clone().requires_grad_()
+        out_k = hash_grid_encode(points[k], single, config)
+        (grad_k,) = torch.autograd.grad(out_k, single, cotangent[k])
+        # Same arithmetic per object: bit-identical features.
+        assert torch.equal(out[k].detach(), out_k.detach())
+        if points.device.type == "cpu":
+            # One CPU thread adds each entry's contributions in the same order.
+            assert torch.equal(grad[k], grad_k)
+        else:
+            # CUDA atomics add in any order.
+            torch.testing.assert_close(grad[k], grad_k, **BWD_TOL)
+
+
+@pytest.mark.parametrize("name", ["boundary", "f8"])
+def test_batched_matches_twin(device, name, backward_variant):
+    config = CONFIGS[name]
+    points, params, cotangent = _stacked(config, 2, device)
+    results = []
+    for encode in (hash_grid_encode_batched, reference.hash_grid_encode_batched):
+        out = encode(points, params, config)
+        (grad,) = torch.autograd.grad(out, params, cotangent)
+        results.append((out.detach(), grad))
+    (out, grad), (out_ref, grad_ref) = results
+    assert out.shape == (2, N_BATCH, config.n_output_dims)
+    torch.testing.assert_close(out, out_ref, **FWD_TOL)
+    torch.testing.assert_close(grad, grad_ref, **BWD_TOL)
+
+
+def test_batched_one_object_equals_single_op(device):
+    config = BOUNDARY
+    points, params, cotangent = _stacked(config, 1, device)
+    out = hash_grid_encode_batched(points, params, config)
+    single = params.detach()[0].clone().requires_grad_()
+    out_single = hash_grid_encode(points[0], single, config)
+    assert torch.equal(out[0].detach(), out_single.detach())
+    (grad,) = torch.autograd.grad(out, params, cotangent)
+    (grad_single,) = torch.autograd.grad(out_single, single, cotangent[0])
+    if points.device.type == "cpu":
+        assert torch.equal(grad[0], grad_single)  # same kernel, same order
+    else:
+        torch.testing.assert_close(grad[0], grad_single, **BWD_TOL)  # atomics in any order
+
+
+@pytest.mark.parametrize("name", ["boundary", "high_res"])
+def test_backward_variants_agree(device, name):
+    # The paired kernel adds the corners in the atomic kernel's order (edge by
+    # edge, x-lower first): on the CPU the two are bit-identical.
+    config = CONFIGS[name]
+    points, params, cotangent = _stacked(config, 2, device)
+    out = hash_grid_encode_batched(points, params, config)
+    grads = {}
+    for variant in BACKWARD_VARIANTS:
+        previous = set_backward_variant(variant)
+        try:
+            (grads[variant],) = torch.autograd.grad(out, params, cotangent, retain_graph=True)
+        finally:
+            set_backward_variant(previous)
+    if points.device.type == "cpu":
+        assert torch.equal(grads["atomic"], grads["paired"])
+    else:
+        torch.testing.assert_close(grads["atomic"], grads["paired"], **BWD_TOL)  # atomics in any order
+
+
+def test_batched_empty_and_bad_inputs(device):
+    config = BOUNDARY
+    points, params, _ = _stacked(config, 2, device)
+    for encode in (hash_grid_encode_batched, reference.hash_grid_encode_batched):
+        empty = encode(points[:, :0].contiguous(), params, config)
+        assert empty.shape == (2, 0, config.n_output_dims)
+        with pytest.raises(InputValueError, match="n_objects"):
+            encode(points[:1].contiguous(), params, config)
+        with pytest.raises(InputValueError, match="params"):
+            encode(points, params[0], config)
+        with pytest.raises(InputValueError, match="points"):
+            encode(points[0], params, config)
+    with pytest.raises(InputValueError, match="backward variant"):
+        set_backward_variant("sorted")
+
+
+def test_x_edges_form_entry_pairs_about_half_the_time():
+    # The paired backward's premise: the x-lower and x-upper corner entries
+    # form an aligned pair (e0 ^ e1 == 1) for about half the cell edges, on
+    # hashed levels (cell x even) as on dense ones (e0 even).
+    config = HashGridConfig(n_levels=6, log2_hashmap_size=12, base_resolution=4)
+    points = _points(4000, "cpu")
+    pos = reference._grid_position(points, config)
+    cells = torch.floor(pos).long()[:, :, None, :] + torch.tensor([[0, 0, 0], [1, 0, 0]])
+    entries = reference._table_index(cells, config)  # (n_points, n_levels, 2)
+    paired = ((entries[..., 0] ^ entries[..., 1]) == 1).double().mean(dim=0)
+    assert config.layout.dense[:3] == (True,) * 3 and not any(config.layout.dense[3:])
+    # 4000 points: the binomial standard error of a rate of 1/2 is 0.008.
+    assert torch.all((paired - 0.5).abs() < 0.05), paired
