@@ -1,10 +1,17 @@
-"""``prenom eval``: compare a mapper output folder with a scene's ground truth (prenom_warp.evaluation)."""
+"""``prenom eval``: compare a mapper output folder with a scene's ground truth (prenom_warp.evaluation).
+
+The config is :class:`prenom_warp.evaluation.EvalConfig`; the flags below
+override ``--config``. The evaluation runs on the CPU (NumPy, SciPy):
+``--device`` is accepted for consistency and only logged.
+"""
 
 from __future__ import annotations
 
 import argparse
 import pathlib
 import sys
+
+from ._common import add_shared_arguments, build_config
 
 NAME = "eval"
 HELP = "evaluate a mapper output folder against a scene's ground truth; writes eval.json and eval.md"
@@ -16,28 +23,48 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = EvalConfig()
     parser.add_argument("run_dir", type=pathlib.Path, help="a mapper output folder (objects.json, meshes/)")
     parser.add_argument("--gt", type=pathlib.Path, required=True, help="the scene with ground truth (a Cube Diorama folder)")
-    parser.add_argument("--out", type=pathlib.Path, default=None, help="where eval.json and eval.md go (default: RUN_DIR)")
-    parser.add_argument("--seed", type=int, default=d.seed, help="seed of the surface samples")
     parser.add_argument("--samples", type=int, default=d.n_samples, help="surface samples per mesh")
     parser.add_argument("--emd-points", type=int, default=d.n_emd, help="EMD subsample size (0: skip the EMD)")
     parser.add_argument("--gt-stride", type=int, default=d.gt_stride, help="fuse every n-th frame for ground truth without meshes")
+    add_shared_arguments(parser, out_help="where eval.json, eval.md and prenom.log go (default: RUN_DIR)",
+                         seed_default=d.seed, seed_help="seed of the surface samples",
+                         device_help="unused: the evaluation runs on the CPU (accepted for consistency)",
+                         config_help="JSON/YAML of EvalConfig keys (n_samples, n_emd, thresholds_cm, margin_frac, "
+                                     "max_match_m, gt_voxel, gt_stride, seed)")
+
+
+def _emd(data: dict, value) -> None:
+    data["n_emd"] = value or None  # 0 skips the EMD
+
+
+_FLAGS = {"samples": "n_samples", "emd_points": _emd, "gt_stride": "gt_stride", "seed": "seed"}
+
+
+def out_dir(args: argparse.Namespace) -> pathlib.Path:
+    return args.out or args.run_dir
+
+
+def make_config(args: argparse.Namespace):
+    from ..errors import InputValueError
+    from ..evaluation import EvalConfig
+
+    if args.samples < 1 or args.emd_points is not None and args.emd_points < 0 or args.gt_stride < 1:
+        raise InputValueError("--samples and --gt-stride must be >= 1, --emd-points >= 0")
+    return build_config(EvalConfig, args, _FLAGS)
 
 
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from ..errors import InputValueError
-    from ..evaluation import EvalConfig, evaluate_run, write_eval
+    from ..evaluation import evaluate_run, write_eval
 
-    if args.seed < 0 or args.samples < 1 or args.emd_points < 0:
-        raise InputValueError("--seed and --emd-points must be >= 0, --samples >= 1")
-    config = EvalConfig(n_samples=args.samples, n_emd=args.emd_points or None, gt_stride=args.gt_stride, seed=args.seed)
+    config = make_config(args)
     with tqdm(desc="evaluate", unit="object", file=sys.stderr) as bar:
         result = evaluate_run(args.run_dir, args.gt, config, progress=lambda row: bar.update(1))
-    json_path, md_path = write_eval(args.out or args.run_dir, result)
+    json_path, md_path = write_eval(out_dir(args), result)
     print(md_path.read_text())
     print(f"wrote {json_path} and {md_path}")
     return 0
 
 
-__all__ = ["NAME", "HELP", "add_arguments", "run"]
+__all__ = ["NAME", "HELP", "add_arguments", "make_config", "out_dir", "run"]

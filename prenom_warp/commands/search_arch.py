@@ -21,6 +21,8 @@ import shlex
 import sys
 import time
 
+from ._common import DEVICE_HELP, add_shared_arguments, read_config_file
+
 NAME = "search-arch"
 HELP = "search a category's NeRF architecture and meta-learning settings (GA, Pareto set, knee point)"
 
@@ -35,15 +37,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scheduler", default=None, help="address of a running Dask scheduler (tcp://host:8786) "
                         "instead of a local cluster")
     parser.add_argument("--threads", action="store_true", help="local workers as threads of this process (no GPU pinning)")
-    parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:K (local workers are pinned to GPUs)")
-    parser.add_argument("--out", default=None, help="output folder (default: arch_search/<category>)")
-    parser.add_argument("--seed", type=int, default=0, help="the GA's seed")
+    add_shared_arguments(parser, out_help="output folder (default: arch_search/<category>)", seed_help="the GA's seed",
+                         device_help=DEVICE_HELP + " (local workers are pinned to GPUs)",
+                         config_help="YAML/JSON of evaluation settings (EvaluationConfig keys; categories: {NAME: ...}) "
+                                     "over the preset; flags override it")
     parser.add_argument("--resume", action="store_true", help="continue the search in --out (same settings)")
     parser.add_argument("--preset", default="paper", choices=["paper", "cpu", "tiny"],
                         help="evaluation size: paper tasks and trainer, a CPU-sized search, or a test-sized one")
     parser.add_argument("--space", default=None, help="YAML/JSON of search ranges (top level and categories: {NAME: ...})")
-    parser.add_argument("--config", default=None, help="YAML/JSON of evaluation settings (EvaluationConfig keys; "
-                        "categories: {NAME: ...})")
     group = parser.add_argument_group("evaluation size; default: the preset's")
     group.add_argument("--step-scale", type=float, default=None, help="factor on every candidate's N and q")
     group.add_argument("--budgets", type=int, nargs="+", default=None, help="test reconstruction budgets (iterations)")
@@ -66,27 +67,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no per-evaluation lines")
 
 
-def _read_mapping(path) -> dict:
-    import json
-
-    from ..errors import InputValueError
-
-    path = pathlib.Path(path)
-    text = path.read_text()
-    try:
-        data = json.loads(text) if path.suffix.lower() == ".json" else __import__("yaml").safe_load(text)
-    except Exception as exc:  # json and yaml raise their own error types
-        raise InputValueError(f"{path}: cannot parse ({exc})") from exc
-    if not isinstance(data, dict):
-        raise InputValueError(f"{path}: expected a mapping of settings")
-    return data
-
-
 def _evaluation_overrides(args) -> dict:
     """The config file's settings (then its section for the category), then the flags."""
     overrides: dict = {}
     if args.config:
-        data = _read_mapping(args.config)
+        data = read_config_file(args.config)
         per_category = (data.pop("categories", None) or {}).get(args.category, {})
         for layer in (data, per_category):
             for key, value in layer.items():
@@ -122,15 +107,35 @@ def _client(args):
     return Client(cluster), cluster, worker_device(args.device, processes=not args.threads), description
 
 
+def out_dir(args: argparse.Namespace) -> pathlib.Path:
+    from ..shapes import category_spec
+
+    return pathlib.Path(args.out) if args.out else pathlib.Path("arch_search") / category_spec(args.category).name
+
+
+def make_config(args: argparse.Namespace):
+    """The evaluation settings (EvaluationConfig): the preset, then --config, then the flags."""
+    from ..errors import InputValueError
+    from ..search import EvaluationConfig
+    from ..shapes import category_spec
+
+    category = category_spec(args.category).name
+    overrides = _evaluation_overrides(args)
+    named = overrides.pop("category", category)  # a saved config names its category
+    if category_spec(named).name != category:
+        raise InputValueError(f"--config: category {named!r} does not match --category {category}")
+    return EvaluationConfig.preset(args.preset, category, **overrides)
+
+
 def run(args: argparse.Namespace) -> int:
-    from ..search import EvaluationConfig, MetaLearningEvaluator, SearchSpace
+    from ..search import MetaLearningEvaluator, SearchSpace
     from ..search.run import check_search, run_search
     from ..shapes import category_spec
 
     category = category_spec(args.category).name
     space = SearchSpace.from_file(args.space, category) if args.space else SearchSpace.for_category(category)
-    config = EvaluationConfig.preset(args.preset, category, **_evaluation_overrides(args))
-    out = pathlib.Path(args.out) if args.out else pathlib.Path("arch_search") / category
+    config = make_config(args)
+    out = out_dir(args)
     command = shlex.join(["prenom", *sys.argv[1:]]) if pathlib.Path(sys.argv[0]).name == "prenom" else shlex.join(sys.argv)
     start = time.perf_counter()
     # A user mistake (an existing search without --resume, other settings) fails before any worker starts.

@@ -22,6 +22,8 @@ import shlex
 import sys
 import time
 
+from ._common import DEVICE_HELP, add_shared_arguments, read_config_file, resolve_device
+
 NAME = "train-prior"
 # sysexits' EX_TEMPFAIL: the time limit stopped the run; rerunning with --resume continues it.
 EXIT_TIME_LIMIT = 75
@@ -34,12 +36,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     which.add_argument("--all", action="store_true", help="the nine categories, one after the other")
     parser.add_argument("--preset", default="paper", choices=["paper", "cpu"],
                         help="paper: authors' per-category settings at full size; cpu: small CPU-sized tasks")
-    parser.add_argument("--config", default=argparse.SUPPRESS, help="YAML/JSON file of settings (see docs/priors.md)")
-    parser.add_argument("--device", default=argparse.SUPPRESS, help="training device: cpu, cuda, cuda:1 (default: cuda if available)")
-    parser.add_argument("--out", default="priors", help="folder of the prior files <category>.safetensors")
+    add_shared_arguments(parser, out_default=pathlib.Path("priors"),
+                         out_help="folder of the prior files <category>.safetensors (and prenom.log, config.json)",
+                         seed_default=argparse.SUPPRESS, seed_help="run seed (theta_0, task pool, task draws; default: the preset's)",
+                         device_help="training device: " + DEVICE_HELP,
+                         config_help="YAML/JSON of settings (sections architecture, reptile, trainer, tasks, top-level "
+                                     "PriorRunConfig keys, categories: {NAME: ...}; see docs/priors.md); flags override it")
     parser.add_argument("--work-dir", default=argparse.SUPPRESS, help="checkpoints, curves, summaries (default: <out>/runs)")
     parser.add_argument("--resume", action="store_true", help="continue from the work folder's checkpoints")
-    parser.add_argument("--seed", type=int, default=argparse.SUPPRESS, help="run seed (theta_0, task pool, task draws)")
     group = parser.add_argument_group("Reptile (eqs. 1-2); default: the preset's")
     group.add_argument("--meta-steps", type=int, default=argparse.SUPPRESS, help="N, meta steps")
     group.add_argument("--inner-steps", type=int, default=argparse.SUPPRESS, help="q, Adam steps per task")
@@ -66,25 +70,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 _OVERRIDE_FLAGS = ("inner_lr", "meta_steps", "inner_steps", "beta", "beta_decay", "seed", "n_rays", "sampling", "width",
                    "height", "train_views", "n_tasks", "n_instances", "shapes", "table_dtype", "mesh_threshold")
-
-
-def _read_config_file(path) -> dict:
-    from ..errors import InputValueError
-
-    path = pathlib.Path(path)
-    text = path.read_text()
-    try:
-        if path.suffix.lower() == ".json":
-            data = json.loads(text)
-        else:
-            import yaml
-
-            data = yaml.safe_load(text)
-    except Exception as exc:  # json / yaml raise their own error types
-        raise InputValueError(f"{path}: cannot parse the config ({exc})") from exc
-    if not isinstance(data, dict):
-        raise InputValueError(f"{path}: expected a mapping of settings")
-    return data
 
 
 def _flag_overrides(args) -> dict:
@@ -117,28 +102,43 @@ def _overrides_for(category: str, file_config: dict, flags: dict) -> dict:
     return merged
 
 
+def _categories(args) -> list:
+    from ..shapes import CATEGORY_NAMES, category_spec
+
+    return list(CATEGORY_NAMES) if args.all else [category_spec(args.category).name]
+
+
+def _run_configs(args) -> dict:
+    """{category: PriorRunConfig}: the preset, the --config file (then its section for the category), the flags."""
+    from ..priors.training import run_config_for
+
+    file_config = read_config_file(args.config) if getattr(args, "config", None) else {}
+    flags = _flag_overrides(args)
+    return {c: run_config_for(c, args.preset, _overrides_for(c, file_config, flags)) for c in _categories(args)}
+
+
+def make_config(args: argparse.Namespace) -> dict:
+    """The effective settings as a --config file: one category's PriorRunConfig dict, or
+    ``{"categories": {NAME: ...}}`` for --all."""
+    configs = {c: config.to_dict() for c, config in _run_configs(args).items()}
+    return {"categories": configs} if args.all else next(iter(configs.values()))
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
     from ..errors import PrenomError
-    from ..priors.training import run_config_for, train_prior
-    from ..shapes import CATEGORY_NAMES, category_spec
+    from ..priors.training import train_prior
 
-    name = getattr(args, "device", None)
-    device = torch.device(name or ("cuda" if torch.cuda.is_available() else "cpu"))
-    if device.type == "cuda" and not torch.cuda.is_available():
-        from ..errors import InputValueError
-
-        raise InputValueError(f"--device {name}: CUDA is not available")
-    categories = list(CATEGORY_NAMES) if args.all else [category_spec(args.category).name]
-    file_config = _read_config_file(args.config) if getattr(args, "config", None) else {}
-    flags = _flag_overrides(args)
+    device = torch.device(resolve_device(args.device))
+    configs = _run_configs(args)
+    categories = list(configs)
     work_dir = pathlib.Path(getattr(args, "work_dir", None) or pathlib.Path(args.out) / "runs")
     command = shlex.join(["prenom", *sys.argv[1:]]) if pathlib.Path(sys.argv[0]).name == "prenom" else shlex.join(sys.argv)
     summaries, failures, incomplete = [], [], False
     start = time.perf_counter()
     for category in categories:
-        config = run_config_for(category, args.preset, _overrides_for(category, file_config, flags))
+        config = configs[category]
         limit = getattr(args, "time_limit", None)
         left = None if limit is None else max(0.0, limit - (time.perf_counter() - start))
         try:
