@@ -92,6 +92,9 @@ class MapperConfig:
         min_output_observations: tracks seen fewer times are spurious
             detections and are dropped at the end.
         seed: seeds the association subsets, the fields and the trainers.
+        checkpoint_every: with a checkpoint path (:class:`Mapper`), write a
+            checkpoint after every this many frames, and in :meth:`Mapper.finish`
+            after each object's training (0: never; :mod:`.resume`).
     """
 
     association: AssociationConfig = AssociationConfig()
@@ -117,8 +120,11 @@ class MapperConfig:
     mesh_threshold: float = 2.0
     min_output_observations: int = 3
     seed: int = 0
+    checkpoint_every: int = 0
 
     def __post_init__(self):
+        if isinstance(self.checkpoint_every, bool) or not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
+            raise InputValueError(f"mapper.checkpoint_every: expected an integer >= 0 (frames), got {self.checkpoint_every!r}")
         for name in ("min_observations", "max_keyframes", "mesh_resolution", "min_output_observations"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -173,6 +179,8 @@ class _Keyframe:
     step: int
     view: TrainingView
     lines: LineObservation
+    frame_index: int = -1
+    digest: Optional[str] = None  # of its frame's data, set by the first checkpoint (.resume)
 
 
 class MappedObject:
@@ -279,8 +287,15 @@ class Mapper:
         config: MapperConfig.
         prior_lookup: ``category -> prior or None`` (default: :func:`lookup_prior`
             over ``config.prior_paths``; tests pass their own).
+        checkpoint_path: the checkpoint file written every
+            ``config.checkpoint_every`` frames (None: no checkpoints).
+        run: JSON-safe identity of the run stored in each checkpoint (the
+            sequence, its stride, ...); :meth:`from_checkpoint` refuses a
+            checkpoint whose identity differs.
 
     Use :meth:`process_frame` per frame, then :meth:`finish`; or :meth:`run`.
+    :meth:`from_checkpoint` continues an interrupted run at frame
+    ``step_count``.
 
     Attributes:
         skipped: what was passed over, one dict per case, for run.json:
@@ -291,8 +306,19 @@ class Mapper:
             n_observations, frame_indices); each with a ``reason``.
     """
 
-    def __init__(self, config: MapperConfig = MapperConfig(), prior_lookup: Optional[Callable[[str], Any]] = None):
+    def __init__(
+        self,
+        config: MapperConfig = MapperConfig(),
+        prior_lookup: Optional[Callable[[str], Any]] = None,
+        *,
+        checkpoint_path=None,
+        run: Optional[dict] = None,
+    ):
         self.config = config
+        self.checkpoint_path = checkpoint_path
+        self.run_identity = dict(run or {})
+        # True once finish() has merged, dropped and initialised (a resumed finish skips that).
+        self.finishing = False
         self.device = torch.device(config.device)
         self.associator = Associator(config.association)
         self.objects: dict[int, MappedObject] = {}
@@ -342,6 +368,8 @@ class Mapper:
                 if not obj.initialised and self._ready(obj):
                     self._initialise(obj, reason="ready")
         n_steps = 0 if self.config.offline else self._train_slice()
+        if self.config.checkpoint_every and self.step_count % self.config.checkpoint_every == 0:
+            self._checkpoint()
         return dict(
             step=step,
             detections=len(frame.detections),
@@ -388,7 +416,7 @@ class Mapper:
             detection = observation.detection
             mask = frame.instance_mask == detection.instance_id
             segments = object_lines(lines, mask, frame.depth, frame.intrinsics, frame.T_world_camera, self._state_config)
-            obj.add_keyframe(_Keyframe(step, TrainingView.from_frame(frame, detection), segments))
+            obj.add_keyframe(_Keyframe(step, TrainingView.from_frame(frame, detection), segments, frame.index))
 
     def _merge_tracks(self) -> None:
         keep = {i for i, o in self.objects.items() if o.initialised}
@@ -442,9 +470,13 @@ class Mapper:
         obj.track.box = (state.T_world_object, state.size)
         field = self._field(prior, obj.id)
         grid = None if prior is None else torch.as_tensor(np.asarray(prior.density_grid), dtype=torch.float32)
-        trainer_config = dataclasses.replace(cfg.trainer, seed=cfg.trainer.seed + cfg.seed * 1000 + obj.id)
-        obj.trainer = ObjectTrainer(field, [k.view for k in obj.keyframes], self.nerf_state(state), trainer_config, density_grid=grid)
+        obj.trainer = ObjectTrainer(field, [k.view for k in obj.keyframes], self.nerf_state(state), self.trainer_config(obj.id), density_grid=grid)
         self.timings["initialisation"] += time.perf_counter() - start
+
+    def trainer_config(self, object_id: int) -> TrainerConfig:
+        """The TrainerConfig of one object: the mapper's, with a seed of its own."""
+        cfg = self.config
+        return dataclasses.replace(cfg.trainer, seed=cfg.trainer.seed + cfg.seed * 1000 + object_id)
 
     def _initialisation(self, prior) -> str:
         """How the object's field starts, for objects.json (a random start says why)."""
@@ -502,19 +534,24 @@ class Mapper:
             The mapped objects, by id.
         """
         cfg = self.config
-        self._merge_tracks()
-        for object_id, obj in list(self.objects.items()):
-            if obj.n_observations < cfg.min_output_observations or not obj.keyframes:
-                self._skip_track(obj)
-                del self.objects[object_id]
-            elif not obj.initialised:
-                self._initialise(obj, reason="ready" if self._ready(obj) else "end of sequence")
+        if not self.finishing:  # a run resumed inside finish() did this before its checkpoint
+            self._merge_tracks()
+            for object_id, obj in list(self.objects.items()):
+                if obj.n_observations < cfg.min_output_observations or not obj.keyframes:
+                    self._skip_track(obj)
+                    del self.objects[object_id]
+                elif not obj.initialised:
+                    self._initialise(obj, reason="ready" if self._ready(obj) else "end of sequence")
+            self.finishing = True
         for obj in self.objects.values():
             start = time.perf_counter()
+            trained = obj.budget_left(cfg)
             while obj.budget_left(cfg):
                 obj.step()
             self._synchronise()
             self.timings["training"] += time.perf_counter() - start
+            if trained and cfg.checkpoint_every:
+                self._checkpoint()  # an interrupted finish redoes one object's training at most
             start = time.perf_counter()
             obj.mesh = self._mesh(obj)
             self.timings["meshing"] += time.perf_counter() - start
@@ -549,6 +586,50 @@ class Mapper:
         except InputValueError as error:
             warnings.warn(f"object {obj.id} ({obj.category}): no mesh: {error}", MapperWarning, stacklevel=3)
             return None
+
+    # ---- checkpoints ------------------------------------------------------------------------
+
+    def _checkpoint(self) -> None:
+        if self.checkpoint_path is not None:
+            self.save_checkpoint(self.checkpoint_path)
+
+    def save_checkpoint(self, path) -> None:
+        """Write the mapper's whole state atomically to ``path`` (:mod:`.resume`)."""
+        from .resume import save_mapper
+
+        save_mapper(self, path)
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path,
+        config: MapperConfig,
+        frames: Callable[[int], RGBDFrame],
+        *,
+        prior_lookup: Optional[Callable[[str], Any]] = None,
+        run: Optional[dict] = None,
+        checkpoint_path="same",
+    ) -> "Mapper":
+        """The mapper of an interrupted run, to continue at frame ``step_count`` (:mod:`.resume`).
+
+        Args:
+            path: the checkpoint file.
+            config: must equal the checkpoint's (``checkpoint_every`` aside).
+            frames: ``step -> RGBDFrame``, the run's ``step``-th frame (the
+                keyframes' images are read back from the sequence, and checked
+                against the checkpoint's digests).
+            prior_lookup: as for the constructor.
+            run: if given, must equal the checkpoint's run identity.
+            checkpoint_path: where the resumed run checkpoints ("same": ``path``).
+
+        Raises:
+            CheckpointError: unreadable file, other settings, another sequence.
+        """
+        from .resume import load_mapper
+
+        mapper = load_mapper(path, config, frames, prior_lookup=prior_lookup, run=run)
+        mapper.checkpoint_path = path if checkpoint_path == "same" else checkpoint_path
+        return mapper
 
     def run(self, frames, progress: Optional[Callable[[dict], None]] = None) -> list[MappedObject]:
         """Map a whole sequence (an iterable of RGBDFrame): process every frame, then finish."""
