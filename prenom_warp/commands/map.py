@@ -9,13 +9,12 @@ dataset has ground-truth objects, also their pose and size errors.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import sys
 import time
 
-
 from ..errors import InputValueError
+from ._common import add_shared_arguments, build_config, read_config_file, resolve_device
 
 NAME = "map"
 HELP = "map the objects of an RGB-D sequence into an output folder (objects.json, objects.txt, PLY meshes)"
@@ -26,10 +25,8 @@ _FORMATS = {"cube-diorama": "cube_diorama", "cube_diorama": "cube_diorama", "sca
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scene", type=pathlib.Path, help="the sequence folder")
     parser.add_argument("--format", choices=sorted(_FORMATS), default=None, help="dataset layout (detected when omitted)")
-    parser.add_argument("--out", type=pathlib.Path, required=True, help="output folder (replaced atomically)")
     parser.add_argument("--priors", type=pathlib.Path, default=None, help="folder to search for category priors")
     parser.add_argument("--no-priors", action="store_true", help="default architecture and random initialisation for all")
-    parser.add_argument("--device", default=None, help="torch device, cpu or cuda (default: cuda when available)")
     parser.add_argument("--label-map", type=pathlib.Path, default=None, help="JSON/YAML {dataset label: category or null}")
     parser.add_argument("--trust-ids", action="store_true", help="associate by the dataset's instance ids")
     budget = parser.add_mutually_exclusive_group()
@@ -43,70 +40,61 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-frames", type=int, default=None, help="stop after this many (strided) frames")
     parser.add_argument("--mesh-resolution", type=int, default=128, help="marching-cubes grid resolution")
     parser.add_argument("--up", default="0,0,1", help="world up axis 'x,y,z', or 'first-camera'")
-    parser.add_argument("--seed", type=int, default=0)
-
-
-def _device(name):
-    import torch
-
-    if name is None:
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise InputValueError(f"--device {name}: torch sees no CUDA device here")
-    try:
-        return str(torch.device(name))
-    except RuntimeError as error:
-        raise InputValueError(f"--device {name}: {error}") from None
+    add_shared_arguments(parser, out_required=True, out_help="output folder (replaced atomically; prenom.log, config.json)",
+                         seed_help="seeds the association subsets, the fields and the trainers",
+                         config_help="JSON/YAML of MapperConfig keys (association, state, canonicalisation, trainer "
+                                     "sections and top-level keys; docs/mapping.md); flags given override it; "
+                                     "its device is ignored (--device decides)")
 
 
 def _label_map(path):
     if path is None:
         return None
-    text = path.read_text()
-    if path.suffix.lower() in (".yaml", ".yml"):
-        import yaml
-
-        data = yaml.safe_load(text)
-    else:
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as error:
-            raise InputValueError(f"{path}: not valid JSON ({error})") from None
-    if not isinstance(data, dict) or not all(v is None or isinstance(v, str) for v in data.values()):
+    data = read_config_file(path)
+    if not all(v is None or isinstance(v, str) for v in data.values()):
         raise InputValueError(f"{path}: expected a mapping of dataset labels to category names (or null)")
     return data
 
 
-def _config(args, device: str):
-    from ..mapping import MapperConfig, StateConfig
-    from ..mapping.association import AssociationConfig
-    from ..trainer import TrainerConfig
+def _up(data: dict, text: str) -> None:
+    if text == "first-camera":
+        data["up_from_first_pose"] = True
+        return
+    try:
+        up = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise InputValueError(f"--up: expected 'x,y,z' or 'first-camera', got {text!r}") from None
+    if len(up) != 3:
+        raise InputValueError(f"--up: expected three numbers, got {text!r}")
+    data.setdefault("state", {})["up"] = up
+    data["up_from_first_pose"] = False
 
-    up_from_first = args.up == "first-camera"
-    up = (0.0, 0.0, 1.0)
-    if not up_from_first:
-        try:
-            up = tuple(float(x) for x in args.up.split(","))
-        except ValueError:
-            raise InputValueError(f"--up: expected 'x,y,z' or 'first-camera', got {args.up!r}") from None
-        if len(up) != 3:
-            raise InputValueError(f"--up: expected three numbers, got {args.up!r}")
-    return MapperConfig(
-        association=AssociationConfig(trust_ids=args.trust_ids),
-        state=StateConfig(up=up),
-        trainer=TrainerConfig(n_rays=args.rays),
-        device=device,
-        use_priors=not args.no_priors,
-        prior_paths=(str(args.priors),) if args.priors else (),
-        up_from_first_pose=up_from_first,
-        offline=args.offline,
-        frame_iterations=args.frame_iterations,
-        frame_seconds=args.frame_seconds,
-        iterations=args.iterations,
-        seconds=args.seconds,
-        mesh_resolution=args.mesh_resolution,
-        seed=args.seed,
-    )
+
+# flag -> MapperConfig key (or a setter)
+_FLAGS = {
+    "trust_ids": "association.trust_ids",
+    "up": _up,
+    "rays": "trainer.n_rays",
+    "no_priors": lambda data, value: data.update(use_priors=not value),
+    "priors": lambda data, value: data.update(prior_paths=[str(value)] if value else []),
+    "offline": "offline",
+    "frame_iterations": "frame_iterations",
+    "frame_seconds": "frame_seconds",
+    "iterations": "iterations",
+    "seconds": "seconds",
+    "mesh_resolution": "mesh_resolution",
+    "seed": "seed",
+}
+
+
+def make_config(args: argparse.Namespace):
+    """The MapperConfig: defaults, then --config, then the flags given; the device is always --device's
+    (a saved config may come from another machine)."""
+    import dataclasses
+
+    from ..mapping import MapperConfig
+
+    return dataclasses.replace(build_config(MapperConfig, args, _FLAGS), device=resolve_device(args.device))
 
 
 def _source_label(sequence, category: str) -> str:
@@ -173,13 +161,13 @@ def run(args: argparse.Namespace) -> int:
     from ..mapping.output import versions, write_output
 
     start = time.perf_counter()
-    device = _device(args.device)
+    config = make_config(args)
+    device = config.device
     if args.stride < 1 or (args.max_frames is not None and args.max_frames < 1):
         raise InputValueError("--stride and --max-frames must be positive")
     fmt = _FORMATS[args.format] if args.format else None
     sequence = open_sequence(args.scene, fmt, stride=args.stride, label_map=_label_map(args.label_map))
     n_frames = len(sequence) if args.max_frames is None else min(len(sequence), args.max_frames)
-    config = _config(args, device)
     mapper = Mapper(config)
     bar = tqdm(range(n_frames), desc="frames", unit="frame", file=sys.stderr)
     for i in bar:
