@@ -90,49 +90,70 @@ def decal(sdf: SDF, bounds, color: Color) -> Part:
     return _part("decal", sdf, bounds, color)
 
 
+# ---- fast row-wise helpers -------------------------------------------------------------------
+# np.linalg.norm(axis=-1), np.hypot and (n, 3) @ (3, 3) are 3-10x slower than these on large point
+# sets (hypot guards against overflow, which metre-scale distances never reach; the small matmul
+# goes through threaded BLAS). They agree to the last bit or two.
+
+
+def _norm(v: np.ndarray) -> np.ndarray:
+    """Euclidean norm of each row of (n, k) ``v``."""
+    return np.sqrt(np.einsum("ij,ij->i", v, v))
+
+
+def _hypot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.sqrt(x * x + y * y)
+
+
+def _dot_rows(v: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """(n,) dot products of the rows of (n, k) ``v`` with one (k,) vector ``w``."""
+    return np.einsum("ij,j->i", v, w)
+
+
 # ---- primitives (local frames) -------------------------------------------------------------------
 
 
 def sd_box(p: np.ndarray, half, radius: float = 0.0) -> np.ndarray:
     """Box centred at the origin with half extents ``half``, edges rounded by ``radius``."""
     q = np.abs(p) - (np.asarray(half) - radius)
-    outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+    outside = _norm(np.maximum(q, 0.0))
     return outside + np.minimum(q.max(axis=-1), 0.0) - radius
 
 
 def _sd_2d_box(dx: np.ndarray, dz: np.ndarray) -> np.ndarray:
     """Exact distance to the 2D region {dx <= 0, dz <= 0} from signed offsets."""
-    return np.minimum(np.maximum(dx, dz), 0.0) + np.hypot(np.maximum(dx, 0.0), np.maximum(dz, 0.0))
+    return np.minimum(np.maximum(dx, dz), 0.0) + _hypot(np.maximum(dx, 0.0), np.maximum(dz, 0.0))
 
 
 def sd_cylinder(p: np.ndarray, radius: float, half_height: float) -> np.ndarray:
     """Capped cylinder along z centred at the origin."""
-    return _sd_2d_box(np.hypot(p[:, 0], p[:, 1]) - radius, np.abs(p[:, 2]) - half_height)
+    return _sd_2d_box(_hypot(p[:, 0], p[:, 1]) - radius, np.abs(p[:, 2]) - half_height)
 
 
 def sd_capsule(p: np.ndarray, a, b, radius: float) -> np.ndarray:
     """Capsule around the segment a-b."""
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     ab = b - a
-    h = np.clip(((p - a) @ ab) / max(float(ab @ ab), 1e-18), 0.0, 1.0)
-    return np.linalg.norm(p - a - h[:, None] * ab, axis=-1) - radius
+    pa = p - a
+    h = np.clip(_dot_rows(pa, ab) / max(float(ab @ ab), 1e-18), 0.0, 1.0)
+    return _norm(pa - h[:, None] * ab) - radius
 
 
 def sd_sphere(p: np.ndarray, radius: float) -> np.ndarray:
-    return np.linalg.norm(p, axis=-1) - radius
+    return _norm(p) - radius
 
 
 def sd_ellipsoid(p: np.ndarray, radii) -> np.ndarray:
     """Ellipsoid with semi-axes ``radii``: a close bound of the distance (exact on the surface)."""
     r = np.asarray(radii, dtype=np.float64)
-    k0 = np.linalg.norm(p / r, axis=-1)
-    k1 = np.maximum(np.linalg.norm(p / (r * r), axis=-1), 1e-12)
+    k0 = _norm(p / r)
+    k1 = np.maximum(_norm(p / (r * r)), 1e-12)
     return k0 * (k0 - 1.0) / k1
 
 
 def sd_torus(p: np.ndarray, major: float, minor: float) -> np.ndarray:
     """Torus around the z axis in the xy plane."""
-    return np.hypot(np.hypot(p[:, 0], p[:, 1]) - major, p[:, 2]) - minor
+    return _hypot(_hypot(p[:, 0], p[:, 1]) - major, p[:, 2]) - minor
 
 
 def sd_polygon(q: np.ndarray, vertices) -> np.ndarray:
@@ -143,7 +164,7 @@ def sd_polygon(q: np.ndarray, vertices) -> np.ndarray:
     for i in range(len(v)):
         a, b = v[i], v[(i + 1) % len(v)]
         e, w = b - a, q - a
-        h = np.clip((w @ e) / max(float(e @ e), 1e-18), 0.0, 1.0)
+        h = np.clip(_dot_rows(w, e) / max(float(e @ e), 1e-18), 0.0, 1.0)
         d = np.minimum(d, np.sum((w - h[:, None] * e) ** 2, axis=-1))
         # Crossing-number test along +x for the sign.
         crosses = (a[1] > q[:, 1]) != (b[1] > q[:, 1])
@@ -154,7 +175,7 @@ def sd_polygon(q: np.ndarray, vertices) -> np.ndarray:
 
 def sd_lathe(p: np.ndarray, profile) -> np.ndarray:
     """Solid of revolution about z of a closed (r, z) profile polygon (r >= 0)."""
-    return sd_polygon(np.stack([np.hypot(p[:, 0], p[:, 1]), p[:, 2]], axis=-1), profile)
+    return sd_polygon(np.stack([_hypot(p[:, 0], p[:, 1]), p[:, 2]], axis=-1), profile)
 
 
 # ---- placement --------------------------------------------------------------------------------
@@ -179,7 +200,9 @@ def placed(sdf_local: SDF, local_bounds, R=None, t=(0.0, 0.0, 0.0)):
     lo, hi = (np.asarray(b, dtype=np.float64) for b in local_bounds)
     corners = np.array(np.meshgrid(*np.stack([lo, hi], axis=1))).reshape(3, -1).T
     world = corners @ R.T + t
-    return (lambda p: sdf_local((p - t) @ R)), (world.min(axis=0), world.max(axis=0))
+    if np.array_equal(R, np.eye(3)):
+        return (lambda p: sdf_local(p - t)), (world.min(axis=0), world.max(axis=0))
+    return (lambda p: sdf_local(np.einsum("ij,jk->ik", p - t, R))), (world.min(axis=0), world.max(axis=0))
 
 
 # ---- meshing ----------------------------------------------------------------------------------
