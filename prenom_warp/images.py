@@ -56,7 +56,7 @@ class ViewConfig:
         fov_deg: vertical field of view, degrees.
         width, height: image size, pixels.
         modes: any of ``color`` (shaded albedo), ``depth`` (camera-z depth,
-            near bright, far dark; background white), ``normal`` (camera-frame
+            grey from 0.9 near to 0.15 far; background white), ``normal`` (camera-frame
             surface normals as a normal map: x right -> red, y up -> green,
             towards the camera -> blue).
         up: the input's up axis, ``z`` (this project) or ``y`` (glTF and
