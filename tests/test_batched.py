@@ -1,0 +1,183 @@
+"""Batched multi-object training against separate ObjectTrainers with the same seeds."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from prenom_warp.batched import BatchedTrainer, StackedFields, batch_by_architecture
+from prenom_warp.errors import InputValueError
+from prenom_warp.field import NeRFArchitecture, ObjectField
+from prenom_warp.frames import CameraIntrinsics
+from prenom_warp.rays import ObjectState
+from prenom_warp.trainer import ObjectTrainer, TrainerConfig, TrainingView
+
+# A small network and batch: the equivalence does not depend on the sizes.
+ARCH = NeRFArchitecture(n_levels=4, log2_hashmap_size=10, base_resolution=4, n_neurons=16)
+CONFIG = TrainerConfig(n_rays=96, n_samples=8, n_coarse=8, grid_resolution=8, grid_refresh_every=2, sampling="uniform")
+# Losses after a few Adam steps. On the CPU the batched path is bit-identical
+# (the same kernels per object, and torch's CPU bmm computes each slice like
+# mm); on CUDA the batched matmuls and atomics round differently (~1e-7
+# relative), which Adam's normalised steps carry over without amplifying
+# much in 4 steps.
+LOSS_TOL = dict(rtol=2e-5, atol=1e-7)
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Camera-to-world pose, OpenCV axes, world +z up."""
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    T[:3, 3] = eye
+    return T
+
+
+def _sphere_views(centre: np.ndarray, radius: float, n_views: int = 3, width: int = 32, height: int = 24) -> list:
+    """RGB-D views of a coloured sphere (analytic ray casting), object id 1."""
+    K = CameraIntrinsics(fx=30.0, fy=30.0, cx=(width - 1) / 2, cy=(height - 1) / 2, width=width, height=height)
+    v, u = np.mgrid[0:height, 0:width]
+    dirs_cam = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones(u.shape)], -1).reshape(-1, 3)
+    views = []
+    for i in range(n_views):
+        angle = 2 * np.pi * i / n_views
+        eye = centre + 4 * radius * np.array([np.cos(angle), np.sin(angle), 0.5])
+        T = _look_at(eye, centre)
+        dirs = dirs_cam @ T[:3, :3].T
+        oc = eye - centre
+        b, a = dirs @ oc, np.einsum("ij,ij->i", dirs, dirs)
+        disc = b * b - a * (oc @ oc - radius**2)
+        hit = disc >= 0
+        t = np.where(hit, (-b - np.sqrt(np.maximum(disc, 0))) / a, 0.0)  # camera-z depth
+        normal = (oc + t[:, None] * dirs) / radius
+        rgb = np.where(hit[:, None], 0.5 + 0.4 * normal, 0.2).reshape(height, width, 3).astype(np.float32)
+        depth = np.where(hit, t, 0.0).reshape(height, width).astype(np.float32)
+        mask = hit.reshape(height, width).astype(np.int32)
+        rows, cols = np.nonzero(mask)
+        box = (cols.min() - 3, rows.min() - 3, cols.max() + 4, rows.max() + 4)
+        views.append(TrainingView(rgb, depth, mask, 1, K, T, box))
+    return views
+
+
+SCENES = [  # (centre, radius) per object
+    (np.array([0.0, 0.0, 0.0]), 0.1),
+    (np.array([1.0, -0.5, 0.2]), 0.15),
+    (np.array([-0.7, 0.8, 0.1]), 0.08),
+]
+
+
+def _trainers(config: TrainerConfig, n_objects: int = 3, arch: NeRFArchitecture = ARCH, device="cpu") -> list:
+    """Object k: its own scene, field seed k, config seed 10 + k."""
+    out = []
+    for k in range(n_objects):
+        centre, radius = SCENES[k % len(SCENES)]
+        state = ObjectState(np.eye(4) @ np.diag([1, 1, 1, 1.0]), np.full(3, 2.6 * radius))
+        state.T_world_object[:3, 3] = centre
+        field = ObjectField(arch, seed=k, device=torch.device(device))
+        out.append(ObjectTrainer(field, _sphere_views(centre, radius), state, dataclasses.replace(config, seed=10 + k)))
+    return out
+
+
+def _run_separate(trainers, n_steps: int) -> list:
+    """losses[step][key] -> (K,) tensor, from each trainer's own steps."""
+    history = []
+    for _ in range(n_steps):
+        steps = [t.step() for t in trainers]
+        history.append({key: torch.stack([s[key] for s in steps]) for key in steps[0]})
+    return history
+
+
+@pytest.mark.parametrize("sampling", ["uniform", "cdf"])
+def test_batched_step_equals_separate_trainers(device, sampling):
+    config = dataclasses.replace(CONFIG, sampling=sampling)
+    expected = _run_separate(_trainers(config, device=device), 4)
+    batch = BatchedTrainer(_trainers(config, device=device))
+    for step, want in enumerate(expected):
+        got = batch.step()
+        assert set(got) == set(want)
+        for key in want:
+            assert got[key].shape == (3,)
+            torch.testing.assert_close(got[key], want[key], **LOSS_TOL, msg=f"step {step} {key}")
+    # The last step refreshed the CDF grids (grid_refresh_every = 2) like the trainers did.
+    assert batch.iteration == 4
+
+
+def test_sync_hands_parameters_and_adam_state_back():
+    config = CONFIG
+    expected = _run_separate(_trainers(config), 3)
+    trainers = _trainers(config)
+    batch = BatchedTrainer(trainers)
+    batch.step()
+    batch.step()
+    batch.sync()
+    # Each trainer goes on alone from the batch's parameters and Adam moments.
+    third = [t.step() for t in trainers]
+    for key in expected[2]:
+        torch.testing.assert_close(torch.stack([s[key] for s in third]), expected[2][key], **LOSS_TOL)
+    # And a new batch picks the trainers (and their Adam state) up again.
+    again = BatchedTrainer(trainers)
+    assert again.optimizer.state[again.fields.tables]["step"] == 3
+
+
+def test_fields_come_back_out():
+    trainers = _trainers(CONFIG, n_objects=2)
+    batch = BatchedTrainer(trainers)
+    batch.step()
+    for k in range(2):
+        field = batch.field(k)
+        assert field is trainers[k].field
+        row = torch.cat([p.detach()[k].reshape(-1) for p in batch.fields.parameters()])
+        assert torch.equal(field.flat_parameters(), row)
+        # The stacked network evaluates like the object's own field.
+        points = torch.rand(50, 3, generator=torch.Generator().manual_seed(k))
+        rgb, sigma = field(points)
+        rgb_b, sigma_b = batch.fields(points[None].expand(2, -1, -1).contiguous())
+        torch.testing.assert_close(rgb_b[k], rgb, rtol=1e-5, atol=1e-6)  # bmm vs mm rounding
+        torch.testing.assert_close(sigma_b[k], sigma, rtol=1e-5, atol=1e-6)
+    with pytest.raises(InputValueError, match="k"):
+        batch.field(2)
+
+
+def test_density_grid_refresh_matches_each_field():
+    trainers = _trainers(dataclasses.replace(CONFIG, sampling="cdf"), n_objects=2)
+    batch = BatchedTrainer(trainers)
+    grids = batch.refresh_density_grids(chunk=100)  # several chunks
+    for k, trainer in enumerate(trainers):
+        own = trainer.refresh_density_grid()
+        torch.testing.assert_close(grids[k], own, rtol=1e-5, atol=1e-6)  # bmm vs mm rounding
+
+
+def test_from_fields_and_grouping_by_architecture():
+    small = NeRFArchitecture(n_levels=2, log2_hashmap_size=8, base_resolution=4, n_neurons=8)
+    trainers = _trainers(CONFIG, n_objects=2) + _trainers(CONFIG, n_objects=1, arch=small)
+    groups = batch_by_architecture(trainers)
+    assert [g.n_objects for g in groups] == [2, 1]
+    assert groups[1].fields.architecture == small
+    for group in groups:
+        assert group.step()["loss"].shape == (group.n_objects,)
+    centre, radius = SCENES[0]
+    state = ObjectState(np.eye(4), np.full(3, 0.3))
+    batch = BatchedTrainer.from_fields(
+        [ObjectField(ARCH, seed=0), ObjectField(ARCH, seed=1)], [_sphere_views(centre, radius)] * 2, [state] * 2, CONFIG
+    )
+    assert [t.config.seed for t in batch.trainers] == [CONFIG.seed, CONFIG.seed + 1]
+
+
+def test_incompatible_trainers_are_refused():
+    a = _trainers(CONFIG, n_objects=1)[0]
+    b = _trainers(dataclasses.replace(CONFIG, n_rays=64), n_objects=1)[0]
+    with pytest.raises(InputValueError, match="n_rays"):
+        BatchedTrainer([a, b])
+    with pytest.raises(InputValueError, match="twice"):
+        BatchedTrainer([a, a])
+    c = _trainers(CONFIG, n_objects=1)[0]
+    c.step()
+    with pytest.raises(InputValueError, match="iteration"):
+        BatchedTrainer([a, c])
+    small = NeRFArchitecture(n_levels=2, log2_hashmap_size=8, base_resolution=4, n_neurons=8)
+    with pytest.raises(InputValueError, match="architecture"):
+        StackedFields([ObjectField(ARCH), ObjectField(small)])
