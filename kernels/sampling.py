@@ -49,6 +49,22 @@ def ray_norm(d: wp.vec3) -> float:
     return wp.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
 
 
+@wp.func
+def box_interval(o: wp.vec3, d: wp.vec3, t_min: float):
+    """(t_near, t_far, hit) of the ray o + t d against the unit cube; misses give (0, 0, False)."""
+    entry = t_min
+    t_exit = wp.inf
+    crosses = True
+    for a in range(3):
+        lo, hi, ok = slab(o[a], d[a])
+        entry = wp.max(entry, lo)
+        t_exit = wp.min(t_exit, hi)
+        crosses = crosses and ok
+    if crosses and t_exit > entry:
+        return entry, t_exit, True
+    return 0.0, 0.0, False
+
+
 @wp.kernel
 def ray_box_kernel(
     rays_o: wp.array(dtype=wp.vec3),
@@ -60,24 +76,10 @@ def ray_box_kernel(
 ):
     """Slab test of each ray against the unit cube; t_near clamped to t_min, misses 0."""
     r = wp.tid()
-    o = rays_o[r]
-    d = rays_d[r]
-    entry = t_min
-    t_exit = wp.inf
-    crosses = True
-    for a in range(3):
-        lo, hi, ok = slab(o[a], d[a])
-        entry = wp.max(entry, lo)
-        t_exit = wp.min(t_exit, hi)
-        crosses = crosses and ok
-    if crosses and t_exit > entry:
-        t_near[r] = entry
-        t_far[r] = t_exit
-        hit[r] = True
-    else:
-        t_near[r] = 0.0
-        t_far[r] = 0.0
-        hit[r] = False
+    tn, tf, crosses = box_interval(rays_o[r], rays_d[r], t_min)
+    t_near[r] = tn
+    t_far[r] = tf
+    hit[r] = crosses
 
 
 @wp.func
@@ -166,13 +168,13 @@ def coarse_bin_weight(
     return occ * transmittance, transmittance * (1.0 - occ)
 
 
-@wp.kernel
-def cdf_kernel(
-    rays_o: wp.array(dtype=wp.vec3),
-    rays_d: wp.array(dtype=wp.vec3),
-    t_near: wp.array(dtype=float),
-    t_far: wp.array(dtype=float),
-    hit: wp.array(dtype=wp.bool),
+@wp.func
+def cdf_ray(
+    r: int,
+    o: wp.vec3,
+    d: wp.vec3,
+    tn: float,
+    tf: float,
     grid: wp.array3d(dtype=float),
     n_coarse: int,
     inv_n_coarse: float,
@@ -182,7 +184,7 @@ def cdf_kernel(
     t: wp.array2d(dtype=float),
     delta: wp.array2d(dtype=float),
 ):
-    """Inverse-transform samples of the prior's termination CDF over n_coarse equal bins.
+    """Inverse-transform samples of ray r's prior termination CDF over n_coarse equal bins.
 
     Two passes over the bins and no per-thread array: pass 1 sums the
     termination weights; pass 2 walks the bins again (same arithmetic, so the
@@ -191,14 +193,6 @@ def cdf_kernel(
     placed linearly inside that bin. Escaped rays (total < eps, or total = 0)
     take the stratified samples instead.
     """
-    r = wp.tid()
-    if not hit[r]:
-        zero_ray(r, t, delta)
-        return
-    o = rays_o[r]
-    d = rays_d[r]
-    tn = t_near[r]
-    tf = t_far[r]
     d_norm = ray_norm(d)
     bin_t = (tf - tn) * inv_n_coarse
     bin_len = bin_t * d_norm
@@ -234,3 +228,27 @@ def cdf_kernel(
         # Capped at tf like stratified_ray: i + frac = n_coarse can round past tf.
         t[r, k] = wp.min(tn + (wp.float32(i) + frac) * bin_t, tf)
     fill_deltas(r, tf, d_norm, t, delta)
+
+
+@wp.kernel
+def cdf_kernel(
+    rays_o: wp.array(dtype=wp.vec3),
+    rays_d: wp.array(dtype=wp.vec3),
+    t_near: wp.array(dtype=float),
+    t_far: wp.array(dtype=float),
+    hit: wp.array(dtype=wp.bool),
+    grid: wp.array3d(dtype=float),
+    n_coarse: int,
+    inv_n_coarse: float,
+    inv_n: float,
+    seed: wp.uint32,
+    eps: float,
+    t: wp.array2d(dtype=float),
+    delta: wp.array2d(dtype=float),
+):
+    """Prior-CDF samples of each ray (cdf_ray; n_samples = t.shape[1])."""
+    r = wp.tid()
+    if not hit[r]:
+        zero_ray(r, t, delta)
+        return
+    cdf_ray(r, rays_o[r], rays_d[r], t_near[r], t_far[r], grid, n_coarse, inv_n_coarse, inv_n, seed, eps, t, delta)

@@ -4,11 +4,12 @@
 A step: draw rays in the object's 2D boxes, move them to the normalised
 object frame, intersect them with the unit box, sample (uniform or CDF from
 the density grid), encode and evaluate the field, volume-render over a random
-background colour per ray, compute the losses, backward, Adam. Everything in
-the step runs on the training device with no host synchronisation: the rays
-are drawn as indices into per-view pixel pools built once, every mask is a
-multiplication instead of a boolean selection, and the losses come back as
-0-d tensors.
+background colour per ray, compute the losses, backward, Adam. The ray batch
+is one fused launch and rendering + loss another (prenom_warp/ops/
+training_batch.py); the step runs on the training device with no host
+synchronisation (pools and ray maps are built and checked once, randomness
+comes from a device iteration counter, the losses come back as 0-d tensors),
+so on CUDA it is captured in a CUDA graph and replayed (TrainerConfig.cuda_graph).
 
 Ray set (authors' code, where the paper is silent):
 - Pixels are drawn uniformly inside each view's 2D box of the object (views
@@ -26,7 +27,9 @@ Ray set (authors' code, where the paper is silent):
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
+import warnings
 from typing import Optional, Sequence
 
 import numpy as np
@@ -143,6 +146,11 @@ class TrainerConfig:
         adam_betas, adam_eps: Adam's (authors' code: (0.9, 0.99), 1e-15).
         learning_rate, lambda_depth, lambda_density: None takes the value of
             the field's NeRFArchitecture (the searched hyper-parameters).
+        cuda_graph: on CUDA, capture the step in a CUDA graph after a few
+            eager warm-up steps and replay it (removes the launch overhead
+            that dominates small batches); False, the CPU, or the environment
+            variable PRENOM_CUDA_GRAPH=0 keep every step eager. Results are
+            the same either way (same kernels, same order).
     """
 
     n_rays: int = 4096
@@ -158,8 +166,11 @@ class TrainerConfig:
     learning_rate: Optional[float] = None
     lambda_depth: Optional[float] = None
     lambda_density: Optional[float] = None
+    cuda_graph: bool = True
 
     def __post_init__(self):
+        if not isinstance(self.cuda_graph, bool):
+            raise InputValueError(f"cuda_graph: expected true or false, got {self.cuda_graph!r}")
         for name, low in (("n_rays", 1), ("n_samples", 1), ("n_coarse", 1), ("grid_resolution", 2), ("grid_refresh_every", 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
@@ -255,22 +266,18 @@ def build_pixel_pool(views: Sequence[TrainingView], device: torch.device) -> Pix
     )
 
 
-class _Ops:
-    """The sampling and rendering ops of a step: the Warp ops or their torch twins."""
-
-    def __init__(self, use_reference: bool):
-        if use_reference:
-            from .reference import sampling, volume_rendering
-        else:
-            from .ops import sampling, volume_rendering
-        self.ray_box_intersect = sampling.ray_box_intersect
-        self.stratified_samples = sampling.stratified_samples
-        self.cdf_samples = sampling.cdf_samples
-        self.render_rays = volume_rendering.render_rays
+def training_ops(use_reference: bool):
+    """The fused ray-batch and loss ops of a step: Warp's, or their torch twins."""
+    if use_reference:
+        from .reference import training_batch
+    else:
+        from .ops import training_batch
+    return training_batch
 
 
-def ops_for(use_reference: bool) -> _Ops:
-    return _Ops(bool(use_reference))
+def _cuda_graphs_enabled() -> bool:
+    """PRENOM_CUDA_GRAPH=0 turns step capture off everywhere (a debugging switch)."""
+    return os.environ.get("PRENOM_CUDA_GRAPH", "1") != "0"
 
 
 class ObjectTrainer:
@@ -311,11 +318,19 @@ class ObjectTrainer:
         self.learning_rate = arch.learning_rate if config.learning_rate is None else float(config.learning_rate)
         self.lambda_depth = arch.lambda_depth if config.lambda_depth is None else float(config.lambda_depth)
         self.lambda_density = arch.lambda_density if config.lambda_density is None else float(config.lambda_density)
+        on_cuda = self.device.type == "cuda"
+        # On CUDA: one fused Adam kernel, and a step count kept on the device
+        # (capturable) so the update can be replayed in a CUDA graph.
         self.optimizer = torch.optim.Adam(
-            field.parameters(), lr=self.learning_rate, betas=config.adam_betas, eps=config.adam_eps
+            field.parameters(), lr=self.learning_rate, betas=config.adam_betas, eps=config.adam_eps,
+            **({"fused": True, "capturable": True} if on_cuda else {}),
         )
-        self.generator = torch.Generator(device=self.device).manual_seed(config.seed)
         self.iteration = 0
+        # The iteration counter the kernels read their random streams from
+        # (a device tensor, so a captured step advances it on the device).
+        self._step_counter = torch.zeros(1, dtype=torch.int64, device=self.device)
+        self._graph: Optional["_CapturedStep"] = None
+        self._graph_failed = False
         self.views: list[TrainingView] = []
         self.pool: Optional[PixelPool] = None
         self.state = state
@@ -344,7 +359,8 @@ class ObjectTrainer:
         """Per view, the pixel-to-ray map in the normalised frame: rays_d = M [u, v, 1], rays_o = o.
 
         Composed in float64 on the host (metric poses far from the origin keep
-        their precision), then stored in float32 on the device.
+        their precision), then stored in float32 on the device. The pools and
+        maps are checked here once (one host sync), so the steps need not.
         """
         linears, origins = [], []
         for view in self.views:
@@ -353,6 +369,11 @@ class ObjectTrainer:
             origins.append(affine[:3, 3])
         self._ray_linear = torch.as_tensor(np.stack(linears), dtype=torch.float32, device=self.device)
         self._ray_origin = torch.as_tensor(np.stack(origins), dtype=torch.float32, device=self.device)
+        from .ops.training_batch import _check_pool_values
+
+        pool = self.pool
+        _check_pool_values(pool.uv, pool.offsets, pool.counts, self._ray_linear, self._ray_origin, None, pool.uv.shape[0])
+        self._graph = None  # a captured step holds the old tensors: capture again
 
     def _initial_grid(self, density_grid: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
         if density_grid is not None:
@@ -360,112 +381,115 @@ class ObjectTrainer:
                 raise InputTypeError("density_grid: expected a (R, R, R) float32 tensor")
             if len(set(density_grid.shape)) != 1 or density_grid.shape[0] < 2:
                 raise InputValueError(f"density_grid: expected a cubic (R, R, R) grid, got {tuple(density_grid.shape)}")
-            return density_grid.detach().to(self.device).contiguous()
+            if not bool(torch.isfinite(density_grid).all()):
+                raise InputValueError("density_grid: contains NaN or infinite values")
+            # A copy: refreshes overwrite it in place (a captured step reads it by address).
+            return density_grid.detach().to(self.device, copy=True).contiguous()
         if self.config.sampling == "cdf":
-            return self.refresh_density_grid()
+            return self._field_grid()
         return None
 
     # ---- one iteration ------------------------------------------------------
 
-    def draw_rays(self, n_rays: int) -> dict:
-        """Draw ``n_rays`` pool pixels (view uniform, then pixel uniform in its pool).
+    def sample_rays(self):
+        """This iteration's ray batch (a :class:`~prenom_warp.ops.training_batch.TrainingRays`).
 
-        Returns a dict of device tensors: index (n_rays,) int64 into the pool,
-        rays_o, rays_d (n_rays, 3) normalised frame, rgb (n_rays, 3), depth
-        (n_rays,), is_object (n_rays,) float32.
+        Views are drawn uniformly, then a pixel uniformly in the view's pool;
+        the draws, background colours and samples are counter-based random
+        streams of (config.seed, iteration), so a run is reproducible and a
+        resumed one continues the same streams. Does not advance the iteration.
         """
-        pool, g = self.pool, self.generator
-        view = torch.randint(0, pool.counts.shape[0], (n_rays,), generator=g, device=self.device)
-        u = torch.rand(n_rays, generator=g, device=self.device)
-        counts = pool.counts[view]
-        # u < 1, but u * count can round up to count in float32: clamp.
-        local = torch.minimum((u * counts).long(), counts - 1)
-        index = pool.offsets[view] + local
-        uv1 = torch.cat([pool.uv[index], torch.ones_like(pool.uv[index, :1])], dim=1)
-        rays_d = torch.einsum("nij,nj->ni", self._ray_linear[view], uv1).contiguous()
-        rays_o = self._ray_origin[view].contiguous()
-        return {
-            "index": index,
-            "rays_o": rays_o,
-            "rays_d": rays_d,
-            "rgb": pool.rgb[index],
-            "depth": pool.depth[index],
-            "is_object": pool.is_object[index],
-        }
+        cfg, pool = self.config, self.pool
+        return training_ops(self.field.use_reference).sample_training_rays(
+            pool.uv, pool.rgb, pool.depth, pool.is_object, pool.offsets, pool.counts,
+            self._ray_linear, self._ray_origin, self.density_grid if cfg.sampling == "cdf" else None,
+            self._step_counter, cfg.n_rays, cfg.n_samples, cfg.n_coarse, cfg.seed, cfg.cdf_eps, check_values=False,
+        )  # fmt: skip
 
-    def _sample_seed(self) -> int:
-        # A fresh counter-based stream per iteration, reproducible from config.seed.
-        return (self.config.seed * 0x9E3779B1 + self.iteration) & 0x7FFFFFFF
+    def _eager_step(self) -> torch.Tensor:
+        """Sample, encode, render, loss, backward, Adam, advance the counter; no host sync.
+
+        Returns (5,) float32 [loss, colour, depth, density, hit_fraction].
+        """
+        cfg = self.config
+        rays = self.sample_rays()
+        rgb, sigma = self.field(rays.points.view(-1, 3))
+        n, s = cfg.n_rays, cfg.n_samples
+        losses = training_ops(self.field.use_reference).render_loss(
+            rays.t, rays.delta, sigma.view(n, s), rgb.view(n, s, 3), rays.background, rays.rgb, rays.depth,
+            rays.is_object, rays.hit, rays.n_hit, self.lambda_depth, self.lambda_density,
+        )  # fmt: skip
+        self.optimizer.zero_grad(set_to_none=True)
+        losses[0].backward()
+        self.optimizer.step()
+        self._step_counter += 1
+        return torch.cat([losses.detach(), rays.n_hit / n])
+
+    def _use_graph(self) -> bool:
+        return (
+            self.device.type == "cuda"
+            and self.config.cuda_graph
+            and not self._graph_failed
+            and not self.field.use_reference
+            and _cuda_graphs_enabled()
+        )
 
     def step(self) -> dict:
         """One training iteration; returns the losses as detached 0-d device tensors
-        (``loss``, ``colour``, ``depth``, ``density``, and ``hit_fraction``)."""
-        cfg = self.config
-        ops = ops_for(self.field.use_reference)
-        batch = self.draw_rays(cfg.n_rays)
-        rays_o, rays_d = batch["rays_o"], batch["rays_d"]
-        t_near, t_far, hit = ops.ray_box_intersect(rays_o, rays_d)
-        seed = self._sample_seed()
-        if cfg.sampling == "cdf":
-            t, delta = ops.cdf_samples(
-                rays_o, rays_d, t_near, t_far, hit, self.density_grid, cfg.n_coarse, cfg.n_samples, seed, eps=cfg.cdf_eps
-            )
+        (``loss``, ``colour``, ``depth``, ``density``, and ``hit_fraction``).
+
+        The paper's L = L_c + lambda_d L_d + lambda_sigma L_sigma: each term's
+        sum over rays is divided by the number of in-box rays (the authors'
+        code scales by 1 / n_rays the same way), so the learning rate does not
+        depend on the ray count while the terms keep the paper's relative
+        weights. Colour: squared error averaged over r, g, b (authors' L2).
+        Depth: L1 in metres on object rays with valid depth. Density: L1 of
+        every sample's sigma on background rays, summed along the ray as in
+        the paper. Rays that miss the box drop out of every term.
+        """
+        if self._use_graph():
+            values = self._graph_step()
         else:
-            t, delta = ops.stratified_samples(rays_o, rays_d, t_near, t_far, hit, cfg.n_samples, seed)
-        # Clamp: samples on the box faces may round a hair outside [0, 1]^3;
-        # missed rays (t = 0, delta = 0) evaluate the field at a harmless point.
-        points = (rays_o[:, None, :] + t[..., None] * rays_d[:, None, :]).clamp(0.0, 1.0)
-        rgb, sigma = self.field(points.reshape(-1, 3))
-        n_rays, n_samples = t.shape
-        background = torch.rand(n_rays, 3, generator=self.generator, device=self.device)
-        colour, depth, _, _ = ops.render_rays(
-            t, delta, sigma.view(n_rays, n_samples), rgb.view(n_rays, n_samples, 3), background
-        )
-        losses = self._losses(batch, hit, colour, depth, sigma.view(n_rays, n_samples), background)
-        self.optimizer.zero_grad(set_to_none=True)
-        losses["loss"].backward()
-        self.optimizer.step()
+            values = self._eager_step()
+        self._finish_iteration()
+        return dict(zip(("loss", "colour", "depth", "density", "hit_fraction"), values.unbind()))
+
+    def _finish_iteration(self) -> None:
         self.iteration += 1
+        cfg = self.config
         if cfg.sampling == "cdf" and cfg.grid_refresh_every and self.iteration % cfg.grid_refresh_every == 0:
             self.refresh_density_grid()
-        return {k: v.detach() for k, v in losses.items()}
 
-    def _losses(self, batch, hit, colour, depth, sigma, background) -> dict:
-        """The paper's L = L_c + lambda_d L_d + lambda_sigma L_sigma, as means.
+    def _graph_step(self) -> torch.Tensor:
+        if self._graph is None:
+            try:
+                self._graph = _CapturedStep(self)
+                return self._graph.last_values  # the capture ran this iteration's step
+            except Exception as error:  # capture is an optimisation: fall back, never fail
+                self._graph, self._graph_failed = None, True
+                warnings.warn(f"CUDA graph capture of the training step failed ({error}); running eagerly")
+                torch.cuda.synchronize(self.device)
+                return self._eager_step()
+        return self._graph.replay()
 
-        The paper sums over rays; here each term's sum over rays is divided by
-        the number of in-box rays (the authors' code scales by 1 / n_rays the
-        same way), so the learning rate does not depend on the ray count while
-        the terms keep the paper's relative weights. Colour: squared error
-        averaged over r, g, b (authors' L2). Depth: L1 in metres on object
-        rays with valid depth. Density: L1 of every sample's sigma on
-        background rays, summed along the ray as in the paper.
-        """
-        inside = hit.to(torch.float32)
-        n_inside = inside.sum().clamp_min(1.0)
-        is_object = batch["is_object"] * inside
-        is_background = (1.0 - batch["is_object"]) * inside
-        target = torch.where(batch["is_object"][:, None] > 0, batch["rgb"], background)
-        colour_err = ((colour - target) ** 2).mean(dim=1)
-        has_depth = is_object * (batch["depth"] > 0).to(torch.float32)
-        colour_loss = (colour_err * inside).sum() / n_inside
-        depth_loss = ((depth - batch["depth"]).abs() * has_depth).sum() / n_inside
-        density_loss = (sigma.abs().sum(dim=1) * is_background).sum() / n_inside
-        loss = colour_loss + self.lambda_depth * depth_loss + self.lambda_density * density_loss
-        return {
-            "loss": loss,
-            "colour": colour_loss,
-            "depth": depth_loss,
-            "density": density_loss,
-            "hit_fraction": inside.mean(),
-        }
+    def _field_grid(self) -> torch.Tensor:
+        from .mesh import field_density_grid
+
+        return field_density_grid(self.field, self.config.grid_resolution)
 
     @torch.no_grad()
     def refresh_density_grid(self) -> torch.Tensor:
-        """Recompute the sampling grid from the network's own density (paper: every m iterations)."""
-        from .mesh import field_density_grid
+        """Recompute the sampling grid from the network's own density (paper: every m iterations).
 
-        self.density_grid = field_density_grid(self.field, self.config.grid_resolution)
+        Written in place when the resolution is unchanged, so a captured step
+        keeps reading the current grid.
+        """
+        grid = self._field_grid()
+        if self.density_grid is not None and self.density_grid.shape == grid.shape:
+            self.density_grid.copy_(grid)
+        else:
+            self.density_grid = grid
+            self._graph = None
         return self.density_grid
 
     def train(self, iterations: Optional[int] = None, seconds: Optional[float] = None) -> dict:
@@ -492,3 +516,39 @@ class ObjectTrainer:
         result = {k: float(v) for k, v in last.items()}
         result.update(iterations=done, seconds=time.perf_counter() - start)
         return result
+
+
+class _CapturedStep:
+    """A CUDA graph of :meth:`ObjectTrainer._eager_step` and its static outputs.
+
+    PyTorch's recipe for whole-step capture: a few eager warm-up steps on a
+    side stream (kernels compiled and loaded, Adam's state allocated, the
+    caching allocator settled), then one step captured with the gradients set
+    to None so backward allocates them from the graph's private pool. Every
+    warm-up step is a real training step (same function, same random streams),
+    and so is the captured one, which is replayed once at capture. Warp
+    kernels join the capture because they launch on torch's current stream.
+    """
+
+    WARMUP_STEPS = 3
+
+    def __init__(self, trainer: ObjectTrainer):
+        device = trainer.device
+        side = torch.cuda.Stream(device)
+        side.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(side):
+            for _ in range(self.WARMUP_STEPS):
+                trainer._eager_step()
+                trainer._finish_iteration()
+        torch.cuda.current_stream(device).wait_stream(side)
+        trainer.optimizer.zero_grad(set_to_none=True)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph):
+            self.values = trainer._eager_step()
+        self.graph.replay()  # capture does not run the work: run it once now
+        self.last_values = self.values.clone()
+
+    def replay(self) -> torch.Tensor:
+        self.graph.replay()
+        # A copy: the static buffer is overwritten by the next replay.
+        return self.values.clone()

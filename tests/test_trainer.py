@@ -234,22 +234,27 @@ def test_pixel_pool_skips_occluded_pixels(views):
 
 
 def test_drawn_rays_come_from_the_pool_and_cover_views(views):
-    trainer = make_trainer(views)
-    batch = trainer.draw_rays(4000)
+    trainer = make_trainer(views, n_rays=4000)
+    batch = trainer.sample_rays()
     pool = trainer.pool
-    index = batch["index"]
+    index = batch.pixel
     assert int(index.min()) >= 0 and int(index.max()) < pool.uv.shape[0]
+    torch.testing.assert_close(batch.rgb, pool.rgb[index], rtol=0, atol=0)
     drawn_views = pool.view[index]
     counts = torch.bincount(drawn_views, minlength=len(views)).numpy()
     # Views are drawn uniformly: 4000 / 10 = 400 each; 5 sigma of a binomial ~ 95.
     assert np.all(np.abs(counts - 400) < 100)
     # Ray geometry: the pool pixel's depth puts the point of an object ray on the sphere.
-    obj = batch["is_object"] > 0
-    t = batch["depth"][obj]
-    x_n = batch["rays_o"][obj] + t[:, None] * batch["rays_d"][obj]
+    obj = batch.is_object > 0
+    v = drawn_views[obj]
+    uv1 = torch.cat([pool.uv[index[obj]], torch.ones(int(obj.sum()), 1)], dim=1)
+    rays_d = torch.einsum("nij,nj->ni", trainer._ray_linear[v], uv1)
+    x_n = trainer._ray_origin[v] + batch.depth[obj][:, None] * rays_d
     x_world = ((x_n.double().numpy() - 0.5) * SIZE) @ _rot_z(YAW).T + CENTRE
     # float32 rays in the unit box: ~1e-6 relative, times ~0.3 m.
     np.testing.assert_allclose(np.linalg.norm(x_world - CENTRE, axis=1), RADIUS, atol=1e-5)
+    # Samples lie on the drawn rays, inside the box.
+    assert bool((batch.points >= 0).all() and (batch.points <= 1).all())
 
 
 def test_training_lowers_loss_and_recovers_the_sphere(views):
@@ -363,7 +368,8 @@ def test_train_budget_and_add_views(views):
     trainer.add_views(views[4:6])
     assert len(trainer.views) == 6 and trainer.pool.counts.shape == (6,)
     assert trainer.pool.uv.shape[0] == n_before + int(build_pixel_pool(views[4:6], torch.device("cpu")).uv.shape[0])
-    drawn = trainer.pool.view[trainer.draw_rays(600)["index"]]
+    trainer.config = dataclasses.replace(trainer.config, n_rays=600)
+    drawn = trainer.pool.view[trainer.sample_rays().pixel]
     assert set(torch.unique(drawn).tolist()) == set(range(6))
 
 

@@ -1,0 +1,206 @@
+"""The fused training ops (prenom_warp.ops.training_batch) against their twins."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from prenom_warp.errors import InputTypeError, InputValueError
+from prenom_warp.ops import training_batch as op
+from prenom_warp.reference import training_batch as twin
+
+# Ray directions come from a mat33 product in both, in the same order, but
+# torch's CPU and CUDA kernels may still differ from Warp's by an ulp or two;
+# samples and points inherit that through the slab test. Relative 1e-5 is a
+# few ulps of float32 at these magnitudes (t up to ~4 in the normalised frame).
+SAMPLE_TOL = dict(rtol=1e-5, atol=1e-6)
+# Loss values: per-ray terms summed with atomics (kernel) or a tree (torch).
+LOSS_TOL = dict(rtol=1e-5, atol=1e-7)
+# Gradients: the same analytic backward in a different association order.
+GRAD_TOL = dict(rtol=1e-4, atol=1e-6)
+
+
+def _look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Camera-to-frame rotation of an OpenCV camera (z forward, y down) at centre looking at target."""
+    z = target - centre
+    z = z / np.linalg.norm(z)
+    up = np.array([0.0, 0.0, 1.0])
+    x = np.cross(z, up)
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=1)
+
+
+def make_pool(device, n_views=3, width=24, height=20, seed=0):
+    """A random pixel pool of views looking at the unit cube from ~2 units away."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[30.0, 0.0, width / 2], [0.0, 30.0, height / 2], [0.0, 0.0, 1.0]])
+    linears, origins, counts = [], [], []
+    for v in range(n_views):
+        angle = 2 * np.pi * v / n_views
+        centre = np.array([0.5 + 2.0 * np.cos(angle), 0.5 + 2.0 * np.sin(angle), 1.2])
+        linears.append(_look_at(centre, np.array([0.5, 0.5, 0.5])) @ np.linalg.inv(K))
+        origins.append(centre)
+        counts.append(int(rng.integers(20, width * height)))
+    n_pixels = sum(counts)
+    uv = np.stack([rng.integers(0, width, n_pixels), rng.integers(0, height, n_pixels)], axis=1)
+    f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device).contiguous()  # noqa: E731
+    i64 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.int64, device=device).contiguous()  # noqa: E731
+    depth = rng.uniform(0.5, 3.0, n_pixels) * (rng.uniform(size=n_pixels) > 0.2)  # some invalid (0) depths
+    return dict(
+        pool_uv=f32(uv),
+        pool_rgb=f32(rng.uniform(size=(n_pixels, 3))),
+        pool_depth=f32(depth),
+        pool_is_object=f32(rng.uniform(size=n_pixels) > 0.5),
+        view_offsets=i64(np.concatenate([[0], np.cumsum(counts)[:-1]])),
+        view_counts=i64(counts),
+        ray_linear=f32(np.stack(linears)),
+        ray_origin=f32(np.stack(origins)),
+    )
+
+
+def blob_grid(device, resolution=16):
+    """A positive density blob in the cube's centre (a prior-like grid)."""
+    x = torch.linspace(0, 1, resolution, device=device)
+    gx, gy, gz = torch.meshgrid(x, x, x, indexing="ij")
+    r2 = (gx - 0.5) ** 2 + (gy - 0.5) ** 2 + (gz - 0.45) ** 2
+    return (40.0 * torch.exp(-r2 / 0.02)).contiguous()
+
+
+def _sample(module, pool, grid, step_value, device, n_rays=300, n_samples=12, n_coarse=10):
+    step = torch.tensor([step_value], dtype=torch.int64, device=device)
+    return module.sample_training_rays(**pool, density_grid=grid, step=step, n_rays=n_rays, n_samples=n_samples,
+                                       n_coarse=n_coarse, seed=1234)  # fmt: skip
+
+
+@pytest.mark.parametrize("use_grid", [False, True], ids=["stratified", "cdf"])
+def test_sample_training_rays_matches_twin(device, use_grid):
+    pool = make_pool(device)
+    # Moderate densities as in test_sampling.test_cdf_matches_twin: there the
+    # only difference (an ulp of exp) moves t by < 2e-5. Steep grids amplify
+    # it in nearly empty bins (target shift / bin weight), so none here.
+    grid = None
+    if use_grid:
+        grid = (torch.rand(12, 12, 12, generator=torch.Generator().manual_seed(2)) * 4 - 0.5).to(device)
+    got = _sample(op, pool, grid, 7, device)
+    want = _sample(twin, pool, grid, 7, device)
+    # The draws are bit-exact, so the picked pixels and backgrounds are equal.
+    for name in ("hit", "pixel", "rgb", "depth", "is_object", "background", "n_hit"):
+        torch.testing.assert_close(getattr(got, name), getattr(want, name), rtol=0, atol=0, msg=name)
+    tol = dict(rtol=0, atol=2e-5) if use_grid else SAMPLE_TOL
+    for name in ("t", "delta", "points"):
+        torch.testing.assert_close(getattr(got, name), getattr(want, name), **tol, msg=name)
+    assert 0 < float(got.n_hit) <= 300  # cameras look at the cube: most rays hit it
+    assert float(got.n_hit) > 100
+    assert bool((got.points >= 0).all() and (got.points <= 1).all())
+    assert bool((got.delta >= 0).all())
+
+
+def test_step_counter_changes_the_draws(device):
+    pool = make_pool(device)
+    a, b, again = (_sample(op, pool, None, s, device) for s in (3, 4, 3))
+    assert not torch.equal(a.background, b.background)
+    assert not torch.equal(a.t, b.t)
+    torch.testing.assert_close(a.t, again.t, rtol=0, atol=0)
+    torch.testing.assert_close(a.background, again.background, rtol=0, atol=0)
+
+
+def test_cdf_samples_concentrate_on_the_prior(device):
+    """Rays through a blob prior put their CDF samples near it, where the
+    stratified samples of the same rays (same draws: same pixels) spread over
+    the whole box interval; a broken CDF would not move them."""
+    pool = make_pool(device)
+    grid = blob_grid(device)
+    cdf = _sample(op, pool, grid, 0, device, n_rays=400, n_coarse=32)
+    uniform = _sample(op, pool, None, 0, device, n_rays=400)
+    centre = torch.tensor([0.5, 0.5, 0.45], device=device)
+    near_uniform = (uniform.points - centre).norm(dim=-1)
+    near_cdf = (cdf.points - centre).norm(dim=-1)
+    closest = near_uniform.min(dim=1).values  # ~ each ray's closest approach (dense uniform samples)
+    through_blob = uniform.hit & (closest < 0.2)
+    assert int(through_blob.sum()) >= 15
+    # How far past its closest approach a ray's samples lie, on average.
+    excess_cdf = (near_cdf - closest[:, None])[through_blob].mean()
+    excess_uniform = (near_uniform - closest[:, None])[through_blob].mean()
+    assert float(excess_cdf) < 0.4 * float(excess_uniform)
+
+
+def _loss_inputs(device, n_rays=64, n_samples=10, seed=0):
+    pool = make_pool(device)
+    rays = _sample(op, pool, None, seed, device, n_rays=n_rays, n_samples=n_samples)
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    sigma = (torch.rand(n_rays, n_samples, generator=g) * 8.0).to(device)
+    sigma[0, :3] = 0.0  # exact zeros: |sigma| has gradient 0 there in both
+    rgb = torch.rand(n_rays, n_samples, 3, generator=g).to(device)
+    return rays, sigma.requires_grad_(), rgb.requires_grad_()
+
+
+def _losses(module, rays, sigma, rgb, lambdas=(0.7, 0.05)):
+    return module.render_loss(rays.t, rays.delta, sigma, rgb, rays.background, rays.rgb, rays.depth,
+                              rays.is_object, rays.hit, rays.n_hit, *lambdas)  # fmt: skip
+
+
+def test_render_loss_matches_twin(device):
+    rays, sigma, rgb = _loss_inputs(device)
+    got, want = _losses(op, rays, sigma, rgb), _losses(twin, rays, sigma, rgb)
+    torch.testing.assert_close(got, want, **LOSS_TOL)
+    assert float(got[1]) > 0 and float(got[3]) > 0
+    torch.testing.assert_close(got[0], got[1] + 0.7 * got[2] + 0.05 * got[3], **LOSS_TOL)
+
+
+def test_render_loss_gradients_match_twin_with_random_cotangents(device):
+    rays, sigma, rgb = _loss_inputs(device, seed=1)
+    cotangent = torch.randn(4, generator=torch.Generator().manual_seed(5)).to(device)
+    got = torch.autograd.grad(_losses(op, rays, sigma, rgb), (sigma, rgb), cotangent)
+    want = torch.autograd.grad(_losses(twin, rays, sigma, rgb), (sigma, rgb), cotangent)
+    for a, b, name in zip(got, want, ("sigma", "rgb")):
+        torch.testing.assert_close(a, b, **GRAD_TOL, msg=name)
+    # Missed rays get exactly no gradient.
+    missed = ~rays.hit
+    if bool(missed.any()):
+        assert float(got[0][missed].abs().max()) == 0.0
+
+
+def test_render_loss_gradient_of_total_matches_finite_differences(device):
+    """Central differences of the twin in float64 against the kernel's analytic gradient."""
+    rays, sigma, rgb = _loss_inputs(device, n_rays=6, n_samples=5, seed=2)
+    analytic = torch.autograd.grad(_losses(op, rays, sigma, rgb)[0], sigma)[0]
+    rays64 = rays._replace(**{k: getattr(rays, k).double() for k in ("t", "delta", "rgb", "depth", "is_object",
+                                                                       "background", "n_hit")})  # fmt: skip
+    s64 = sigma.detach().double()
+    h = 1e-6
+    numeric = torch.zeros_like(s64)
+    for idx in np.ndindex(*s64.shape):
+        if float(s64[idx]) < 2 * h:
+            continue  # |sigma| is not differentiable at 0
+        plus, minus = s64.clone(), s64.clone()
+        plus[idx] += h
+        minus[idx] -= h
+        f = lambda s: float(_losses(twin, rays64, s, rgb.detach().double())[0])  # noqa: E731
+        numeric[idx] = (f(plus) - f(minus)) / (2 * h)
+    keep = s64 >= 2 * h
+    # float32 analytic vs float64 numeric: relative 1e-3 covers float32 rounding of the suffix sums.
+    torch.testing.assert_close(analytic.double()[keep], numeric[keep], rtol=1e-3, atol=1e-5)
+
+
+def test_bad_inputs_are_refused(device):
+    pool = make_pool(device)
+    step = torch.zeros(1, dtype=torch.int64, device=device)
+    kw = dict(density_grid=None, step=step, n_rays=8, n_samples=4, n_coarse=4, seed=0)
+    with pytest.raises(InputTypeError, match="pool_uv"):
+        op.sample_training_rays(**{**pool, "pool_uv": pool["pool_uv"].double()}, **kw)
+    with pytest.raises(InputValueError, match="inside the pool"):
+        op.sample_training_rays(**{**pool, "view_offsets": pool["view_offsets"] + 10_000}, **kw)
+    with pytest.raises(InputValueError, match="singular"):
+        op.sample_training_rays(**{**pool, "ray_linear": torch.zeros_like(pool["ray_linear"])}, **kw)
+    with pytest.raises(InputTypeError, match="step"):
+        op.sample_training_rays(**pool, **{**kw, "step": step.int()})
+    with pytest.raises(InputValueError, match="n_rays"):
+        op.sample_training_rays(**pool, **{**kw, "n_rays": 0})
+    rays, sigma, rgb = _loss_inputs(device)
+    with pytest.raises(InputValueError, match="rgb"):
+        op.render_loss(rays.t, rays.delta, sigma, rgb[:, :-1], rays.background, rays.rgb, rays.depth,
+                       rays.is_object, rays.hit, rays.n_hit, 1.0, 0.1)  # fmt: skip
+    with pytest.raises(InputValueError, match="lambda_depth"):
+        _losses(op, rays, sigma, rgb, lambdas=(-1.0, 0.0))
