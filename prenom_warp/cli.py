@@ -2,8 +2,8 @@
 
 Each subcommand lives in ``prenom_warp/commands/<name>.py`` and exposes
 ``NAME`` (the subcommand), ``HELP`` (one line), ``add_arguments(parser)`` and
-``run(args) -> int``; optionally ``make_config(args)`` (its typed config, for
-``--save-config`` and ``OUT/config.json``) and ``out_dir(args)`` (the folder
+``run(args) -> int``; optionally ``make_config(args)`` (its typed config: the
+CLI then adds ``--save-config`` and writes ``OUT/config.json``) and ``out_dir(args)`` (the folder
 of its log when it is not ``--out``). The common flags are those of
 :mod:`prenom_warp.commands._common`; docs/cli.md lists every command.
 
@@ -24,6 +24,7 @@ import sys
 import traceback
 
 from . import __version__
+from .commands._common import add_save_config, config_maker
 from .errors import PrenomError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -50,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
             module.NAME, help=module.HELP, description=module.HELP, formatter_class=argparse.ArgumentDefaultsHelpFormatter
         )
         module.add_arguments(command)
+        if config_maker(module) is not None:
+            add_save_config(command)
         command.set_defaults(_run=module.run, _module=module)
     return parser
 
@@ -110,7 +113,7 @@ def main(argv=None) -> int:
         return EXIT_USAGE
     args._given = _given_dests(argv)
     module = args._module
-    make_config = getattr(module, "make_config", None)
+    make_config = config_maker(module)
 
     if getattr(args, "save_config", None) is not None:
         def save():

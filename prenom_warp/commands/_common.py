@@ -39,6 +39,8 @@ __all__ = [
     "LOG_NAME",
     "CONFIG_NAME",
     "add_shared_arguments",
+    "add_save_config",
+    "config_maker",
     "device_name",
     "resolve_device",
     "given",
@@ -51,6 +53,7 @@ __all__ = [
 
 DEVICE_HELP = "auto (CUDA when torch sees a GPU, else CPU), cpu, cuda or cuda:N"
 LOG_NAME, CONFIG_NAME = "prenom.log", "config.json"
+_GROUP_TITLE = "common options (every command)"
 _DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 
 
@@ -87,19 +90,31 @@ def add_shared_arguments(
     config: bool = True,
     config_help: str = "JSON/YAML file of the command's config (see --save-config); flags given override it",
 ) -> None:
-    """Add ``--device``, ``--out``, ``--seed`` and (``config=True``) ``--config``, ``--save-config``.
+    """Add ``--device``, ``--out``, ``--seed`` and (``config=True``) ``--config``.
 
     Defaults may be ``argparse.SUPPRESS`` (the attribute is then absent unless
     given), for commands whose defaults come from a preset.
     """
-    group = parser.add_argument_group("common options (every command)")
+    group = parser.add_argument_group(_GROUP_TITLE)
     group.add_argument("--device", type=device_name, default=device_default, help=device_help)
     group.add_argument("--out", type=pathlib.Path, default=out_default, required=out_required, help=out_help)
     group.add_argument("--seed", type=_seed, default=seed_default, help=seed_help)
     if config:
         group.add_argument("--config", type=pathlib.Path, default=None, metavar="FILE", help=config_help)
-        group.add_argument("--save-config", type=pathlib.Path, default=None, metavar="PATH",
-                           help="write the effective config to PATH (.json, .yaml) and exit without running")
+    # --save-config: added by the CLI to every command with a make_config (add_save_config).
+
+
+def add_save_config(parser: argparse.ArgumentParser) -> None:
+    """``--save-config PATH`` in the parser's common group (or at its end); prenom_warp.cli handles it."""
+    groups = [g for g in parser._action_groups if g.title == _GROUP_TITLE]
+    target = groups[0] if groups else parser
+    target.add_argument("--save-config", type=pathlib.Path, default=None, metavar="PATH",
+                        help="write the effective config to PATH (.json, .yaml) and exit without running")
+
+
+def config_maker(module) -> Optional[Callable]:
+    """The command module's ``make_config(args)`` (``config_from_args`` is accepted too), or None."""
+    return getattr(module, "make_config", None) or getattr(module, "config_from_args", None)
 
 
 def given(args: argparse.Namespace) -> Optional[set]:
