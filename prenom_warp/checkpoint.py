@@ -18,6 +18,9 @@ checkpoints, prior files, later the architecture search and the mapper):
   which is flushed and fsync'ed, then renamed over the target with
   ``os.replace`` and the folder fsync'ed: a reader (or a run resumed after a
   crash at any moment) sees the old file or the new one, never a mixture.
+- **Atomic folders.** :func:`atomic_folder` stages a whole output folder
+  under a temporary name beside its final one and renames it into place at
+  the end, so the final name holds a complete result or none.
 - **Reading validates** the size against the header (truncated files are
   refused before any parsing of the data), the format name, the version (a
   newer version is refused with a message saying so), the tensors, and the
@@ -28,14 +31,16 @@ No pickle anywhere: safetensors holds raw arrays only, JSON holds the rest.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import pathlib
+import shutil
 import struct
 import tempfile
 from dataclasses import dataclass
-from typing import Mapping, Type, Union
+from typing import Iterator, Mapping, Type, Union
 
 import numpy as np
 
@@ -47,6 +52,7 @@ __all__ = [
     "canonical_json",
     "content_digest",
     "atomic_write_bytes",
+    "atomic_folder",
     "write_archive",
     "read_archive",
     "save_checkpoint",
@@ -151,6 +157,50 @@ def atomic_write_bytes(path: PathLike, data: bytes) -> pathlib.Path:
         raise
     _fsync_folder(path.parent)
     return path
+
+
+@contextlib.contextmanager
+def atomic_folder(path: PathLike) -> Iterator[pathlib.Path]:
+    """Stage a folder: yields a fresh temporary folder beside ``path``, renamed to ``path`` when the block ends.
+
+    Write everything into the yielded folder. When the block ends without an
+    error it becomes ``path`` by a rename (an existing ``path`` is first moved
+    aside, then deleted), so ``path`` always holds either the previous
+    complete folder or the new one. On an error the temporary folder is
+    deleted and ``path`` is untouched; a process killed inside the block
+    leaves only a hidden ``.<name>.tmp-*`` sibling, never a half-written
+    ``path``.
+    """
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would hide the result from other users
+        yield tmp
+        _replace_folder(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _replace_folder(src: pathlib.Path, dst: pathlib.Path) -> None:
+    """Rename ``src`` to ``dst``; an existing ``dst`` is moved aside first and deleted after."""
+    old = None
+    if dst.exists() or dst.is_symlink():
+        old = pathlib.Path(tempfile.mkdtemp(prefix=f".{dst.name}.old-", dir=dst.parent))
+        old.rmdir()
+        os.rename(dst, old)
+    try:
+        os.rename(src, dst)
+    except BaseException:
+        if old is not None:
+            os.rename(old, dst)  # put the previous result back
+        raise
+    _fsync_folder(dst.parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def _serialize(arrays: Mapping[str, np.ndarray], metadata: dict) -> bytes:

@@ -19,7 +19,10 @@ Stages (each timed; progress bars for those with several items):
    objects placed in it; the metrics, poses, timings and device.
    ``OUT/demo.json`` holds the configuration, timings and device.
 
-Nothing is written outside ``OUT`` (Warp's kernel cache aside).
+Nothing is written outside ``OUT`` (Warp's kernel cache aside), and ``OUT``
+is never half-written: the report is staged in a hidden sibling folder and
+renamed to ``OUT`` at the end (:func:`prenom_warp.checkpoint.atomic_folder`;
+an existing ``OUT`` is replaced whole).
 """
 
 from __future__ import annotations
@@ -409,7 +412,8 @@ def _make_scene(cfg: DemoConfig, categories: list, seed: int, device: str, bar):
     return generate_scene(seed, scene_config, device, categories, shape_ids, sources)
 
 
-def _map(cfg: DemoConfig, scene_dir: pathlib.Path, map_dir: pathlib.Path, device: str, seed: int, stages: _Stages, tqdm):
+def _map(cfg: DemoConfig, scene_dir: pathlib.Path, map_dir: pathlib.Path, device: str, seed: int, stages: _Stages, tqdm,
+         scene_name: str):
     from .datasets import open_sequence
     from .mapping import Mapper, MapperConfig
     from .mapping.output import versions, write_output
@@ -429,7 +433,7 @@ def _map(cfg: DemoConfig, scene_dir: pathlib.Path, map_dir: pathlib.Path, device
     stages.done("training + meshing")
     records = [dict(obj.record(), source_label=obj.category) for obj in objects]
     meshes = [obj.mesh for obj in objects]
-    run_info = dict(argv=list(sys.argv), scene=str(scene_dir), format=sequence.format, frames=len(sequence),
+    run_info = dict(argv=list(sys.argv), scene=scene_name, format=sequence.format, frames=len(sequence),
                     config=config.to_dict(), device=device, timings=dict(mapper.timings), versions=versions())
     return write_output(map_dir, records, meshes, run_info), meshes, mapper.timings
 
@@ -449,7 +453,8 @@ def run_demo(out: pathlib.Path, device: str = "auto", seed: int = 0, config: Dem
     """Run the demo (module docstring) into ``out``; returns the document written to ``demo.json``.
 
     Args:
-        out: the report folder (created; files in it are replaced).
+        out: the report folder (staged beside it and renamed into place at the
+            end; an existing folder is replaced).
         device: ``auto``, ``cpu`` or ``cuda`` (torch and Warp).
         seed: the scene, the mapper's fields and rays, the evaluation samples.
         config: :data:`DEFAULT` or :data:`SMALL` (or any DemoConfig).
@@ -459,33 +464,44 @@ def run_demo(out: pathlib.Path, device: str = "auto", seed: int = 0, config: Dem
 
     from tqdm import tqdm as _tqdm
 
-    from .evaluation import EvalConfig, evaluate_objects, load_ground_truth, write_eval
-    from .priors import available_priors
-    from .scenes import write_cube_diorama
+    from .checkpoint import atomic_folder
 
     tqdm = partial(_tqdm, file=sys.stderr, disable=not progress)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise InputValueError(f"--seed: expected an integer >= 0, got {seed!r}")
     device = resolve_device(device)
     out = pathlib.Path(out)
-    (out / "images").mkdir(parents=True, exist_ok=True)
+    with atomic_folder(out) as stage:
+        doc = _run_stages(stage, out, device, seed, config, tqdm)
+    if progress:
+        _print_summary(doc, out)
+    return doc
+
+
+def _run_stages(stage: pathlib.Path, out: pathlib.Path, device: str, seed: int, config: DemoConfig, tqdm) -> dict:
+    """The demo's stages, writing into the staging folder ``stage``; files name the final folder ``out``."""
+    from .evaluation import EvalConfig, evaluate_objects, load_ground_truth, write_eval
+    from .priors import available_priors
+    from .scenes import write_cube_diorama
+
     stages = _Stages()
+    (stage / "images").mkdir()
 
     priors = available_priors()
     categories = choose_categories(config.n_objects, list(priors))
     with tqdm(total=len(categories), desc="shapes + scene", unit="object") as bar:
         scene = _make_scene(config, categories, seed, device, bar)
-    write_cube_diorama(scene, out / "scene")
+    write_cube_diorama(scene, stage / "scene")
     stages.done("scene (shapes, rendering, writing)")
 
-    records, meshes, mapper_timings = _map(config, out / "scene", out / "map", device, seed, stages, tqdm)
+    records, meshes, mapper_timings = _map(config, stage / "scene", stage / "map", device, seed, stages, tqdm, str(out / "scene"))
 
     eval_config = EvalConfig(n_samples=config.eval_samples, n_emd=config.eval_emd, seed=seed)
-    truths = load_ground_truth(out / "scene", eval_config)
+    truths = load_ground_truth(stage / "scene", eval_config)
     with tqdm(total=len(records), desc="evaluate", unit="object") as bar:
         evaluation = evaluate_objects(records, meshes, truths, eval_config, progress=lambda row: bar.update(1))
     evaluation.update(run_dir=str(out / "map"), scene_dir=str(out / "scene"))
-    write_eval(out, evaluation)
+    write_eval(stage, evaluation)
     stages.done("evaluation")
 
     truth_by_name = {t.name: t for t in truths}
@@ -495,9 +511,9 @@ def run_demo(out: pathlib.Path, device: str = "auto", seed: int = 0, config: Dem
         t = truth_by_name[row["ground_truth"]]
         image = render_object_pair(t.surface, meshes[by_id[row["id"]]], t.T_world_object, t.size, device, config.image_px)
         name = f"images/object_{row['id']:03d}_{row['category']}.png"
-        _write_png(out / name, image)
+        _write_png(stage / name, image)
         object_images.append(name)
-    _write_png(out / "images" / "scene.png", render_scene_views(scene, records, meshes, device))
+    _write_png(stage / "images" / "scene.png", render_scene_views(scene, records, meshes, device))
     stages.done("report images")
 
     doc = dict(
@@ -507,12 +523,10 @@ def run_demo(out: pathlib.Path, device: str = "auto", seed: int = 0, config: Dem
     )
     blocks = _report_blocks(doc)
     title = "prenom demo report"
-    (out / "report.md").write_text(_markdown(title, blocks))
-    (out / "report.html").write_text(_html(title, blocks, out))
+    (stage / "report.md").write_text(_markdown(title, blocks))
+    (stage / "report.html").write_text(_html(title, blocks, stage))
     doc.pop("truths")
     from .mapping.output import _json_safe
 
-    (out / "demo.json").write_text(json.dumps(_json_safe(doc), indent=2) + "\n")
-    if progress:
-        _print_summary(doc, out)
+    (stage / "demo.json").write_text(json.dumps(_json_safe(doc), indent=2) + "\n")
     return doc

@@ -22,22 +22,21 @@ convention); ``class`` is the category name; a ``#`` header line names the
 columns.
 
 The folder is written under a temporary name next to OUT and renamed into
-place, so OUT never holds a half-written result: a reader sees either the
-previous complete folder or the new one (an existing OUT is moved aside
-first and deleted after the rename).
+place (:func:`prenom_warp.checkpoint.atomic_folder`), so OUT never holds a
+half-written result: a reader sees either the previous complete folder or
+the new one (an existing OUT is moved aside first and deleted after the
+rename).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import shutil
-import tempfile
 from typing import Any, Optional, Sequence, Union
 
 import numpy as np
 
+from ..checkpoint import atomic_folder
 from ..errors import InputValueError
 from ..frames import check_rigid_transform
 
@@ -155,9 +154,7 @@ def write_output(
     out_dir = pathlib.Path(out_dir)
     if len(records) != len(meshes):
         raise InputValueError(f"write_output: {len(records)} records but {len(meshes)} meshes")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
-    try:
+    with atomic_folder(out_dir) as tmp:
         (tmp / MESH_DIR).mkdir()
         written = []
         for i, (record, mesh) in enumerate(zip(records, meshes)):
@@ -171,28 +168,7 @@ def write_output(
         (tmp / OBJECTS_JSON).write_text(json.dumps(written, indent=2) + "\n")
         (tmp / OBJECTS_TXT).write_text("\n".join([_TXT_HEADER] + [objects_txt_line(r) for r in written]) + "\n")
         (tmp / RUN_JSON).write_text(json.dumps(_json_safe(run_info), indent=2) + "\n")
-        _replace_dir(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return written
-
-
-def _replace_dir(src: pathlib.Path, dst: pathlib.Path) -> None:
-    """Rename ``src`` to ``dst``; an existing ``dst`` is moved aside first, deleted after."""
-    old = None
-    if dst.exists() or dst.is_symlink():
-        old = pathlib.Path(tempfile.mkdtemp(prefix=f".{dst.name}.old-", dir=dst.parent))
-        old.rmdir()
-        os.rename(dst, old)
-    try:
-        os.rename(src, dst)
-    except BaseException:
-        if old is not None:
-            os.rename(old, dst)  # put the previous result back
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def read_objects(out_dir: Union[str, pathlib.Path]) -> list[dict]:

@@ -14,9 +14,10 @@ everything :meth:`Mapper.process_frame` and :meth:`Mapper.finish` read:
   instance id, 2D box, line segments and a SHA-256 digest of the frame's
   data), the state, the info record, the training done; once initialised
   the trainer: its field's parameters, Adam's moments and step counts, the
-  ray generator's state, the iteration counter (which also seeds the
-  counter-based sample streams), the sampling grid, and which keyframes it
-  trains on or has still to receive.
+  iteration counter (the trainer's random draws are counter-based streams
+  of its seed and iteration; a trainer with a torch generator also gets the
+  generator's state), the sampling grid, and which keyframes it trains on
+  or has still to receive.
 
 The keyframes' images are not stored: they are read back from the sequence
 (``frames(step)``) and must match their digests. The mapper draws no random
@@ -126,7 +127,9 @@ def _trainer_state(obj, key: str, arrays: dict) -> dict:
     for k, state in trainer.optimizer.state_dict()["state"].items():
         for name, value in state.items():
             arrays[f"{key}.adam{k}.{name}"] = torch.as_tensor(value)
-    arrays[f"{key}.generator"] = trainer.generator.get_state()
+    generator = getattr(trainer, "generator", None)  # a trainer drawing from a torch generator
+    if generator is not None:
+        arrays[f"{key}.generator"] = generator.get_state()
     if trainer.density_grid is not None:
         arrays[f"{key}.density_grid"] = trainer.density_grid
     by_view = {id(k.view): i for i, k in enumerate(obj.keyframes)}
@@ -282,8 +285,13 @@ def _restore_trainer(mapper, obj, doc: dict, key: str, arrays: dict) -> ObjectTr
             state.setdefault(int(index), {})[entry] = value.reshape(()) if entry == "step" else value
     fresh = trainer.optimizer.state_dict()
     trainer.optimizer.load_state_dict({"state": state, "param_groups": fresh["param_groups"]})
-    trainer.generator.set_state(torch.from_numpy(_array(arrays, f"{key}.generator", np.uint8)))
+    generator = getattr(trainer, "generator", None)
+    if generator is not None:
+        generator.set_state(torch.from_numpy(_array(arrays, f"{key}.generator", np.uint8)))
     trainer.iteration = int(doc["iteration"])
+    counter = getattr(trainer, "_step_counter", None)  # counter-based streams: the iteration is their whole state
+    if counter is not None:
+        counter.fill_(trainer.iteration)
     return trainer
 
 
