@@ -187,6 +187,25 @@ def test_procedural_source_ids_split_and_copies():
         src.mesh("book_9999")
 
 
+def test_disk_cache_returns_the_generated_mesh_exactly(tmp_path: pathlib.Path, monkeypatch):
+    monkeypatch.delenv("PRENOM_SHAPE_CACHE", raising=False)
+    assert ProceduralShapes("ball", n_instances=2).cache_dir is None  # no cache unless asked for
+    first = ProceduralShapes("ball", n_instances=2, seed=3, detail=0.5, cache_dir=tmp_path)
+    made = first.mesh("ball_0001")
+    files = list((tmp_path / "ball").glob("ball_0001_s3_d0.5_*.npz"))
+    assert len(files) == 1
+    monkeypatch.setenv("PRENOM_SHAPE_CACHE", str(tmp_path))  # the environment variable reaches the same files
+    again = ProceduralShapes("ball", n_instances=2, seed=3, detail=0.5).mesh("ball_0001")
+    np.testing.assert_array_equal(again.vertices, made.vertices)
+    np.testing.assert_array_equal(again.faces, made.faces)
+    np.testing.assert_array_equal(again.visual.face_colors, made.visual.face_colors)
+    assert again.is_watertight
+    files[0].write_bytes(b"not a zip file")  # a broken cache entry is regenerated and rewritten
+    redone = ProceduralShapes("ball", n_instances=2, seed=3, detail=0.5, cache_dir=tmp_path).mesh("ball_0001")
+    np.testing.assert_array_equal(redone.vertices, made.vertices)
+    assert np.load(files[0])["faces"].shape == made.faces.shape
+
+
 def test_canonical_rotation():
     R = canonical_rotation("+y", "-z")  # ShapeNetCore v2
     np.testing.assert_allclose(R @ [0, 1, 0], [0, 0, 1])

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from prenom_warp.errors import DatasetError, InputValueError
+from prenom_warp.render import SensorNoise
 from prenom_warp.shapes import ProceduralShapes
 from prenom_warp.tasks import TaskConfig, iter_tasks, load_task, make_task, save_task, sphere_camera_poses
 
@@ -96,6 +97,30 @@ def test_seeding(source):
     np.testing.assert_array_equal(a.views[0].depth, b.views[0].depth)
     np.testing.assert_array_equal(a.size, b.size)
     assert not np.array_equal(a.views[0].T_world_camera, c.views[0].T_world_camera)
+
+
+def test_stage_timings_add_up_and_do_not_change_the_task(source):
+    timings: dict = {}
+    a = make_task(source, source.split("train")[1], seed=5, config=CONFIG, timings=timings)
+    b = make_task(source, source.split("train")[1], seed=5, config=CONFIG)
+    assert set(timings) == {"shape", "cameras", "bvh", "raycast", "noise", "frames"}
+    assert all(t >= 0 for t in timings.values())
+    np.testing.assert_array_equal(a.views[-1].rgb, b.views[-1].rgb)
+
+
+def test_noise_follows_the_task_seed(source):
+    noisy = TaskConfig.small(width=64, height=48, n_train_views=(6, 9), n_test_views=(2, 3), noise=SensorNoise.scannet_like())
+    a = make_task(source, source.split("train")[1], seed=5, config=noisy)
+    b = make_task(source, source.split("train")[1], seed=5, config=noisy)
+    clean = make_task(source, source.split("train")[1], seed=5, config=CONFIG)
+    np.testing.assert_array_equal(a.views[0].depth, b.views[0].depth)
+    assert not np.array_equal(a.views[0].depth, clean.views[0].depth)
+    # Noise and dropout only: every depth left is a clean depth moved by a few mm (0.5 m away: sigma ~1.7 mm).
+    kept = a.views[0].depth > 0
+    assert np.all(clean.views[0].depth[kept] > 0)
+    assert np.abs(a.views[0].depth[kept] - clean.views[0].depth[kept]).max() < 0.05
+    for view in a.views:
+        view.validate()
 
 
 def test_iter_tasks_respects_the_split(source):

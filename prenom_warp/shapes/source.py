@@ -10,6 +10,8 @@ synthetic scenes draw their objects from them).
 
 from __future__ import annotations
 
+import hashlib
+import os
 import pathlib
 from collections import OrderedDict
 from typing import Optional, Sequence, Union
@@ -28,6 +30,7 @@ __all__ = [
     "normalize_mesh",
     "MESH_SUFFIXES",
     "TEST_FRACTION",
+    "SHAPE_CACHE_ENV",
 ]
 
 TEST_FRACTION = 0.05  # the paper's 95/5 split of 3D models
@@ -98,25 +101,94 @@ class ShapeSource:
         raise NotImplementedError
 
 
+SHAPE_CACHE_ENV = "PRENOM_SHAPE_CACHE"
+
+
+def _generator_version() -> str:
+    """Hash of the procedural generators' source: a cached mesh of other code is never reused."""
+    global _GENERATOR_VERSION
+    if _GENERATOR_VERSION is None:
+        digest = hashlib.sha1()
+        here = pathlib.Path(__file__).parent
+        for name in ("categories.py", "generators.py", "sdf.py"):
+            digest.update((here / name).read_bytes())
+        _GENERATOR_VERSION = digest.hexdigest()[:12]
+    return _GENERATOR_VERSION
+
+
+_GENERATOR_VERSION: Optional[str] = None
+
+
 class ProceduralShapes(ShapeSource):
     """``n_instances`` procedural instances of a category (:mod:`.generators`).
 
     Instance ``"{category}_{i:04d}"`` is generated from the seed
     ``(seed, category index, i)``: the same for every run and machine.
+
+    ``cache_dir`` (default: the ``PRENOM_SHAPE_CACHE`` environment variable,
+    unset = no disk cache): generated meshes are also kept there as
+    ``<category>/<instance>_s<seed>_d<detail>_<version>.npz`` (vertices,
+    faces, face colours; read back exactly in a few ms instead of 0.1-1 s of
+    generation). ``version`` hashes the generators' source, so editing them
+    never serves stale shapes; an unreadable file is regenerated.
     """
 
-    def __init__(self, category: str, n_instances: int = 200, seed: int = 0, detail: float = 1.0, cache_size: int = 16):
+    def __init__(self, category: str, n_instances: int = 200, seed: int = 0, detail: float = 1.0, cache_size: int = 16,
+                 cache_dir=None):
         if n_instances < 1:
             raise InputValueError(f"n_instances must be >= 1, got {n_instances}")
         super().__init__(category, [f"{category}_{i:04d}" for i in range(n_instances)], cache_size)
         self.seed = int(seed)
         self.detail = float(detail)
+        if cache_dir is None:
+            cache_dir = os.environ.get(SHAPE_CACHE_ENV) or None
+        self.cache_dir = None if cache_dir is None else pathlib.Path(cache_dir)
+
+    def _cache_path(self, instance_id: str) -> pathlib.Path:
+        name = f"{instance_id}_s{self.seed}_d{self.detail:g}_{_generator_version()}.npz"
+        return self.cache_dir / self.category / name
 
     def _load(self, instance_id: str):
         from .generators import make_shape
 
+        path = None if self.cache_dir is None else self._cache_path(instance_id)
+        if path is not None and path.is_file():
+            mesh = _read_cached_mesh(path)
+            if mesh is not None:
+                return mesh
         i = int(instance_id.rsplit("_", 1)[1])
-        return make_shape(self.category, seed=[self.seed, self.spec.index, i], detail=self.detail)
+        mesh = make_shape(self.category, seed=[self.seed, self.spec.index, i], detail=self.detail)
+        if path is not None:
+            _write_cached_mesh(path, mesh)
+        return mesh
+
+
+def _write_cached_mesh(path: pathlib.Path, mesh) -> None:
+    """Atomic write (a temporary file renamed), so concurrent runs never read half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+    np.savez(tmp, vertices=np.asarray(mesh.vertices, dtype=np.float64), faces=np.asarray(mesh.faces, dtype=np.int32),
+             face_colors=np.asarray(mesh.visual.face_colors, dtype=np.uint8))
+    os.replace(tmp, path)
+
+
+def _read_cached_mesh(path: pathlib.Path):
+    """The cached mesh, or None if the file is unreadable or inconsistent (it is then regenerated)."""
+    import trimesh
+
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            vertices, faces, colors = npz["vertices"], npz["faces"], npz["face_colors"]
+    except (OSError, ValueError, KeyError):
+        return None
+    ok = (vertices.ndim == 2 and vertices.shape[1] == 3 and faces.ndim == 2 and faces.shape[1] == 3
+          and colors.shape == (len(faces), 4) and len(faces) > 0
+          and int(faces.min()) >= 0 and int(faces.max()) < len(vertices))
+    if not ok:
+        return None
+    mesh = trimesh.Trimesh(vertices, faces.astype(np.int64), process=False)
+    mesh.visual.face_colors = colors
+    return mesh
 
 
 _AXES = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
