@@ -249,6 +249,58 @@ def test_checkpoint_every_is_validated():
             _config(checkpoint_every=bad)
 
 
+def _objects(out):
+    """objects.json without the timings, and each mesh file's bytes."""
+    records = json.loads((out / "objects.json").read_text())
+    meshes = [(out / r["mesh"]).read_bytes() if r["mesh"] else None for r in records]
+    return [{k: v for k, v in r.items() if k != "train_seconds"} for r in records], meshes
+
+
+def test_map_command_resumes_an_interrupted_run(scene, tmp_path, monkeypatch, capsys):
+    """``prenom map --resume`` after an interruption at frame 7 (checkpoint of frame 6): the uninterrupted result."""
+    from prenom_warp.cli import main
+    from prenom_warp.mapping import Mapper
+
+    # The default architecture (no priors) at the smallest budgets: 2 iterations of 64 rays per object,
+    # and a marching-cubes level the barely trained density (about 1) crosses, so that there are meshes.
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({"mesh_threshold": 1.0}))
+    argv = ["map", str(scene), "--device", "cpu", "--no-priors", "--rays", "64", "--iterations", "2", "--config", str(config),
+            "--frame-iterations", "1", "--mesh-resolution", "16", "--checkpoint-every", "3"]
+    assert main(argv + ["--out", str(tmp_path / "whole")]) == 0
+    assert not (tmp_path / "whole" / "work").exists()  # the checkpoint goes with the finished run
+
+    out = tmp_path / "resumed"
+    process_frame = Mapper.process_frame
+
+    def interrupted(self, frame):
+        if self.step_count == 7:
+            raise KeyboardInterrupt  # what Ctrl-C does; SIGKILL is the test above
+        return process_frame(self, frame)
+
+    monkeypatch.setattr(Mapper, "process_frame", interrupted)
+    assert main(argv + ["--out", str(out)]) == 130
+    monkeypatch.setattr(Mapper, "process_frame", process_frame)
+    assert not (out / "objects.json").exists()
+    assert load_checkpoint(out / "work" / "mapper.safetensors")[1]["step_count"] == 6
+    # Other settings or another sequence: refused, naming what differs (exit 2, one line).
+    capsys.readouterr()
+    assert main([*argv[:-1], "4", "--rays", "32", "--out", str(out), "--resume"]) == 2
+    assert "trainer.n_rays" in capsys.readouterr().err
+    assert main(argv + ["--out", str(out), "--resume", "--max-frames", "10"]) == 2
+    assert "another run" in capsys.readouterr().err
+    assert main(argv + ["--out", str(out), "--resume"]) == 0
+    assert "resumed at frame 6 of 12" in capsys.readouterr().err
+    records, meshes = _objects(out)
+    assert (records, meshes) == _objects(tmp_path / "whole") and len(records) == 2 and all(meshes)
+    run = json.loads((out / "run.json").read_text())
+    assert run["resumed"]["step"] == 6 and not run["resumed"]["finishing"]
+    assert json.loads((tmp_path / "whole" / "run.json").read_text())["resumed"] is None
+    assert not (out / "work").exists()
+    assert main(argv + ["--out", str(tmp_path / "never"), "--resume"]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
 # --------------------------------------------------------------------------- atomic folders
 
 

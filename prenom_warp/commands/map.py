@@ -4,6 +4,12 @@ Reads a sequence (Cube Diorama, ScanNet or TUM/PRENOM layout), runs the
 online mapper (or the offline mode), writes the output folder
 (:mod:`prenom_warp.mapping.output`) and prints a summary table; when the
 dataset has ground-truth objects, also their pose and size errors.
+
+A run checkpoints every ``--checkpoint-every`` frames (and after each
+object's training at the end) into ``--work-dir`` (default ``OUT/work``);
+after a crash or a kill, the same command with ``--resume`` continues from
+the last checkpoint (:mod:`prenom_warp.mapping.resume`). The checkpoint goes
+once the output folder is written.
 """
 
 from __future__ import annotations
@@ -40,6 +46,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-frames", type=int, default=None, help="stop after this many (strided) frames")
     parser.add_argument("--mesh-resolution", type=int, default=128, help="marching-cubes grid resolution")
     parser.add_argument("--up", default="0,0,1", help="world up axis 'x,y,z', or 'first-camera'")
+    parser.add_argument("--checkpoint-every", type=int, default=None, metavar="FRAMES",
+                        help="frames between checkpoints (default 25; 0: none)")
+    parser.add_argument("--work-dir", type=pathlib.Path, default=None, help="the checkpoint's folder (default: OUT/work)")
+    parser.add_argument("--resume", action="store_true", help="continue the interrupted run from its checkpoint")
     add_shared_arguments(parser, out_required=True, out_help="output folder (replaced atomically; prenom.log, config.json)",
                          seed_help="seeds the association subsets, the fields and the trainers",
                          config_help="JSON/YAML of MapperConfig keys (association, state, canonicalisation, trainer "
@@ -84,6 +94,7 @@ _FLAGS = {
     "seconds": "seconds",
     "mesh_resolution": "mesh_resolution",
     "seed": "seed",
+    "checkpoint_every": "checkpoint_every",
 }
 
 
@@ -157,7 +168,6 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ..datasets import open_sequence
-    from ..mapping import Mapper
     from ..mapping.output import versions, write_output
 
     start = time.perf_counter()
@@ -168,8 +178,8 @@ def run(args: argparse.Namespace) -> int:
     fmt = _FORMATS[args.format] if args.format else None
     sequence = open_sequence(args.scene, fmt, stride=args.stride, label_map=_label_map(args.label_map))
     n_frames = len(sequence) if args.max_frames is None else min(len(sequence), args.max_frames)
-    mapper = Mapper(config)
-    bar = tqdm(range(n_frames), desc="frames", unit="frame", file=sys.stderr)
+    mapper, resumed = _mapper(args, config, sequence, n_frames)
+    bar = tqdm(range(mapper.step_count, n_frames), desc="frames", unit="frame", file=sys.stderr)
     for i in bar:
         stats = mapper.process_frame(sequence[i])
         bar.set_postfix(objects=stats["objects"], training=stats["training"])
@@ -198,8 +208,10 @@ def run(args: argparse.Namespace) -> int:
         versions=versions(),
         evaluation=evaluation,
         skipped=mapper.skipped,  # degenerate frames, detections and tracks, with reasons
+        resumed=resumed,
     )
     written = write_output(args.out, records, [o.mesh for o in objects], run_info)
+    pathlib.Path(mapper.checkpoint_path).unlink(missing_ok=True)  # gone with OUT's old content unless --work-dir is elsewhere
     _print_summary(objects, written, evaluation)
     kinds = [entry["kind"] for entry in mapper.skipped]
     if kinds:
@@ -207,6 +219,21 @@ def run(args: argparse.Namespace) -> int:
         print(f"\nskipped: {counts} (reasons in run.json)")
     print(f"\n{len(objects)} objects from {n_frames} frames, mapped in {mapping_seconds:.1f} s on {device}; wrote {args.out}")
     return 0
+
+
+def _mapper(args, config, sequence, n_frames: int):
+    """A new Mapper checkpointing into the work folder, or (--resume) the checkpointed one; and the resume record."""
+    from ..mapping import Mapper
+    from ..mapping.resume import CHECKPOINT_NAME
+
+    checkpoint = (args.work_dir or pathlib.Path(args.out) / "work") / CHECKPOINT_NAME
+    identity = dict(scene=str(pathlib.Path(args.scene).resolve()), format=sequence.format, stride=args.stride, frames=n_frames,
+                    label_map=_label_map(args.label_map))
+    if not args.resume:
+        return Mapper(config, checkpoint_path=checkpoint, run=identity), None
+    mapper = Mapper.from_checkpoint(checkpoint, config, lambda step: sequence[step], run=identity)
+    print(f"resumed at frame {mapper.step_count} of {n_frames} from {checkpoint}", file=sys.stderr)
+    return mapper, dict(checkpoint=str(checkpoint), step=mapper.step_count, finishing=mapper.finishing)
 
 
 def _device_info(device: str) -> dict:

@@ -94,7 +94,8 @@ class MapperConfig:
         seed: seeds the association subsets, the fields and the trainers.
         checkpoint_every: with a checkpoint path (:class:`Mapper`), write a
             checkpoint after every this many frames, and in :meth:`Mapper.finish`
-            after each object's training (0: never; :mod:`.resume`).
+            after each object's training (0: never; :mod:`.resume`). A
+            checkpoint of the default architecture is about 25 MB per object.
     """
 
     association: AssociationConfig = AssociationConfig()
@@ -120,7 +121,7 @@ class MapperConfig:
     mesh_threshold: float = 2.0
     min_output_observations: int = 3
     seed: int = 0
-    checkpoint_every: int = 0
+    checkpoint_every: int = 25  # acts only for a Mapper given a checkpoint path
 
     def __post_init__(self):
         if isinstance(self.checkpoint_every, bool) or not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
