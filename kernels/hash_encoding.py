@@ -187,6 +187,54 @@ def atomic_add_entry_pair(target: wp.array2d(dtype=Any), k: int, lo: int, value_
     ...
 
 
+# Warp-aggregated atomic add (sm_70+): the lanes of a warp that add into the
+# same entry (__match_any_sync) sum their values with a tree of shuffles
+# (Westphal, "Voting and shuffling to optimize atomic operations", NVIDIA
+# 2015), then one lane adds the sum. Where consecutive threads hit the same
+# entry -- coarse levels, samples in order along rays -- this turns up to 32
+# serialised atomics on one address into one. Elsewhere a plain atomic add.
+@wp.func_native("""
+#if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 700)
+    const unsigned mask = __activemask();
+    const unsigned peers = __match_any_sync(mask, i);
+    unsigned lane;
+    asm("mov.u32 %0, %%laneid;" : "=r"(lane));
+    // Rank among the peers (lower lanes first), and the peers above this lane.
+    unsigned rank = __popc(peers & ((1u << lane) - 1u));
+    unsigned above = peers & ~((2u << lane) - 1u);
+    auto sum = value;
+    constexpr int n = sizeof(value) / sizeof(float);
+    while (__any_sync(mask, above != 0u)) {
+        const int next = above != 0u ? __ffs(above) - 1 : (int)lane;
+        for (int c = 0; c < n; ++c) {
+            const float other = __shfl_sync(mask, sum.c[c], next);
+            if (above != 0u) sum.c[c] += other;
+        }
+        // Odd ranks have handed their partial sums down: drop them.
+        above &= ~__ballot_sync(mask, rank & 1u);
+        rank >>= 1;
+    }
+    if (lane == (unsigned)(__ffs(peers) - 1)) {
+#if __CUDA_ARCH__ >= 900
+        float* p = reinterpret_cast<float*>(&wp::index(target, k, i));
+        if constexpr (n == 2) {
+            asm volatile("red.global.v2.f32.add [%0], {%1, %2};" :: "l"(p), "f"(sum.c[0]), "f"(sum.c[1]) : "memory");
+        } else {
+            wp::atomic_add(target, k, i, sum);
+        }
+#else
+        wp::atomic_add(target, k, i, sum);
+#endif
+    }
+#else
+    wp::atomic_add(target, k, i, value);
+#endif
+""")
+def atomic_add_aggregated(target: wp.array2d(dtype=Any), k: int, i: int, value: Any):
+    """target[k, i] += value, atomically, one atomic per distinct entry of a warp (on CUDA)."""
+    ...
+
+
 @wp.kernel
 def hash_grid_forward(
     points: wp.array2d(dtype=wp.vec3),
@@ -239,6 +287,16 @@ def add_corner_pair(target: wp.array2d(dtype=Any), k: int, e0: int, e1: int, v0:
         atomic_add_features(target, k, e1, v1)
 
 
+@wp.func
+def add_cell_paired(target: wp.array2d(dtype=Any), k: int, level: HashLevel, cell: wp.vec3ui, frac: wp.vec3, g: Any):
+    """The 8 corners' w * g as 4 x-edges, each entry pair in one reduction where aligned."""
+    for edge in range(4):
+        c0 = edge << 1  # bit 0 (x) clear: the x-lower corner
+        e0 = corner_entry(level, cell, c0)
+        e1 = corner_entry(level, cell, c0 | 1)
+        add_corner_pair(target, k, e0, e1, corner_weight(frac, c0) * g, corner_weight(frac, c0 | 1) * g)
+
+
 @wp.kernel
 def hash_grid_backward_paired(
     points: wp.array2d(dtype=wp.vec3),
@@ -253,12 +311,29 @@ def hash_grid_backward_paired(
     level = levels[l]
     valid, cell, frac = locate(level, points[k, i])
     if valid:
+        add_cell_paired(grad_params, k, level, cell, frac, grad_out[k, i, l])
+
+
+@wp.kernel
+def hash_grid_backward_aggregated(
+    points: wp.array2d(dtype=wp.vec3),
+    grad_out: wp.array3d(dtype=Any),
+    levels: wp.array(dtype=HashLevel),
+    grad_params: wp.array2d(dtype=Any),
+):
+    """Dense levels: warp-aggregated atomics per corner (the threads of a warp
+    share a level and, for points in ray order, often a cell); hashed levels:
+    as hash_grid_backward_paired. F = 1, 2 only."""
+    l, k, i = wp.tid()
+    level = levels[l]
+    valid, cell, frac = locate(level, points[k, i])
+    if valid:
         g = grad_out[k, i, l]
-        for edge in range(4):
-            c0 = edge << 1  # bit 0 (x) clear: the x-lower corner
-            e0 = corner_entry(level, cell, c0)
-            e1 = corner_entry(level, cell, c0 | 1)
-            add_corner_pair(grad_params, k, e0, e1, corner_weight(frac, c0) * g, corner_weight(frac, c0 | 1) * g)
+        if level.dense != 0:
+            for corner in range(8):
+                atomic_add_aggregated(grad_params, k, corner_entry(level, cell, corner), corner_weight(frac, corner) * g)
+        else:
+            add_cell_paired(grad_params, k, level, cell, frac, g)
 
 
 def feature_vector(n_features: int):
@@ -275,6 +350,7 @@ def _declare_overloads() -> None:
         wp.overload(hash_grid_backward, backward_args)
         if f in PAIRED_FEATURES:
             wp.overload(hash_grid_backward_paired, backward_args)
+            wp.overload(hash_grid_backward_aggregated, backward_args)
 
 
 # Entry pairs fit one vector reduction (<= 16 bytes) for these feature counts.

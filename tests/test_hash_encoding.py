@@ -389,8 +389,9 @@ def test_batched_one_object_equals_single_op(device):
 
 @pytest.mark.parametrize("name", ["boundary", "high_res"])
 def test_backward_variants_agree(device, name):
-    # The paired kernel adds the corners in the atomic kernel's order (edge by
-    # edge, x-lower first): on the CPU the two are bit-identical.
+    # The paired and aggregated kernels add the corners in the atomic
+    # kernel's order on the CPU (edge by edge, x-lower first; the warp
+    # aggregation exists on CUDA only): there the variants are bit-identical.
     config = CONFIGS[name]
     points, params, cotangent = _stacked(config, 2, device)
     out = hash_grid_encode_batched(points, params, config)
@@ -401,10 +402,27 @@ def test_backward_variants_agree(device, name):
             (grads[variant],) = torch.autograd.grad(out, params, cotangent, retain_graph=True)
         finally:
             set_backward_variant(previous)
-    if points.device.type == "cpu":
-        assert torch.equal(grads["atomic"], grads["paired"])
-    else:
-        torch.testing.assert_close(grads["atomic"], grads["paired"], **BWD_TOL)  # atomics in any order
+    for variant in BACKWARD_VARIANTS[1:]:
+        if points.device.type == "cpu":
+            assert torch.equal(grads["atomic"], grads[variant]), variant
+        else:
+            torch.testing.assert_close(grads["atomic"], grads[variant], **BWD_TOL)  # atomics in any order
+
+
+def test_ray_ordered_points_match_twin(device, backward_variant):
+    # Samples in order along rays, some repeated: the lanes of a warp share
+    # cells and entries, which is where the CUDA warp aggregation sums lanes.
+    config = BOUNDARY
+    g = torch.Generator().manual_seed(11)
+    start, end = torch.rand(2, 30, 1, 3, generator=g)
+    t = torch.linspace(0.0, 1.0, 32)[None, :, None]
+    points = (start + t * (end - start)).reshape(-1, 3)
+    points = torch.cat([points, points[:40]]).to(device)  # 1000 points (BWD_TOL); repeats share entries
+    params = _params(config, device)
+    cotangent = torch.randn(points.shape[0], config.n_output_dims, generator=g).to(device)
+    (out, grad), (out_ref, grad_ref) = _both(points, params, config, cotangent)
+    torch.testing.assert_close(out, out_ref, **FWD_TOL)
+    torch.testing.assert_close(grad, grad_ref, **BWD_TOL)
 
 
 def test_batched_empty_and_bad_inputs(device):

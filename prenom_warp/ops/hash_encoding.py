@@ -274,9 +274,13 @@ def _level_table_cached(config: HashGridConfig, device: str):
 
 # Backward kernels: "atomic" adds each corner's gradient with one vector
 # reduction; "paired" merges the two x-corners of a cell edge into one
-# reduction where their entries form an aligned pair (F = 1, 2; other F use
-# "atomic"). Both give the same sums up to the order of float additions.
-BACKWARD_VARIANTS = ("atomic", "paired")
+# reduction where their entries form an aligned pair; "aggregated" is
+# "paired" on hashed levels and sums the lanes of a warp that hit the same
+# entry before one atomic on dense (coarse) levels. "paired" and
+# "aggregated" exist for F = 1, 2 (other F use "atomic"). All give the same
+# sums up to the order of float additions.
+BACKWARD_VARIANTS = ("atomic", "paired", "aggregated")
+_BACKWARD_KERNELS = {"paired": "hash_grid_backward_paired", "aggregated": "hash_grid_backward_aggregated"}
 _backward_variant = os.environ.get("PRENOM_HASH_BACKWARD", "paired")
 
 
@@ -292,8 +296,8 @@ def set_backward_variant(name: str) -> str:
 
 def _backward_kernel(config: HashGridConfig):
     kernels = _kernels()
-    if _backward_variant == "paired" and config.n_features_per_level in kernels.PAIRED_FEATURES:
-        return kernels.hash_grid_backward_paired
+    if _backward_variant in _BACKWARD_KERNELS and config.n_features_per_level in kernels.PAIRED_FEATURES:
+        return getattr(kernels, _BACKWARD_KERNELS[_backward_variant])
     return kernels.hash_grid_backward
 
 
