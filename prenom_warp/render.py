@@ -18,6 +18,7 @@ on the Warp CPU device (default) or on CUDA (``device="cuda"``).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
@@ -291,6 +292,17 @@ def add_sensor_noise(result: RenderResult, noise: SensorNoise, seed: int = 0) ->
     return result
 
 
+def _cpu_threads() -> int:
+    """Threads for CPU ray casting: the cores this process may run on (PRENOM_RENDER_THREADS overrides)."""
+    override = os.environ.get("PRENOM_RENDER_THREADS")
+    if override:
+        return max(1, int(override))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def _warp():
     import warp as wp
 
@@ -382,11 +394,35 @@ class RaycastRenderer:
             face_index=np.empty((n, h, w), np.int32),
         )
         chunk = max(1, MAX_PIXELS_PER_LAUNCH // (h * w)) if chunk_views is None else max(1, int(chunk_views))
-        for start in range(0, n, chunk):
-            self._launch(intrinsics, poses[start : start + chunk], max_depth, out, start)
+        threads = _cpu_threads() if self.device.is_cpu else 1
+        if threads > 1:
+            chunk = min(chunk, -(-n // threads))  # at least one chunk per core
+        starts = range(0, n, chunk)
+        if threads > 1 and len(starts) > 1:
+            self._launch_threaded(intrinsics, poses, max_depth, out, starts, chunk, threads)
+        else:
+            for start in starts:
+                self._launch(intrinsics, poses[start : start + chunk], max_depth, out, start)
         if noise is not None:
             add_sensor_noise(out, noise, seed)
         return out
+
+    def _launch_threaded(self, intrinsics, poses, max_depth, out, starts, chunk, threads):
+        """CPU launches of view chunks on ``threads`` threads.
+
+        Warp's CPU backend runs a launch on one core, and releases the GIL
+        while it runs, so chunks of views on threads use every core. The
+        chunks write disjoint views; the module is loaded once beforehand.
+        """
+        from concurrent.futures import ThreadPoolExecutor
+
+        from .kernels import raycast
+
+        _warp().load_module(raycast, device=self.device)
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            jobs = [pool.submit(self._launch, intrinsics, poses[s : s + chunk], max_depth, out, s) for s in starts]
+            for job in jobs:
+                job.result()
 
     def _launch(self, intrinsics: CameraIntrinsics, poses: np.ndarray, max_depth: float, out: RenderResult, start: int):
         """Render ``poses`` (n, 4, 4) into ``out``'s views ``start .. start + n`` in one launch.
