@@ -153,6 +153,7 @@ class BatchedTrainer:
         self.optimizer = torch.optim.Adam(self.fields.parameters(), **options)
         _stack_adam_state(trainers, self.optimizer, list(self.fields.parameters()))
         self._graph: Optional[_CapturedStep] = None
+        self._graph_inputs: tuple = ()
         self._graph_failed = False
 
     @classmethod
@@ -236,11 +237,21 @@ class BatchedTrainer:
             and _cuda_graphs_enabled()
         )
 
+    def _captured_inputs(self) -> tuple:
+        """The identity of every tensor a captured step reads by address
+        (pools, ray maps, grids): a trainer's add_views or set_state replaces them."""
+        return tuple(
+            id(x) for t in self.trainers for x in (t.pool.uv, t._ray_linear, t._ray_origin, t.density_grid)
+        )
+
     def _graph_step(self) -> torch.Tensor:
+        if self._graph is not None and self._graph_inputs != self._captured_inputs():
+            self._graph = None  # new pools or maps: capture again
         if self._graph is None:
             try:
                 # ObjectTrainer's capture recipe; it only needs _eager_step,
                 # iteration, optimizer and device, which a batch has too.
+                self._graph_inputs = self._captured_inputs()
                 self._graph = _CapturedStep(self)
                 return self._graph.last_values  # the capture ran this iteration's step
             except Exception as error:  # capture is an optimisation: fall back, never fail

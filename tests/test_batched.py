@@ -181,3 +181,19 @@ def test_incompatible_trainers_are_refused():
     small = NeRFArchitecture(n_levels=2, log2_hashmap_size=8, base_resolution=4, n_neurons=8)
     with pytest.raises(InputValueError, match="architecture"):
         StackedFields([ObjectField(ARCH), ObjectField(small)])
+
+
+def test_views_added_between_batched_steps_are_used():
+    config = CONFIG
+    expected_trainers = _trainers(config, n_objects=2)
+    trainers = _trainers(config, n_objects=2)
+    batch = BatchedTrainer(trainers)
+    extra = _sphere_views(*SCENES[0], n_views=2)
+    expected_trainers[0].step(), expected_trainers[1].step()
+    batch.step()
+    for t in (expected_trainers[0], trainers[0]):
+        t.add_views(extra)
+    want = [t.step() for t in expected_trainers]
+    got = batch.step()
+    for key in want[0]:
+        torch.testing.assert_close(got[key], torch.stack([w[key] for w in want]), **LOSS_TOL)
