@@ -181,10 +181,25 @@ def test_views_are_batched_consistently(device):
     poses = np.stack([look_at([0.9 * np.cos(a), 0.9 * np.sin(a), 0.4], [0, 0, 0]) for a in np.linspace(0, 3, 5)])
     renderer = RaycastRenderer([RenderObject(box)], device=str(device))
     together = renderer.render(K_SMALL, poses, chunk_views=2)
+    one_launch = renderer.render(K_SMALL, poses)
     for i in range(len(poses)):
         alone = renderer.render(K_SMALL, poses[i])
         np.testing.assert_array_equal(alone.depth[0], together.depth[i])
         np.testing.assert_array_equal(alone.rgb[0], together.rgb[i])
+        np.testing.assert_array_equal(alone.face_index[0], one_launch.face_index[i])
+
+
+def test_cpu_threads_render_the_same_views(monkeypatch):
+    """Chunks of views on several CPU threads write exactly what one thread writes."""
+    box = _colored(trimesh.creation.box(extents=(0.3, 0.3, 0.3)))
+    poses = np.stack([look_at([0.9 * np.cos(a), 0.9 * np.sin(a), 0.4], [0, 0, 0]) for a in np.linspace(0, 3, 7)])
+    renderer = RaycastRenderer([RenderObject(box)], device="cpu")
+    monkeypatch.setenv("PRENOM_RENDER_THREADS", "1")
+    single = renderer.render(K_SMALL, poses)
+    monkeypatch.setenv("PRENOM_RENDER_THREADS", "3")
+    threaded = renderer.render(K_SMALL, poses)
+    for name in ("rgb", "depth", "instance_mask", "face_index"):
+        np.testing.assert_array_equal(getattr(single, name), getattr(threaded, name))
 
 
 def test_instances_labels_detections_and_background():
