@@ -350,10 +350,21 @@ def write_cube_diorama(scene: SyntheticScene, out_dir) -> pathlib.Path:
     keys ``category``, ``size``, ``mesh``, ``T_world_object``), images/N.png
     (RGBA), images/N.depth.png (uint16), images/N.instance.png (RGBA, the id
     in every channel), meshes/<name>.ply (object frame).
+
+    The folder is staged beside ``out_dir`` and renamed into place at the end
+    (:func:`prenom_warp.checkpoint.atomic_folder`): an existing folder is
+    replaced whole, and ``out_dir`` never holds a half-written scene.
     """
-    out = pathlib.Path(out_dir)
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    (out / "meshes").mkdir(exist_ok=True)
+    from .checkpoint import atomic_folder
+
+    with atomic_folder(out_dir) as stage:
+        _write_cube_diorama(scene, stage)
+    return pathlib.Path(out_dir)
+
+
+def _write_cube_diorama(scene: SyntheticScene, out: pathlib.Path) -> None:
+    (out / "images").mkdir()
+    (out / "meshes").mkdir()
     scale = _depth_scale(scene.frames)
     frames_json = []
     for k, frame in enumerate(scene.frames, start=1):
@@ -403,7 +414,6 @@ def write_cube_diorama(scene: SyntheticScene, out_dir) -> pathlib.Path:
         "generator": {"name": "prenom_warp.scenes", "version": 1, "seed": scene.seed, "support_height": scene.support_height},
     }
     (out / "transforms.json").write_text(json.dumps(meta, indent=1))
-    return out
 
 
 def _suite_categories(rng, counts: Sequence[int], categories: Sequence[str]) -> list:

@@ -280,10 +280,19 @@ def save_task(task: ReconstructionTask, folder) -> pathlib.Path:
     """Write ``task`` to ``folder`` (created): task.json, views.npz, mesh.ply.
 
     RGB is stored as uint8 (rounded), depth as float32 metres, masks as
-    int32; training views first, then test views (``is_test``).
+    int32; training views first, then test views (``is_test``). The folder
+    is staged beside ``folder`` and renamed into place at the end
+    (:func:`prenom_warp.checkpoint.atomic_folder`; an existing one is
+    replaced), so a crash never leaves a half-written cache under its name.
     """
-    folder = pathlib.Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    from .checkpoint import atomic_folder
+
+    with atomic_folder(folder) as stage:
+        _write_task(task, stage)
+    return pathlib.Path(folder)
+
+
+def _write_task(task: ReconstructionTask, folder: pathlib.Path) -> None:
     views = task.views
     np.savez_compressed(
         folder / "views.npz",
@@ -309,7 +318,6 @@ def save_task(task: ReconstructionTask, folder) -> pathlib.Path:
         "files": {"views": "views.npz", "mesh": "mesh.ply"},
     }
     (folder / "task.json").write_text(json.dumps(meta, indent=1))
-    return folder
 
 
 def _read_meta(folder: pathlib.Path) -> dict:

@@ -22,6 +22,7 @@ import shlex
 import sys
 import time
 
+from ..checkpoint import atomic_write_bytes
 from ._common import DEVICE_HELP, add_shared_arguments, read_config_file, resolve_device
 
 NAME = "train-prior"
@@ -158,8 +159,8 @@ def run(args: argparse.Namespace) -> int:
     if len(done) > 1 and not incomplete:
         _write_contact_sheet(done, work_dir / "contact_sheet.png", device)
     work_dir.mkdir(parents=True, exist_ok=True)
-    (work_dir / "train_prior_summary.json").write_text(json.dumps({"command": command, "runs": summaries,
-                                                                    "failed": failures, "incomplete": incomplete}, indent=1))
+    atomic_write_bytes(work_dir / "train_prior_summary.json", json.dumps(
+        {"command": command, "runs": summaries, "failed": failures, "incomplete": incomplete}, indent=1).encode())
     if incomplete:
         return EXIT_TIME_LIMIT
     return 1 if failures else 0

@@ -39,6 +39,19 @@ def _label(value: float, log: bool) -> str:
     return f"{10.0 ** value:.3g}" if log else f"{value:.4g}"
 
 
+def _write_image(path: PathLike, image: np.ndarray, what: str) -> pathlib.Path:
+    """Encode ``image`` (BGR) by the path's suffix and write it atomically (temp file + rename)."""
+    import cv2
+
+    from ..checkpoint import atomic_write_bytes
+
+    path = pathlib.Path(path)
+    ok, encoded = cv2.imencode(path.suffix or ".png", image)
+    if not ok:
+        raise InputValueError(f"{what}: cannot encode {path}")
+    return atomic_write_bytes(path, encoded.tobytes())
+
+
 def plot_curves(
     path: PathLike,
     series: Sequence[dict],
@@ -108,11 +121,7 @@ def plot_curves(
     cv2.putText(image, title, (left, 22), _FONT, 0.55, _INK, 1, cv2.LINE_AA)
     cv2.putText(image, x_label, ((left + width - right) // 2 - 40, height - 10), _FONT, 0.45, _INK, 1, cv2.LINE_AA)
     cv2.putText(image, y_label + (" (log)" if log_y else ""), (4, top - 8), _FONT, 0.42, _INK, 1, cv2.LINE_AA)
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), image):
-        raise InputValueError(f"plot_curves: cannot write {path}")
-    return path
+    return _write_image(path, image, "plot_curves")
 
 
 # Direction from the object towards the camera: the user's side (-x), a little right (-y), above.
@@ -161,8 +170,4 @@ def contact_sheet(priors: Sequence, path: PathLike, *, tile: tuple = (240, 180),
         band = np.full((28, sheet.shape[1], 3), 255, dtype=np.uint8)
         cv2.putText(band, title, (6, 20), _FONT, 0.55, _INK, 1, cv2.LINE_AA)
         sheet = np.concatenate([band, sheet], axis=0)
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), sheet):
-        raise InputValueError(f"contact_sheet: cannot write {path}")
-    return path
+    return _write_image(path, sheet, "contact_sheet")

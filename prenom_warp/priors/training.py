@@ -33,6 +33,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from ..checkpoint import atomic_write_bytes
 from ..configs import check_known_keys
 from ..errors import InputValueError
 from ..field import NeRFArchitecture, ObjectField
@@ -335,7 +336,7 @@ def train_prior(
         "checkpoint": str(checkpoint),
         "curve": str(curve),
     }
-    (work / SUMMARY_NAME).write_text(json.dumps(summary, indent=1))
+    atomic_write_bytes(work / SUMMARY_NAME, json.dumps(summary, indent=1).encode())
     log(f"{config.category}: wrote {path} ({summary['size_bytes'] / 1e6:.2f} MB, {reptile.step} meta steps,"
         f" {meta_seconds:.1f} s meta-learning, {summary['mesh_vertices']} mesh vertices)")
     return summary
