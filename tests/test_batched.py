@@ -197,3 +197,20 @@ def test_views_added_between_batched_steps_are_used():
     got = batch.step()
     for key in want[0]:
         torch.testing.assert_close(got[key], torch.stack([w[key] for w in want]), **LOSS_TOL)
+
+
+def test_twin_path_batch_equals_separate_twin_trainers():
+    # use_reference fields: the batch runs the twin encoding, ray batch and loss.
+    def twin_trainers():
+        trainers = _trainers(CONFIG, n_objects=2)
+        for t in trainers:
+            t.field.use_reference = True
+        return trainers
+
+    expected = _run_separate(twin_trainers(), 2)
+    batch = BatchedTrainer(twin_trainers())
+    assert batch.fields.use_reference
+    for want in expected:
+        got = batch.step()
+        for key in want:
+            torch.testing.assert_close(got[key], want[key], **LOSS_TOL)

@@ -13,6 +13,12 @@ positions (``fmaf(scale_l, x, 0.5)``, one rounding), same corner indices (uint32
 same flat float32 parameter layout, so a table trained by one loads into the
 other (as float32; tiny-cuda-nn usually stores float16).
 
+Several objects of one architecture, each with its own tables, are encoded
+in one launch by :func:`hash_grid_encode_batched` (stacked tables
+``(n_objects, n_params)``, points ``(n_objects, n_points, 3)``); the
+single-object op is its n_objects = 1 case. Backward kernels:
+:data:`BACKWARD_VARIANTS`, :func:`set_backward_variant` (docs/batched.md).
+
 Domain:
 - Points are meant to lie in ``[0, 1]^3``. Nothing is clamped (tiny-cuda-nn
   does not clamp either): a point outside just lands in some cell of each
