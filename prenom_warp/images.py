@@ -140,13 +140,15 @@ def label_image(image: np.ndarray, text: str) -> np.ndarray:
 
 
 def write_png(path: Union[str, pathlib.Path], rgb: np.ndarray) -> bytes:
-    """Write an (H, W, 3) uint8 RGB image as PNG; returns the encoded bytes."""
+    """Write an (H, W, 3) uint8 RGB image as PNG, atomically (temp file + rename); returns the encoded bytes."""
     import cv2
+
+    from .checkpoint import atomic_write_bytes
 
     ok, data = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
     if not ok:
         raise OSError(f"cannot encode {path}")
-    pathlib.Path(path).write_bytes(data.tobytes())
+    atomic_write_bytes(path, data.tobytes())
     return data.tobytes()
 
 

@@ -42,5 +42,7 @@ def run(args: argparse.Namespace) -> int:
     text = json.dumps(info, indent=2)
     print(text)
     if getattr(args, "out", None) is not None:
-        (args.out / "info.json").write_text(text + "\n")
+        from ..checkpoint import atomic_write_bytes
+
+        atomic_write_bytes(args.out / "info.json", (text + "\n").encode())
     return 0

@@ -15,6 +15,7 @@ import argparse
 import json
 import pathlib
 
+from ..checkpoint import atomic_write_bytes
 from ._common import add_shared_arguments, build_config, resolve_device
 
 NAME = "render"
@@ -96,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     views = dict(input=str(args.path), objects=len(objects), config=config.to_dict(), files=files,
                  intrinsics=dict(fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy, width=K.width, height=K.height),
                  T_world_camera=images["poses"].tolist())
-    (args.out / "views.json").write_text(json.dumps(views, indent=1) + "\n")
+    atomic_write_bytes(args.out / "views.json", (json.dumps(views, indent=1) + "\n").encode())
     print(f"{len(objects)} object(s) from {args.path}: {len(files)} image(s) of {config.width}x{config.height} "
           f"on {device}; wrote {args.out}")
     return 0
