@@ -242,3 +242,12 @@ def test_unavailable_cuda_is_a_user_error(capsys):
     assert main(["render", "x.ply", "--device", "cuda:0", "--save-config", "/dev/null"]) == 0  # config needs no device
     assert main(["info", "--device", "cuda"]) == 2
     assert "no CUDA device" in capsys.readouterr().err
+
+
+def test_a_second_run_appends_to_the_log(box_ply, tmp_path):
+    out = tmp_path / "renders"
+    for views in ("1", "2"):
+        assert main(["render", str(box_ply), "--out", str(out), "--resolution", "16", "--views", views]) == 0
+    log = (out / "prenom.log").read_text()
+    assert log.count("# prenom render") == 2 and log.count("# exit 0,") == 2
+    assert json.loads((out / "config.json").read_text())["n_views"] == 2  # the latest run's config

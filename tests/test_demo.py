@@ -34,8 +34,9 @@ def demo(tmp_path_factory):
 def test_demo_writes_the_report_files(demo):
     for name in ("report.md", "report.html", "eval.json", "eval.md", "demo.json", "images/scene.png", "map/objects.json", "scene/transforms.json"):
         assert (demo / name).is_file(), name
-    # Nothing but the report's own entries at the top of --out.
-    assert {p.name for p in demo.iterdir()} == {"report.md", "report.html", "eval.json", "eval.md", "demo.json", "images", "map", "scene"}
+    # Nothing but the report's own entries at the top of --out (and the CLI's log and effective config).
+    assert {p.name for p in demo.iterdir()} == {"report.md", "report.html", "eval.json", "eval.md", "demo.json", "images", "map", "scene",
+                                                "prenom.log", "config.json"}
 
 
 def test_demo_images_decode(demo):

@@ -297,7 +297,8 @@ class RunLog:
     and, for an internal error, the traceback. Lines are appended as they
     come; on exit the whole log is written again, so it survives a command
     that replaces its output folder atomically (``prenom map``). ``config``
-    (set by the caller) is written to ``OUT/config.json`` on exit.
+    (set by the caller) is written to ``OUT/config.json`` on exit. A log
+    already in OUT (an earlier run, a ``--resume``) is kept above the new one.
     """
 
     def __init__(self, out_dir: Union[str, pathlib.Path], argv: list, device: str = ""):
@@ -326,7 +327,8 @@ class RunLog:
 
     def __enter__(self) -> "RunLog":
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.path.write_text("")
+        # An earlier run's log (a --resume, a rerun into the same folder) stays above this one.
+        self._previous = self.path.read_text() if self.path.is_file() else ""
         for line in self._header:
             self._append(line)
         self._streams = sys.stdout, sys.stderr
@@ -346,7 +348,7 @@ class RunLog:
         self.lines.append(f"# exit {self.status if self.status is not None else 0}, "
                           f"{time.perf_counter() - self._start:.1f} s wall")
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.path.write_text("\n".join(self.lines) + "\n")
+        self.path.write_text(self._previous + "\n".join(self.lines) + "\n")
         if self.config is not None:
             write_config_file(self.out_dir / CONFIG_NAME, self.config)
         return False
