@@ -188,15 +188,17 @@ def atomic_add_entry_pair(target: wp.array2d(dtype=Any), k: int, lo: int, value_
 
 
 # Warp-aggregated atomic add (sm_70+): the lanes of a warp that add into the
-# same entry (__match_any_sync) sum their values with a tree of shuffles
+# same address (__match_any_sync) sum their values with a tree of shuffles
 # (Westphal, "Voting and shuffling to optimize atomic operations", NVIDIA
 # 2015), then one lane adds the sum. Where consecutive threads hit the same
 # entry -- coarse levels, samples in order along rays -- this turns up to 32
 # serialised atomics on one address into one. Elsewhere a plain atomic add.
 @wp.func_native("""
 #if defined(__CUDA_ARCH__) && (__CUDA_ARCH__ >= 700)
+    // Peers by address, not entry: a warp can straddle two objects' rows.
+    float* p = reinterpret_cast<float*>(&wp::index(target, k, i));
     const unsigned mask = __activemask();
-    const unsigned peers = __match_any_sync(mask, i);
+    const unsigned peers = __match_any_sync(mask, reinterpret_cast<unsigned long long>(p));
     unsigned lane;
     asm("mov.u32 %0, %%laneid;" : "=r"(lane));
     // Rank among the peers (lower lanes first), and the peers above this lane.
@@ -216,7 +218,6 @@ def atomic_add_entry_pair(target: wp.array2d(dtype=Any), k: int, lo: int, value_
     }
     if (lane == (unsigned)(__ffs(peers) - 1)) {
 #if __CUDA_ARCH__ >= 900
-        float* p = reinterpret_cast<float*>(&wp::index(target, k, i));
         if constexpr (n == 2) {
             asm volatile("red.global.v2.f32.add [%0], {%1, %2};" :: "l"(p), "f"(sum.c[0]), "f"(sum.c[1]) : "memory");
         } else {

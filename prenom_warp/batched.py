@@ -312,7 +312,8 @@ class BatchedTrainer:
                     }
 
     def field(self, k: int) -> ObjectField:
-        """Object k's ObjectField, up to date (after :meth:`sync`)."""
+        """Object k's ObjectField (its trainer's), holding the batch's current
+        parameters of object k (its Adam state is handed back by :meth:`sync`)."""
         if isinstance(k, bool) or not isinstance(k, int) or not 0 <= k < self.n_objects:
             raise InputValueError(f"k: expected an object index in [0, {self.n_objects}), got {k!r}")
         self.fields.write_to(k, self.trainers[k].field)
