@@ -12,6 +12,7 @@ left out of the medians; every timed region is synchronised on both ends.
     python benchmarks/bench_tasks.py --device cuda                  # TaskConfig defaults, mug, 5 tasks
     python benchmarks/bench_tasks.py --device cpu --tasks 3 --views 31
     python benchmarks/bench_tasks.py --device cuda --categories all --noise scannet
+    python benchmarks/bench_tasks.py --device cuda --shape-cache build/shapes   # twice: disk-cached shapes
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ def _median(rows: list, key) -> float:
 def bench_category(category: str, args, config: TaskConfig, device: str) -> dict:
     torch_device = torch.device(device)
     # Fresh instances for every task, so each one's shape generation is a first use.
-    source = ProceduralShapes(category, n_instances=args.tasks + 1, seed=args.seed)
+    source = ProceduralShapes(category, n_instances=args.tasks + 1, seed=args.seed, cache_dir=args.shape_cache)
     ids = source.instance_ids
     cold = _one_task(source, ids[0], 0, config, device, torch_device)
     rows = [_one_task(source, ids[k + 1], k + 1, config, device, torch_device) for k in range(args.tasks)]
@@ -100,6 +101,7 @@ def main(argv=None) -> int:
     parser.add_argument("--size", type=int, nargs=2, default=None, metavar=("W", "H"), help="image size (default 640 480)")
     parser.add_argument("--noise", default="none", choices=["none", "scannet"])
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--shape-cache", default=None, help="ProceduralShapes cache_dir (a second run reads shapes from it)")
     parser.add_argument("--out", default="build/bench/tasks_{device}.json")
     args = parser.parse_args(argv)
     categories = list(CATEGORY_NAMES) if args.categories == ["all"] else args.categories
