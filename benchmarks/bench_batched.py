@@ -60,10 +60,10 @@ def bench_device(device: torch.device, args) -> dict:
     for n_objects in counts:
         batch = BatchedTrainer(make_trainers(n_objects, args, device))
         batched_ms = time_median_ms(batch.step, device, warmup, repeats)
-        del batch
+        batch = None  # free the batch (and its captured graph) before the separate trainers
         separate = make_trainers(n_objects, args, device)
         separate_ms = time_median_ms(lambda: [t.step() for t in separate], device, warmup, repeats)
-        del separate
+        separate = None
         if n_objects == 1:
             single_ms = separate_ms
         n_samples = n_objects * args.n_rays * args.n_samples
