@@ -129,13 +129,14 @@ class RenderResult:
 
     rgb float32 in [0, 1]; depth float32 camera-z metres (0 = no hit);
     instance_mask int32 (0 = background); face_index int32, index of the hit
-    face in the renderer's merged mesh (-1 = no hit), before sensor noise.
+    face in the renderer's merged mesh (-1 = no hit), before sensor noise;
+    None when ``render(face_index=False)``.
     """
 
     rgb: np.ndarray
     depth: np.ndarray
     instance_mask: np.ndarray
-    face_index: np.ndarray
+    face_index: Optional[np.ndarray]
 
 
 def intrinsics_from_fov(width: int, height: int, vertical_fov_deg: float) -> CameraIntrinsics:
@@ -369,6 +370,7 @@ class RaycastRenderer:
         seed: int = 0,
         max_depth: float = 1.0e4,
         chunk_views: Optional[int] = None,
+        face_index: bool = True,
     ) -> RenderResult:
         """Render views for camera-to-world poses (4, 4) or (n_views, 4, 4).
 
@@ -377,7 +379,8 @@ class RaycastRenderer:
         which other views are rendered with it. ``chunk_views`` bounds the
         views of one launch (device memory: 24 bytes per pixel); None fits
         as many as :data:`MAX_PIXELS_PER_LAUNCH` allows, so a task's views go
-        in one launch.
+        in one launch. ``face_index=False`` leaves the face indices out of the
+        result (on CUDA: 1/6 less to copy back).
         """
         poses = np.asarray(T_world_camera, dtype=np.float64)
         if poses.ndim == 2:
@@ -391,7 +394,7 @@ class RaycastRenderer:
             rgb=np.empty((n, h, w, 3), np.float32),
             depth=np.empty((n, h, w), np.float32),
             instance_mask=np.empty((n, h, w), np.int32),
-            face_index=np.empty((n, h, w), np.int32),
+            face_index=np.empty((n, h, w), np.int32) if face_index else None,
         )
         chunk = max(1, MAX_PIXELS_PER_LAUNCH // (h * w)) if chunk_views is None else max(1, int(chunk_views))
         threads = _cpu_threads() if self.device.is_cpu else 1
@@ -441,9 +444,13 @@ class RaycastRenderer:
             wp.array(out.rgb[sl], dtype=wp.vec3, device="cpu", copy=False),
             wp.array(out.depth[sl], dtype=wp.float32, device="cpu", copy=False),
             wp.array(out.instance_mask[sl], dtype=wp.int32, device="cpu", copy=False),
-            wp.array(out.face_index[sl], dtype=wp.int32, device="cpu", copy=False),
+            None if out.face_index is None else wp.array(out.face_index[sl], dtype=wp.int32, device="cpu", copy=False),
         ]
-        outputs = host if dev.is_cpu else [wp.empty((n, h, w), dtype=a.dtype, device=dev) for a in host]
+        dtypes = (wp.vec3, wp.float32, wp.int32, wp.int32)
+        # Device outputs; on the CPU the host arrays themselves (a scratch one for faces not asked for).
+        outputs = [
+            a if dev.is_cpu and a is not None else wp.empty((n, h, w), dtype=t, device=dev) for a, t in zip(host, dtypes)
+        ]
         s = self.shading
         light = np.asarray(s.light_dir, dtype=np.float64)
         light = light / np.linalg.norm(light)
@@ -472,7 +479,8 @@ class RaycastRenderer:
         )
         if not dev.is_cpu:
             for dst, src in zip(host, outputs):
-                wp.copy(dst, src)  # synchronous for pageable host memory
+                if dst is not None:
+                    wp.copy(dst, src)  # synchronous for pageable host memory
             wp.synchronize_device(dev)
 
     def render_frames(

@@ -222,7 +222,7 @@ def make_task(
     with stage("bvh"):
         renderer = RaycastRenderer([RenderObject(mesh, T, _INSTANCE_ID, source.category)], device=device)
     with stage("raycast"):
-        result = renderer.render(config.intrinsics, poses)
+        result = renderer.render(config.intrinsics, poses, face_index=False)
     with stage("noise"):
         if config.noise is not None:
             add_sensor_noise(result, config.noise, noise_seed)

@@ -200,6 +200,9 @@ def test_cpu_threads_render_the_same_views(monkeypatch):
     threaded = renderer.render(K_SMALL, poses)
     for name in ("rgb", "depth", "instance_mask", "face_index"):
         np.testing.assert_array_equal(getattr(single, name), getattr(threaded, name))
+    lean = renderer.render(K_SMALL, poses, face_index=False)
+    assert lean.face_index is None
+    np.testing.assert_array_equal(lean.rgb, single.rgb)
 
 
 def test_instances_labels_detections_and_background():
