@@ -251,3 +251,17 @@ def test_a_second_run_appends_to_the_log(box_ply, tmp_path):
     log = (out / "prenom.log").read_text()
     assert log.count("# prenom render") == 2 and log.count("# exit 0,") == 2
     assert json.loads((out / "config.json").read_text())["n_views"] == 2  # the latest run's config
+
+
+@pytest.mark.parametrize("argv", [
+    ["map", "{missing}", "--out", "{tmp}/map", "--device", "cpu"],
+    ["eval", "{missing}", "--gt", "{missing}"],
+    ["render", "{missing}", "--out", "{tmp}/r"],
+    ["view", "{missing}"],
+], ids=lambda argv: argv[0])
+def test_a_missing_input_exits_2_with_one_line(argv, tmp_path, capsys):
+    argv = [a.format(missing=tmp_path / "nothing_here", tmp=tmp_path) for a in argv]
+    assert main(argv) == 2
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if not line.startswith("Warp")]
+    assert len(err) == 1 and err[0].startswith(f"prenom {argv[0]}: error:") and "nothing_here" in err[0]
+    assert not (tmp_path / "nothing_here").exists()  # no log folder made where the input should be

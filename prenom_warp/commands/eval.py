@@ -40,8 +40,9 @@ def _emd(data: dict, value) -> None:
 _FLAGS = {"samples": "n_samples", "emd_points": _emd, "gt_stride": "gt_stride", "seed": "seed"}
 
 
-def out_dir(args: argparse.Namespace) -> pathlib.Path:
-    return args.out or args.run_dir
+def out_dir(args: argparse.Namespace):
+    """--out, else RUN_DIR when it exists (a missing RUN_DIR is an error to report, not a folder to create)."""
+    return args.out or (args.run_dir if args.run_dir.is_dir() else None)
 
 
 def make_config(args: argparse.Namespace):
@@ -59,9 +60,19 @@ def run(args: argparse.Namespace) -> int:
     from ..evaluation import evaluate_run, write_eval
 
     config = make_config(args)
-    with tqdm(desc="evaluate", unit="object", file=sys.stderr) as bar:
-        result = evaluate_run(args.run_dir, args.gt, config, progress=lambda row: bar.update(1))
-    json_path, md_path = write_eval(out_dir(args), result)
+    bars = []  # opened at the first object, so that a refused input prints its one error line only
+
+    def progress(row) -> None:
+        if not bars:
+            bars.append(tqdm(desc="evaluate", unit="object", file=sys.stderr))
+        bars[0].update(1)
+
+    try:
+        result = evaluate_run(args.run_dir, args.gt, config, progress=progress)
+    finally:
+        for bar in bars:
+            bar.close()
+    json_path, md_path = write_eval(args.out or args.run_dir, result)
     print(md_path.read_text())
     print(f"wrote {json_path} and {md_path}")
     return 0
