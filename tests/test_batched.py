@@ -214,3 +214,27 @@ def test_twin_path_batch_equals_separate_twin_trainers():
         got = batch.step()
         for key in want:
             torch.testing.assert_close(got[key], want[key], **LOSS_TOL)
+
+
+def test_benchmarks_run_at_tiny_size(tmp_path):
+    # The GPU session runs these scripts; keep them working (CPU, tiny sizes).
+    import json
+    import os
+    import sys
+
+    bench_dir = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks")
+    sys.path.insert(0, bench_dir)
+    try:
+        import bench_batched
+        import bench_hash_backward
+    finally:
+        sys.path.remove(bench_dir)
+    out = tmp_path / "batched.json"
+    argv = ["--device", "cpu", "--quick", "--n-rays", "32", "--n-samples", "4", "--width", "40", "--height", "30"]
+    assert bench_batched.main([*argv, "--repeats", "1", "--warmup", "0", "--log2-hashmap-size", "10", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["results"]["cpu"]["rows"]
+    assert [r["n_objects"] for r in rows] == [1, 2, 4] and all(r["batched_ms"] > 0 for r in rows)
+    out = tmp_path / "hash.json"
+    assert bench_hash_backward.main(["--device", "cpu", "--quick", "--repeats", "1", "--log2-table", "10", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["results"]["cpu"]["rows"]
+    assert {r["what"].split()[0] for r in rows} >= {"backward[atomic]", "backward[paired]", "backward[aggregated]"}
