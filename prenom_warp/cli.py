@@ -41,6 +41,17 @@ def _command_modules():
             yield importlib.import_module(f"{commands.__name__}.{info.name}")
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each flag's default, except where its help already names one or there is none to show
+    (None, an on/off switch)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default is None or action.default is False:
+            return text
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="prenom", description="PRENOM object mapping with category-level NeRF priors.")
     parser.add_argument("--version", action="version", version=f"prenom_warp {__version__}")
@@ -48,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module in _command_modules():
         command = sub.add_parser(
-            module.NAME, help=module.HELP, description=module.HELP, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+            module.NAME, help=module.HELP, description=module.HELP, formatter_class=HelpFormatter
         )
         module.add_arguments(command)
         if config_maker(module) is not None:
