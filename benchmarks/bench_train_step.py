@@ -3,14 +3,18 @@
 An iteration is ObjectTrainer.step(): draw rays from the pixel pools, move
 them to the normalised frame, ray/box test, sampling (uniform or the paper's
 CDF sampling), hash encoding, MLP, volume rendering, losses, backward, Adam.
-The Warp path runs the Warp ops; the twin path (``use_reference``) runs the
-pure-torch twin of every op, with the same network, rays and settings. The
+The Warp path runs the Warp ops (on CUDA twice: each step launched eagerly,
+and the step captured in a CUDA graph and replayed, TrainerConfig.cuda_graph);
+the twin path (``use_reference``) runs the pure-torch twin of every op, with
+the same network, rays and settings. ``warp_ms`` is the faster Warp path. The
 paper's setting: 4096 rays x 32 samples, default architecture (16 levels x 2
 features, table 2^16, 1 x 64 neurons). The density-grid refresh (every 50
 iterations in training) is timed on its own row, not inside the step.
 
 Each figure is a median over repeats after warm-up, the device synchronised
-around every repeat. Prints a table and writes JSON.
+around every repeat (one step per repeat, so the sync latency is counted);
+``loop_ms`` is the median per-step time of 20-step loops synchronised only
+at their ends (the throughput of a training run). Prints a table and writes JSON.
 
     python benchmarks/bench_train_step.py --device cuda --out build/bench/train_step_cuda.json
     python benchmarks/bench_train_step.py --device cpu --repeats 3
@@ -34,7 +38,9 @@ from prenom_warp.mesh import field_density_grid  # noqa: E402
 from prenom_warp.rays import ObjectState  # noqa: E402
 from prenom_warp.trainer import ObjectTrainer, TrainerConfig, TrainingView  # noqa: E402
 
-_IMPLS = {"warp": False, "twin": True}  # name -> field.use_reference
+# name -> (field.use_reference, TrainerConfig.cuda_graph)
+_IMPLS = {"warp_graph": (False, True), "warp_eager": (False, False), "twin": (True, False)}
+_LOOP = 20
 
 
 def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -75,11 +81,18 @@ def sphere_views(n_views: int = 8, width: int = 160, height: int = 120, radius: 
 
 
 def _trainer(impl: str, views, state, args, sampling: str, device: torch.device) -> ObjectTrainer:
-    field = ObjectField(NeRFArchitecture(), device=device, seed=0, use_reference=_IMPLS[impl])
+    use_reference, cuda_graph = _IMPLS[impl]
+    field = ObjectField(NeRFArchitecture(), device=device, seed=0, use_reference=use_reference)
     config = TrainerConfig(
-        n_rays=args.n_rays, n_samples=args.n_samples, n_coarse=args.n_samples, sampling=sampling, grid_refresh_every=0
+        n_rays=args.n_rays, n_samples=args.n_samples, n_coarse=args.n_samples, sampling=sampling,
+        grid_refresh_every=0, cuda_graph=cuda_graph,
     )
     return ObjectTrainer(field, views, state, config)
+
+
+def _impls(device: torch.device) -> list[str]:
+    # The graph path exists on CUDA only (on the CPU it would be the eager one).
+    return list(_IMPLS) if device.type == "cuda" else ["warp_eager", "twin"]
 
 
 def bench_device(device: torch.device, args) -> dict:
@@ -92,34 +105,47 @@ def bench_device(device: torch.device, args) -> dict:
     print(f"== {environment(device)['device_name']} ({device}), median of {repeats} after {warmup} warm-up ==", flush=True)
     print(f"{'what':34s} {'warp ms':>10s} {'twin ms':>10s} {'speed-up':>9s} {'warp M items/s':>16s}", flush=True)
     for sampling in ("cdf", "uniform"):
-        medians = {}
-        for impl in _IMPLS:
+        medians, loops = {}, {}
+        for impl in _impls(device):
             trainer = _trainer(impl, views, state, args, sampling, device)
             medians[impl] = time_median_ms(trainer.step, device, warmup, repeats)
-        rows.append(_row(f"train_step sampling={sampling}", f"{args.n_rays}x{args.n_samples}", n_items, "samples", medians))
+            loop_repeats = max(3, repeats // _LOOP)
+            loops[impl] = time_median_ms(lambda: [trainer.step() for _ in range(_LOOP)], device, 1, loop_repeats) / _LOOP
+            if impl == "warp_graph" and trainer._graph is None:
+                print("  (warp_graph: capture failed, the figures are eager steps)", flush=True)
+                medians["graph_failed"] = True
+        rows.append(_row(f"train_step sampling={sampling}", f"{args.n_rays}x{args.n_samples}", n_items, "samples",
+                         medians, loops))  # fmt: skip
     medians = {}
-    for impl in _IMPLS:
-        field = ObjectField(NeRFArchitecture(), device=device, seed=0, use_reference=_IMPLS[impl])
+    for impl in ("warp_eager", "twin"):
+        field = ObjectField(NeRFArchitecture(), device=device, seed=0, use_reference=_IMPLS[impl][0])
         medians[impl] = time_median_ms(lambda: field_density_grid(field, 64), device, warmup, repeats)
     rows.append(_row("density_grid_refresh R=64", "64^3", 64**3, "points", medians))
     return {"environment": environment(device), "warmup": warmup, "repeats": repeats, "rows": rows}
 
 
-def _row(what: str, size: str, n_items: int, unit: str, medians: dict) -> dict:
+def _row(what: str, size: str, n_items: int, unit: str, medians: dict, loops: dict | None = None) -> dict:
+    warp_ms = min(v for k, v in medians.items() if k.startswith("warp_"))
     row = {
         "what": what,
         "size": size,
         "n_items": n_items,
         "unit": unit,
-        "warp_ms": medians["warp"],
+        "warp_ms": warp_ms,
+        "warp_eager_ms": medians["warp_eager"],
+        "warp_graph_ms": medians.get("warp_graph"),
+        "graph_failed": bool(medians.get("graph_failed", False)),
+        "loop_ms": loops,
         "twin_ms": medians["twin"],
-        "warp_items_per_s": n_items / (medians["warp"] * 1e-3),
+        "warp_items_per_s": n_items / (warp_ms * 1e-3),
         "twin_items_per_s": n_items / (medians["twin"] * 1e-3),
-        "speedup": medians["twin"] / medians["warp"],
+        "speedup": medians["twin"] / warp_ms,
     }
     print(
         f"{what:34s} {row['warp_ms']:10.2f} {row['twin_ms']:10.2f} {row['speedup']:8.2f}x"
-        f" {row['warp_items_per_s'] / 1e6:16.2f}",
+        f" {row['warp_items_per_s'] / 1e6:16.2f}"
+        + (f"  eager {row['warp_eager_ms']:.3f}" if row["warp_graph_ms"] is not None else "")
+        + (f"  loop/step {', '.join(f'{k} {v:.3f}' for k, v in loops.items())}" if loops else ""),
         flush=True,
     )
     return row

@@ -306,6 +306,14 @@ def test_killed_run_resumes_bit_identical(tmp_path):
     assert main(["train-prior", "--category", "mug", "--preset", "cpu", "--config", str(config), "--out",
                  str(tmp_path / "limited"), "--no-progress", "--time-limit", "0"]) == 75
     assert not (tmp_path / "limited" / "mug.safetensors").exists()
+    # --write-partial: the finished 20-step run, extended to 25 and stopped at
+    # once, still writes a prior from the 20 steps done, and says so.
+    assert main(["train-prior", "--category", "mug", "--preset", "cpu", "--config", str(config), "--out",
+                 str(tmp_path / "partial"), "--work-dir", str(tmp_path / "whole" / "runs"), "--no-progress",
+                 "--resume", "--meta-steps", "25", "--time-limit", "0", "--write-partial"]) == 75
+    partial = load_prior(tmp_path / "partial" / "mug.safetensors")
+    assert partial.provenance["meta_steps"] == 20 and partial.provenance["meta_steps_planned"] == 25
+    assert torch.equal(partial.parameters, a.parameters)
     # A resume with other settings is refused with the differing keys named.
     other = tmp_path / "other.json"
     other.write_text(json.dumps({**_TINY_RUN, "n_tasks": 3}))

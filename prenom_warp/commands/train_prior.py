@@ -66,6 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--mesh-threshold", type=float, default=argparse.SUPPRESS, help="marching-cubes level on raw density")
     parser.add_argument("--time-limit", type=float, default=argparse.SUPPRESS, metavar="SECONDS",
                         help="start no meta step after this long; exit 75 with the checkpoints written (rerun with --resume)")
+    parser.add_argument("--write-partial", action="store_true",
+                        help="at the time limit, still write the prior from the meta steps done (recorded in its "
+                             "provenance); the run can be finished later with --resume")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -144,7 +147,8 @@ def run(args: argparse.Namespace) -> int:
         left = None if limit is None else max(0.0, limit - (time.perf_counter() - start))
         try:
             summary = train_prior(config, args.out, work_dir=work_dir, device=device, resume=args.resume,
-                                  progress=not args.no_progress, command=command, time_limit=left)
+                                  progress=not args.no_progress, command=command, time_limit=left,
+                                  write_partial=args.write_partial)
         except PrenomError as exc:
             if not args.all:
                 raise

@@ -227,6 +227,7 @@ def train_prior(
     command: Optional[str] = None,
     log=print,
     time_limit: Optional[float] = None,
+    write_partial: bool = False,
 ) -> dict:
     """Meta-learn ``config.category``'s prior and write ``<out_dir>/<category>.safetensors``.
 
@@ -244,6 +245,10 @@ def train_prior(
         time_limit: seconds after which no new meta step starts; the run then
             stops with its checkpoint written and no prior file
             (``summary["complete"]`` is False): continue it with ``resume``.
+        write_partial: at the time limit, still write the prior file from
+            the meta-parameters reached (its provenance and the summary record
+            the meta steps done out of N, ``complete`` stays False); the
+            checkpoint stays, so ``resume`` can still finish the run.
 
     Returns:
         A JSON-safe summary: prior path and size, meta steps, durations, losses.
@@ -280,10 +285,13 @@ def train_prior(
                 callback=lambda r, _: _history_curve(curve, config.category, r.history))
     if reptile.history:
         _history_curve(curve, config.category, reptile.history)
-    if reptile.step < config.reptile.meta_steps:
+    complete = reptile.step >= config.reptile.meta_steps
+    if not complete:
         log(f"{config.category}: time limit reached at meta step {reptile.step} of {config.reptile.meta_steps};"
             f" continue with --resume ({checkpoint})")
-        return {"category": config.category, "complete": False, "meta_steps": reptile.step, "checkpoint": str(checkpoint)}
+        if not write_partial or reptile.step == 0:
+            return {"category": config.category, "complete": False, "meta_steps": reptile.step,
+                    "checkpoint": str(checkpoint)}
 
     field = ObjectField(config.architecture, device=device, use_reference=config.use_reference)
     field.load_flat_parameters(reptile.theta)
@@ -304,6 +312,7 @@ def train_prior(
         "task_count": len(pool),
         "distinct_instances": pool.describe()["distinct_instances"],
         "meta_steps": reptile.step,
+        "meta_steps_planned": config.reptile.meta_steps,
         "resumed_at_step": resumed_at if resumed_at else None,
         "duration_s": meta_seconds,
         "device": device_description(device),
@@ -320,7 +329,8 @@ def train_prior(
     path = save_prior(prior, out_dir / prior_filename(config.category))
     summary = {
         "category": config.category,
-        "complete": True,
+        "complete": complete,
+        "meta_steps_planned": config.reptile.meta_steps,
         "prior": str(path),
         "size_bytes": path.stat().st_size,
         "meta_steps": reptile.step,
