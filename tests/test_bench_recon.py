@@ -21,7 +21,7 @@ from prenom_warp.bench_recon import ABLATION_ROWS, SMALL, BenchReconConfig, TABL
 from prenom_warp.errors import InputTypeError, InputValueError
 
 ITERATIONS = 30
-SEEDS = 2
+SEEDS = 1  # the spread over seeds is tested on known rows below (each seed costs a full run)
 # Plausibility bound on Chamfer distances (cm) of the 10-30 cm objects: a unit
 # or frame mistake moves a surface by the object's size or more (and an empty
 # crop box is a failure, not a number); a 30-iteration NeRF lands at ~1 cm.
@@ -34,7 +34,7 @@ def _tiny_prior(folder):
     from prenom_warp.priors import build_prior, save_prior
 
     # Untrained and of a non-default architecture: every component differs from the baseline.
-    arch = NeRFArchitecture(n_levels=4, log2_hashmap_size=10, base_resolution=4, n_neurons=16)
+    arch = NeRFArchitecture(n_levels=4, log2_hashmap_size=10, base_resolution=4, n_neurons=16, learning_rate=3e-2)
     field = ObjectField(arch, seed=3)
     threshold = float(field_density_grid(field, 16).median())  # an untrained field's density crosses its median
     return save_prior(build_prior(field, "mug", grid_resolution=16, threshold=threshold), folder / "mug.safetensors")
@@ -64,11 +64,11 @@ def _load(out, name):
 
 
 def _check_stats(stats, where):
-    """Every metric: finite means, stds over two seeds, in range."""
+    """Every metric: finite means in range, no spread from one seed."""
     for key in ("chamfer_cm", "accuracy_cm", "completion_cm"):
         mean, std = stats[key]["mean"], stats[key]["std"]
-        assert mean is not None and 0.0 < mean < MAX_CD_CM, (where, key, mean)
-        assert std is not None and math.isfinite(std) and std >= 0.0, (where, key, std)
+        assert mean is not None and math.isfinite(mean) and 0.0 < mean < MAX_CD_CM, (where, key, mean)
+        assert std is None and stats[key]["n"] == SEEDS, (where, key, std)
     for key in ("completion_ratio_0.4cm", "completion_ratio_1cm"):
         assert 0.0 <= stats[key]["mean"] <= 1.0, (where, key)
     # A completion ratio can only grow with the threshold.
@@ -85,7 +85,7 @@ def test_writes_both_tables_and_a_summary(bench):
     for name in ("table_i.json", "table_iv.json"):
         doc = _load(out, name)
         assert doc["budget"] == {"iterations": ITERATIONS, "seconds": None, "n_rays": SMALL.n_rays}
-        assert doc["seeds"] == [0, 1] and doc["device"].startswith("cpu") and doc["commit"]
+        assert doc["seeds"] == list(range(SEEDS)) and doc["device"].startswith("cpu") and doc["commit"]
         assert doc["wall_seconds"] > 0 and doc["config"]["scenes"] == ["s0"]
 
 
@@ -108,8 +108,8 @@ def test_table_i_rows_columns_and_numbers(bench):
     assert any("book" in note for note in doc["notes"])  # the mapper's no-prior warning is recorded
     md = (out / "table_i.md").read_text()
     assert "| Method | S0 (2 obj.) CD | S0 (2 obj.) CR | Average/obj. CD | Average/obj. CR | Time (s) |" in md
-    assert md.count("| prenom |") == 2 and md.count("| prior_free |") == 2  # paper layout + average table
-    for label in ("CD (cm)", "acc. (cm)", "comp. (cm)", "CR < 0.4 cm", "CR < 1 cm", " ± "):
+    assert md.count("| prenom |") == 3 and md.count("| prior_free |") == 3  # paper layout, per scene, average
+    for label in ("CD (cm)", "acc. (cm)", "comp. (cm)", "CR < 0.4 cm", "CR < 1 cm", "matched / truth"):
         assert label in md
 
 
@@ -137,6 +137,24 @@ def test_table_iv_rows_columns_and_numbers(bench):
         assert f"| {row.label} |" in md
     assert "| book | no prior: rows = baseline |" in md and "| mug | yes |" in md
     assert "| row | AO | ML | PS | CD (cm) |" in md
+
+
+def test_spread_over_seeds_of_known_rows():
+    from prenom_warp.bench_recon import _over_seeds
+
+    def row(seed, cd, cr=0.5):
+        return {"seed": seed, "chamfer_cm": cd, "accuracy_cm": cd, "completion_cm": cd,
+                "completion_ratio_0.4cm": cr, "completion_ratio_1cm": cr}
+
+    failed = dict(row(1, None), accuracy_cm=None, completion_cm=None, **{"completion_ratio_0.4cm": None, "completion_ratio_1cm": None})
+    # Seed 0: objects at 1 and 3 cm (mean 2); seed 1: 4 cm and a failure (mean 4, over the object with a surface).
+    stats = _over_seeds([row(0, 1.0), row(0, 3.0), row(1, 4.0), failed], [0, 1])
+    assert stats["chamfer_cm"]["mean"] == pytest.approx(3.0) and stats["chamfer_cm"]["n"] == 2
+    assert stats["chamfer_cm"]["std"] == pytest.approx(2.0 ** 0.5)  # sample std (ddof 1) of 2 and 4
+    assert stats["completion_ratio_0.4cm"]["std"] == 0.0
+    assert (stats["n_objects"], stats["n_failed"]) == (4, 1)
+    # A seed with no surface at all leaves the mean to the others.
+    assert _over_seeds([row(0, 2.0), failed], [0, 1])["chamfer_cm"] == {"mean": 2.0, "std": None, "n": 1}
 
 
 # ---- configuration ------------------------------------------------------------------------------
