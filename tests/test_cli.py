@@ -265,3 +265,14 @@ def test_a_missing_input_exits_2_with_one_line(argv, tmp_path, capsys):
     err = [line for line in capsys.readouterr().err.strip().splitlines() if not line.startswith("Warp")]
     assert len(err) == 1 and err[0].startswith(f"prenom {argv[0]}: error:") and "nothing_here" in err[0]
     assert not (tmp_path / "nothing_here").exists()  # no log folder made where the input should be
+
+
+def test_building_the_parser_imports_neither_open3d_nor_warp():
+    """``prenom --help`` stays fast: command modules import their heavy dependencies inside run()."""
+    import subprocess
+
+    code = ("import sys; from prenom_warp.cli import build_parser; build_parser(); "
+            "print(sorted(m for m in ('open3d', 'warp', 'torch') if m in sys.modules))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    loaded = json.loads(result.stdout.strip().replace("'", '"'))
+    assert "open3d" not in loaded and "warp" not in loaded
