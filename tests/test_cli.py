@@ -276,3 +276,16 @@ def test_building_the_parser_imports_neither_open3d_nor_warp():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     loaded = json.loads(result.stdout.strip().replace("'", '"'))
     assert "open3d" not in loaded and "warp" not in loaded
+
+
+def test_render_a_scene_folder_draws_its_ground_truth_objects(cube_diorama_room, tmp_path):
+    """The real room's annotations have no meshes: their boxes are drawn, all four in view."""
+    import cv2
+
+    out = tmp_path / "renders"
+    assert main(["render", str(cube_diorama_room), "--out", str(out), "--resolution", "64x48", "--mode", "normal"]) == 0
+    assert json.loads((out / "views.json").read_text())["objects"] == 4
+    image = cv2.imread(str(out / "room_view00_normal.png"))
+    foreground = ~(image == 255).all(axis=-1)
+    # The orbit frames the bounding sphere of all objects: nothing touches the image border.
+    assert foreground.any() and not (foreground[0].any() or foreground[-1].any() or foreground[:, 0].any() or foreground[:, -1].any())
