@@ -41,6 +41,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .errors import InputValueError
+from .images import label_image, orbit_pose, to_uint8, write_png
 
 __all__ = ["DemoConfig", "DEFAULT", "SMALL", "choose_categories", "resolve_device", "run_demo", "render_object_pair", "render_scene_views"]
 
@@ -132,34 +133,11 @@ def _scene_config(cfg: DemoConfig):
 # --------------------------------------------------------------------------- rendering
 
 
-def _camera_around(centre: np.ndarray, radius: float, R: np.ndarray, azimuth_deg: float, elevation_deg: float, fov_deg: float):
-    """look_at pose seeing a sphere of ``radius`` about ``centre`` whole, from the object's -x side turned by azimuth."""
-    from .render import look_at
-
-    a, e = np.radians(azimuth_deg), np.radians(elevation_deg)
-    direction = R @ np.array([-np.cos(e) * np.cos(a), -np.cos(e) * np.sin(a), 0.0]) + np.array([0.0, 0.0, np.sin(e)])
-    distance = 1.05 * radius / np.sin(np.radians(fov_deg) / 2.0)
-    return look_at(centre + distance * direction / np.linalg.norm(direction), centre)
-
-
-def _to_uint8(rgb: np.ndarray) -> np.ndarray:
-    return np.round(np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8)
-
-
-def _label(image: np.ndarray, text: str) -> np.ndarray:
-    import cv2
-
-    out = image.copy()
-    scale = max(0.35, image.shape[0] / 400.0)
-    cv2.putText(out, text, (6, int(18 * scale / 0.45)), cv2.FONT_HERSHEY_SIMPLEX, scale, (20, 20, 20), 1, cv2.LINE_AA)
-    return out
-
-
 def _render_mesh(mesh, T_world_camera: np.ndarray, intrinsics, device: str) -> np.ndarray:
     from .render import RaycastRenderer, RenderObject
 
     renderer = RaycastRenderer([RenderObject(mesh, None, 1, "")], device=device)
-    return _to_uint8(renderer.render(intrinsics, T_world_camera).rgb[0])
+    return to_uint8(renderer.render(intrinsics, T_world_camera).rgb[0])
 
 
 def render_object_pair(gt_mesh, rec_mesh, T_world_object: np.ndarray, size: np.ndarray, device: str = "cpu", px: int = 192) -> np.ndarray:
@@ -173,12 +151,12 @@ def render_object_pair(gt_mesh, rec_mesh, T_world_object: np.ndarray, size: np.n
 
     fov = 40.0
     intrinsics = intrinsics_from_fov(px, px, fov)
-    pose = _camera_around(T_world_object[:3, 3], 0.5 * float(np.linalg.norm(size)), T_world_object[:3, :3], 35.0, 30.0, fov)
-    left = _label(_render_mesh(gt_mesh, pose, intrinsics, device), "ground truth")
+    pose = orbit_pose(T_world_object[:3, 3], 0.5 * float(np.linalg.norm(size)), 35.0, 30.0, fov, T_world_object[:3, :3])
+    left = label_image(_render_mesh(gt_mesh, pose, intrinsics, device), "ground truth")
     if rec_mesh is None:
-        right = _label(np.full_like(left, 235), "no mesh")
+        right = label_image(np.full_like(left, 235), "no mesh")
     else:
-        right = _label(_render_mesh(rec_mesh, pose, intrinsics, device), "reconstruction")
+        right = label_image(_render_mesh(rec_mesh, pose, intrinsics, device), "reconstruction")
     return np.concatenate([left, right], axis=1)
 
 
@@ -226,21 +204,11 @@ def render_scene_views(scene, records: Sequence[dict], meshes: Sequence[Any], de
     pose = look_at(target + distance * direction / np.linalg.norm(direction), target)
     truth = [RenderObject(o.mesh, o.T_world_object, o.instance_id, o.category) for o in scene.objects]
     mapped = [RenderObject(m, None, k + 1, "") for k, m in enumerate(meshes) if m is not None]
-    left = _to_uint8(RaycastRenderer(truth + list(scene.background), device=device).render(intrinsics, pose).rgb[0])
-    right = _to_uint8(RaycastRenderer(mapped + list(scene.background), device=device).render(intrinsics, pose).rgb[0])
+    left = to_uint8(RaycastRenderer(truth + list(scene.background), device=device).render(intrinsics, pose).rgb[0])
+    right = to_uint8(RaycastRenderer(mapped + list(scene.background), device=device).render(intrinsics, pose).rgb[0])
     for r in records:
         right = _box_edges_image(right, intrinsics, pose, np.asarray(r["T_world_object"]), r["size"], (0, 170, 0), f"{r['id']} {r['category']}")
-    return np.concatenate([_label(left, "ground truth"), _label(right, "reconstruction")], axis=1)
-
-
-def _write_png(path: pathlib.Path, rgb: np.ndarray) -> bytes:
-    import cv2
-
-    ok, data = cv2.imencode(".png", rgb[..., ::-1])
-    if not ok:
-        raise OSError(f"cannot encode {path}")
-    path.write_bytes(data.tobytes())
-    return data.tobytes()
+    return np.concatenate([label_image(left, "ground truth"), label_image(right, "reconstruction")], axis=1)
 
 
 # --------------------------------------------------------------------------- report
@@ -511,9 +479,9 @@ def _run_stages(stage: pathlib.Path, out: pathlib.Path, device: str, seed: int, 
         t = truth_by_name[row["ground_truth"]]
         image = render_object_pair(t.surface, meshes[by_id[row["id"]]], t.T_world_object, t.size, device, config.image_px)
         name = f"images/object_{row['id']:03d}_{row['category']}.png"
-        _write_png(stage / name, image)
+        write_png(stage / name, image)
         object_images.append(name)
-    _write_png(stage / "images" / "scene.png", render_scene_views(scene, records, meshes, device))
+    write_png(stage / "images" / "scene.png", render_scene_views(scene, records, meshes, device))
     stages.done("report images")
 
     doc = dict(
