@@ -255,6 +255,30 @@ def hash_grid_forward(
 
 
 @wp.kernel
+def hash_grid_forward_feature_major(
+    points: wp.array2d(dtype=wp.vec3),
+    params: wp.array2d(dtype=Any),
+    levels: wp.array(dtype=HashLevel),
+    out: wp.array3d(dtype=wp.float32),
+    n_features: int,
+):
+    """hash_grid_forward writing feature-major, ``out[k, l * F + f, i]``
+    ((n_objects, n_levels * F, n_points), tiny-cuda-nn's column-major output):
+    the threads of a warp (consecutive points) store to consecutive
+    addresses, where the point-major layout strides them n_levels * F floats
+    apart."""
+    l, k, i = wp.tid()
+    level = levels[l]
+    valid, cell, frac = locate(level, points[k, i])
+    acc = params.dtype()
+    if valid:
+        for corner in range(8):
+            acc += corner_weight(frac, corner) * params[k, corner_entry(level, cell, corner)]
+    for f in range(n_features):
+        out[k, l * n_features + f, i] = acc[f]
+
+
+@wp.kernel
 def hash_grid_backward(
     points: wp.array2d(dtype=wp.vec3),
     grad_out: wp.array3d(dtype=Any),
@@ -347,6 +371,7 @@ def _declare_overloads() -> None:
         vec = feature_vector(f)
         grid_args = [wp.array2d(dtype=wp.vec3), wp.array2d(dtype=vec), wp.array(dtype=HashLevel)]
         wp.overload(hash_grid_forward, [*grid_args, wp.array3d(dtype=vec)])
+        wp.overload(hash_grid_forward_feature_major, [*grid_args, wp.array3d(dtype=wp.float32), int])
         backward_args = [wp.array2d(dtype=wp.vec3), wp.array3d(dtype=vec), wp.array(dtype=HashLevel), wp.array2d(dtype=vec)]
         wp.overload(hash_grid_backward, backward_args)
         if f in PAIRED_FEATURES:

@@ -454,3 +454,51 @@ def test_x_edges_form_entry_pairs_about_half_the_time():
     assert config.layout.dense[:3] == (True,) * 3 and not any(config.layout.dense[3:])
     # 4000 points: the binomial standard error of a rate of 1/2 is 0.008.
     assert torch.all((paired - 0.5).abs() < 0.05), paired
+
+
+# --- forward output layout ----------------------------------------------------
+
+
+@pytest.fixture
+def feature_major():
+    from prenom_warp.ops.hash_encoding import set_forward_layout
+
+    previous = set_forward_layout("feature_major")
+    yield
+    set_forward_layout(previous)
+
+
+@pytest.mark.parametrize("name", ["default", "boundary", "f8"])
+def test_feature_major_layout_matches_twin(device, name, feature_major):
+    """The feature-major forward gives the same features (as a transposed
+    view) and, through the same backward, the same gradients."""
+    config = CONFIGS[name]
+    points = _points(300, device)
+    params = _params(config, device)
+    cotangent = torch.randn(300, config.n_output_dims, generator=torch.Generator().manual_seed(2)).to(device)
+    (out, grad), (out_ref, grad_ref) = _both(points, params, config, cotangent)
+    assert out.shape == (300, config.n_output_dims) and out.stride() == (1, 300)
+    torch.testing.assert_close(out, out_ref, **FWD_TOL)
+    torch.testing.assert_close(grad, grad_ref, **BWD_TOL)
+    points_k, params_k, cotangent_k = _stacked(config, 2, device)
+    out_k = hash_grid_encode_batched(points_k, params_k, config)
+    (grad_k,) = torch.autograd.grad(out_k, params_k, cotangent_k)
+    out_ref = reference.hash_grid_encode_batched(points_k, params_k, config)
+    (grad_ref,) = torch.autograd.grad(out_ref, params_k, cotangent_k)
+    torch.testing.assert_close(out_k, out_ref, **FWD_TOL)
+    torch.testing.assert_close(grad_k, grad_ref, **BWD_TOL)
+
+
+def test_field_and_batched_trainer_run_on_the_feature_major_layout(feature_major):
+    """The MLPs read the transposed features directly (no contiguity demand)."""
+    from prenom_warp.field import NeRFArchitecture, ObjectField
+
+    field = ObjectField(NeRFArchitecture(n_levels=4, log2_hashmap_size=10), seed=0)
+    points = _points(64, "cpu")
+    rgb, sigma = field(points)
+    from prenom_warp.ops.hash_encoding import set_forward_layout
+
+    set_forward_layout("point_major")
+    rgb_ref, sigma_ref = field(points)
+    torch.testing.assert_close(rgb, rgb_ref, **FWD_TOL)
+    torch.testing.assert_close(sigma, sigma_ref, rtol=1e-5, atol=1e-6)

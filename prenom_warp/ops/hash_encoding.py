@@ -48,6 +48,8 @@ from ..errors import InputTypeError, InputValueError
 from ._common import check_tensor, launch, warp, warp_array
 
 __all__ = [
+    "FORWARD_LAYOUTS",
+    "set_forward_layout",
     "HashGridConfig",
     "HashGridLayout",
     "HashGridEncoding",
@@ -307,6 +309,45 @@ def _backward_kernel(config: HashGridConfig):
     return kernels.hash_grid_backward
 
 
+# Layout of the forward's output in memory (the op's result has the same
+# shape and values either way): "point_major" (n_objects, n_points, n_levels * F)
+# contiguous, or "feature_major" (n_objects, n_levels * F, n_points) returned
+# as its transposed view, tiny-cuda-nn's column-major layout, whose stores
+# coalesce; torch's matmul reads a transposed operand without a copy.
+FORWARD_LAYOUTS = ("point_major", "feature_major")
+_forward_layout = os.environ.get("PRENOM_HASH_LAYOUT", "point_major")
+
+
+def set_forward_layout(name: str) -> str:
+    """Select the forward output layout (one of FORWARD_LAYOUTS, default
+    "point_major", or the environment variable PRENOM_HASH_LAYOUT); returns the previous one."""
+    global _forward_layout
+    if name not in FORWARD_LAYOUTS:
+        raise InputValueError(f"forward layout: expected one of {FORWARD_LAYOUTS}, got {name!r}")
+    previous, _forward_layout = _forward_layout, name
+    return previous
+
+
+def _forward_feature_major(points, params, config) -> torch.Tensor:
+    """(n_objects, n_points, n_levels * F) features as the transposed view of a
+    (n_objects, n_levels * F, n_points) buffer."""
+    F = config.n_features_per_level
+    n_objects, n_points = points.shape[:2]
+    out = torch.empty(n_objects, config.n_output_dims, n_points, dtype=torch.float32, device=points.device)
+    if n_objects and n_points:
+        wp = warp()
+        inputs = [
+            warp_array(points, dtype=wp.vec3),
+            warp_array(params.view(n_objects, -1, F), dtype=_kernels().feature_vector(F)),
+            _level_table(config, points.device),
+            warp_array(out),
+            F,
+        ]
+        launch(_kernels().hash_grid_forward_feature_major, dim=(config.n_levels, n_objects, n_points),
+               inputs=inputs, device=points.device)  # fmt: skip
+    return out.transpose(1, 2)
+
+
 def _launch_pass(kernel, points, source, target, config) -> None:
     """One (n_levels, n_objects, n_points) launch of ``kernel(points, source, levels, target)``.
 
@@ -336,10 +377,12 @@ class _HashGridEncode(torch.autograd.Function):
     def forward(ctx, points, params, config):
         F = config.n_features_per_level
         n_objects, n_points = points.shape[:2]
-        out = torch.empty(n_objects, n_points, config.n_levels, F, dtype=torch.float32, device=points.device)
-        _launch_pass(_kernels().hash_grid_forward, points, params.view(n_objects, -1, F), out, config)
         ctx.save_for_backward(points)
         ctx.config = config
+        if _forward_layout == "feature_major":
+            return _forward_feature_major(points, params, config)
+        out = torch.empty(n_objects, n_points, config.n_levels, F, dtype=torch.float32, device=points.device)
+        _launch_pass(_kernels().hash_grid_forward, points, params.view(n_objects, -1, F), out, config)
         return out.view(n_objects, n_points, config.n_output_dims)
 
     @staticmethod
@@ -367,7 +410,8 @@ def hash_grid_encode(points: torch.Tensor, params: torch.Tensor, config: HashGri
 
     Returns:
         (n_points, n_levels * F) float32 features, level-major: feature f of
-        level l in column ``l * F + f``.
+        level l in column ``l * F + f``; in the "feature_major" forward layout
+        (set_forward_layout) a transposed, non-contiguous view.
     """
     check_hash_grid_inputs(points, params, config)
     return _HashGridEncode.apply(points[None], params[None], config)[0]
