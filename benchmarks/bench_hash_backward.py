@@ -10,6 +10,11 @@ Rows:
   bench_kernels.py case) and on ray-ordered points (32 consecutive samples
   along each ray, what training feeds the encoding: neighbouring threads hit
   the same coarse-level entries).
+- ``forward[<layout>] <points>``: the forward pass alone for each output
+  layout of prenom_warp.ops.hash_encoding.FORWARD_LAYOUTS ("point_major":
+  (n_points, n_levels * F) contiguous; "feature_major": tcnn's column-major
+  buffer, stores coalesced), then one MLP layer (64 neurons) reading it, so
+  a layout that only moves the cost into the matmul shows it.
 - ``batched K=<K>``: forward + backward of K objects in one launch against K
   single-object launches.
 
@@ -60,6 +65,24 @@ def bench_backward(device, rows, config, points, label: str, warmup: int, repeat
         _row(rows, f"backward[{variant}] {label}", points.shape[0], ms)
 
 
+def bench_forward(device, rows, config, points, label: str, warmup: int, repeats: int) -> None:
+    params = hash_ops.init_hash_grid_params(config, device=device)
+    weight = torch.randn(64, config.n_output_dims, device=device)
+    for layout in hash_ops.FORWARD_LAYOUTS:
+        previous = hash_ops.set_forward_layout(layout)
+        try:
+            with torch.no_grad():
+                ms = time_median_ms(lambda: hash_ops.hash_grid_encode(points, params, config), device, warmup, repeats)
+                ms_mlp = time_median_ms(
+                    lambda: torch.nn.functional.linear(hash_ops.hash_grid_encode(points, params, config), weight),
+                    device, warmup, repeats,
+                )  # fmt: skip
+        finally:
+            hash_ops.set_forward_layout(previous)
+        _row(rows, f"forward[{layout}] {label}", points.shape[0], ms)
+        _row(rows, f"forward[{layout}] + linear 32->64 {label}", points.shape[0], ms_mlp)
+
+
 def bench_batched(device, rows, config, n_objects: int, n_points: int, warmup: int, repeats: int, generator) -> None:
     points = torch.rand(n_objects, n_points, 3, generator=generator, device=device)
     params = torch.stack([hash_ops.init_hash_grid_params(config, device=device) for _ in range(n_objects)])
@@ -95,6 +118,7 @@ def bench_device(device: torch.device, args) -> dict:
     for n_rays, n_samples in sizes:
         for name, make in (("random", random_points), ("rays", ray_points)):
             points = make(n_rays, n_samples, device, g)
+            bench_forward(device, rows, config, points, f"{name} {n_rays}x{n_samples}", warmup, repeats)
             bench_backward(device, rows, config, points, f"{name} {n_rays}x{n_samples}", warmup, repeats)
     for n_objects in [2] if args.quick else [8]:
         bench_batched(device, rows, config, n_objects, sizes[0][0] * sizes[0][1], warmup, repeats, g)
