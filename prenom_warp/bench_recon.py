@@ -619,7 +619,7 @@ def table_iv_markdown(doc: dict) -> str:
         size = "-" if e["parameters_mb_fp32"] is None else f"{e['parameters_mb_fp32']:.2f}"
         body.append([row.label, check(row.architecture), check(row.meta_learning), check(row.probabilistic_sampling)]
                     + [_cell(e[k], d) for k, _, d in METRICS] + [change, size, str(e["n_objects"]), str(e["n_failed"])])
-    lines += _table(["row", "AO", "ML", "PS"] + metric_header + ["CD change", "params (MB, fp32)", "objects", "failed"], body,
+    lines += _table(["row", "AO", "ML", "PS"] + metric_header + ["CD change", "params (MB, fp32, mean per object)", "objects", "failed"], body,
                     ["---", "---", "---", "---"] + ["---:"] * (len(metric_header) + 4))
     lines += ["", "AO: architecture optimisation, ML: meta-learning, PS: probabilistic ray sampling (paper Table IV: "
               "28-33 % lower CD with all three).", "", "## CD (cm) per category (mean ± std over seeds)", ""]
