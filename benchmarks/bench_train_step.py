@@ -90,9 +90,10 @@ def _trainer(impl: str, views, state, args, sampling: str, device: torch.device)
     return ObjectTrainer(field, views, state, config)
 
 
-def _impls(device: torch.device) -> list[str]:
+def _impls(device: torch.device, only=None) -> list[str]:
     # The graph path exists on CUDA only (on the CPU it would be the eager one).
-    return list(_IMPLS) if device.type == "cuda" else ["warp_eager", "twin"]
+    names = list(_IMPLS) if device.type == "cuda" else ["warp_eager", "twin"]
+    return [n for n in names if only is None or n in only]
 
 
 def bench_device(device: torch.device, args) -> dict:
@@ -106,7 +107,7 @@ def bench_device(device: torch.device, args) -> dict:
     print(f"{'what':34s} {'warp ms':>10s} {'twin ms':>10s} {'speed-up':>9s} {'warp M items/s':>16s}", flush=True)
     for sampling in ("cdf", "uniform"):
         medians, loops = {}, {}
-        for impl in _impls(device):
+        for impl in _impls(device, args.impls):
             trainer = _trainer(impl, views, state, args, sampling, device)
             medians[impl] = time_median_ms(trainer.step, device, warmup, repeats)
             loop_repeats = max(3, repeats // _LOOP)
@@ -116,6 +117,8 @@ def bench_device(device: torch.device, args) -> dict:
                 medians["graph_failed"] = True
         rows.append(_row(f"train_step sampling={sampling}", f"{args.n_rays}x{args.n_samples}", n_items, "samples",
                          medians, loops))  # fmt: skip
+    if args.impls is not None:
+        return {"environment": environment(device), "warmup": warmup, "repeats": repeats, "rows": rows}
     medians = {}
     for impl in ("warp_eager", "twin"):
         field = ObjectField(NeRFArchitecture(), device=device, seed=0, use_reference=_IMPLS[impl][0])
@@ -132,19 +135,21 @@ def _row(what: str, size: str, n_items: int, unit: str, medians: dict, loops: di
         "n_items": n_items,
         "unit": unit,
         "warp_ms": warp_ms,
-        "warp_eager_ms": medians["warp_eager"],
+        "warp_eager_ms": medians.get("warp_eager"),
         "warp_graph_ms": medians.get("warp_graph"),
         "graph_failed": bool(medians.get("graph_failed", False)),
         "loop_ms": loops,
-        "twin_ms": medians["twin"],
+        "twin_ms": medians.get("twin"),
         "warp_items_per_s": n_items / (warp_ms * 1e-3),
-        "twin_items_per_s": n_items / (medians["twin"] * 1e-3),
-        "speedup": medians["twin"] / warp_ms,
+        "twin_items_per_s": n_items / (medians["twin"] * 1e-3) if "twin" in medians else None,
+        "speedup": medians["twin"] / warp_ms if "twin" in medians else None,
     }
+    twin, speedup = row["twin_ms"] or float("nan"), row["speedup"] or float("nan")
     print(
-        f"{what:34s} {row['warp_ms']:10.2f} {row['twin_ms']:10.2f} {row['speedup']:8.2f}x"
+        f"{what:34s} {row['warp_ms']:10.2f} {twin:10.2f} {speedup:8.2f}x"
         f" {row['warp_items_per_s'] / 1e6:16.2f}"
-        + (f"  eager {row['warp_eager_ms']:.3f}" if row["warp_graph_ms"] is not None else "")
+        + (f"  graph {row['warp_graph_ms']:.3f}" if row["warp_graph_ms"] is not None else "")
+        + (f"  eager {row['warp_eager_ms']:.3f}" if row["warp_eager_ms"] is not None else "")
         + (f"  loop/step {', '.join(f'{k} {v:.3f}' for k, v in loops.items())}" if loops else ""),
         flush=True,
     )
@@ -158,6 +163,8 @@ def main(argv=None) -> int:
     parser.add_argument("--warmup", type=int, default=None, help="untimed warm-up steps (default 5 on CUDA, 1 on CPU)")
     parser.add_argument("--n-rays", type=int, default=4096, help="rays per iteration (paper: 4096)")
     parser.add_argument("--n-samples", type=int, default=32, help="samples per ray, N_c = N_r (paper: 32)")
+    parser.add_argument("--impls", type=lambda v: v.split(","), default=None,
+                        help="comma-separated subset of warp_graph,warp_eager,twin (default: all; then no grid row)")
     parser.add_argument("--out", default="build/bench/train_step.json", help="output JSON file")
     args = parser.parse_args(argv)
 

@@ -8,7 +8,7 @@
 # survives between calls while the machine stays warm):
 #   tests   CUDA tests: kernel ops, fused step ops, graph step, batched trainer
 #   bench   profile of the step, train-step / hash / batched / kernel / task
-#           benchmarks, single-object reconstruction           (~6 min on an H100)
+#           benchmarks                                          (~6 min on an H100)
 #   priors  the nine category priors, meta-learned in parallel  (LIMIT seconds, default 420)
 #   apps    Dask 1 vs 2 workers, room mapping, demo, eval of the priors,
 #           architecture searches, bench-recon tables            (~9 min)
@@ -38,7 +38,7 @@ stamp() { echo "[$(( $(date +%s) - t0 )) s] $*" | tee -a "$log"; }
 { nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader 2>/dev/null || echo "no GPU"; } | tee -a "$log"
 
 pack() {  # everything under $W into <= 15 MB parts: at most 8 files come back
-  tar czf "$WORK/$stage.tgz" -C "$W" . && split -b 15M -d "$WORK/$stage.tgz" "$OUT/$stage.tgz.part"
+  tar czf "$WORK/$stage.tgz" --exclude='checkpoint.safetensors' --exclude='*.ckpt' -C "$W" . && split -b 15M -d "$WORK/$stage.tgz" "$OUT/$stage.tgz.part"
   ls -la "$OUT" | tee -a "$log"
 }
 
@@ -54,35 +54,29 @@ bench)
   n=4096; [ "$DRY" = 1 ] && n=256
   q=""; [ "$DRY" = 1 ] && q="--repeats 2 --warmup 1"
   stamp "profile"
-  py benchmarks/profile_train_step.py --device "$dev" --n-rays $n --out "$W/profile_train_step.json" 2>&1 | tee -a "$log"
-  PRENOM_HASH_LAYOUT=feature_major py benchmarks/profile_train_step.py --device "$dev" --n-rays $n \
-    --out "$W/profile_train_step_feature_major.json" 2>&1 | tee -a "$log"
+  timeout 90 python3 benchmarks/profile_train_step.py --device "$dev" --n-rays $n --out "$W/profile_train_step.json" 2>&1 | tee -a "$log"
   stamp "train step"
   # shellcheck disable=SC2086
-  py benchmarks/bench_train_step.py --device "$dev" --n-rays $n $q --out "$W/train_step_$dev.json" 2>&1 | tee -a "$log"
+  timeout 150 python3 benchmarks/bench_train_step.py --device "$dev" --n-rays $n $q --out "$W/train_step_$dev.json" 2>&1 | tee -a "$log"
   # shellcheck disable=SC2086
-  PRENOM_HASH_LAYOUT=feature_major py benchmarks/bench_train_step.py --device "$dev" --n-rays $n $q \
-    --out "$W/train_step_${dev}_feature_major.json" 2>&1 | tee -a "$log"
+  PRENOM_HASH_LAYOUT=feature_major timeout 60 python3 benchmarks/bench_train_step.py --device "$dev" --n-rays $n $q \
+    --impls warp_graph,warp_eager --out "$W/train_step_${dev}_feature_major.json" 2>&1 | tee -a "$log"
   stamp "hash encoding variants"
   hq=""; [ "$DRY" = 1 ] && hq="--quick"
   # shellcheck disable=SC2086
-  py benchmarks/bench_hash_backward.py --device "$dev" $hq --out "$W/hash_backward_$dev.json" 2>&1 | tee -a "$log"
+  timeout 90 python3 benchmarks/bench_hash_backward.py --device "$dev" $hq --out "$W/hash_backward_$dev.json" 2>&1 | tee -a "$log"
   stamp "batched"
   bq=""; [ "$DRY" = 1 ] && bq="--quick"
   # shellcheck disable=SC2086
-  py benchmarks/bench_batched.py --device "$dev" $bq --out "$W/batched_$dev.json" 2>&1 | tee -a "$log"
+  timeout 120 python3 benchmarks/bench_batched.py --device "$dev" $bq --out "$W/batched_$dev.json" 2>&1 | tee -a "$log"
   stamp "kernels"
   kq=""; [ "$DRY" = 1 ] && kq="--quick"
   # shellcheck disable=SC2086
-  py benchmarks/bench_kernels.py --device "$dev" $kq --out "$W" 2>&1 | tee -a "$log"
+  timeout 120 python3 benchmarks/bench_kernels.py --device "$dev" $kq --out "$W" 2>&1 | tee -a "$log"
   stamp "tasks"
   tq="--tasks 5"; [ "$DRY" = 1 ] && tq="--tasks 1 --size 80 60 --views 4"
   # shellcheck disable=SC2086
-  py benchmarks/bench_tasks.py --device "$dev" $tq --out "$W/tasks_$dev.json" 2>&1 | tee -a "$log"
-  stamp "single-object reconstruction"
-  rq=""; [ "$DRY" = 1 ] && rq="--small"
-  # shellcheck disable=SC2086
-  py benchmarks/recon_single_object.py --device "$dev" $rq --out "$W/recon_single_object_$dev.json" 2>&1 | tee -a "$log"
+  timeout 60 python3 benchmarks/bench_tasks.py --device "$dev" $tq --out "$W/tasks_$dev.json" 2>&1 | tee -a "$log"
   stamp "done"
   pack
   ;;
