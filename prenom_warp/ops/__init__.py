@@ -5,15 +5,34 @@ Each op has a pure-torch twin of the same name and signature in
 """
 
 from .density_grid import density_grid_points, query_density_grid, yaw_sweep_scores
-from .hash_encoding import HashGridConfig, HashGridEncoding, hash_grid_encode, init_hash_grid_params
+from .hash_encoding import (
+    BACKWARD_VARIANTS,
+    FORWARD_LAYOUTS,
+    HashGridConfig,
+    HashGridEncoding,
+    hash_grid_encode,
+    hash_grid_encode_batched,
+    init_hash_grid_params,
+    set_backward_variant,
+    set_forward_layout,
+)
 from .sampling import cdf_samples, ray_box_intersect, stratified_samples
+from .training_batch import TrainingRays, render_loss, sample_training_rays
 from .volume_rendering import render_rays
 
 __all__ = [
     "HashGridConfig",
     "HashGridEncoding",
     "hash_grid_encode",
+    "hash_grid_encode_batched",
     "init_hash_grid_params",
+    "set_backward_variant",
+    "set_forward_layout",
+    "BACKWARD_VARIANTS",
+    "FORWARD_LAYOUTS",
+    "TrainingRays",
+    "sample_training_rays",
+    "render_loss",
     "render_rays",
     "ray_box_intersect",
     "stratified_samples",
