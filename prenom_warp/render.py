@@ -317,6 +317,8 @@ def _cpu_threads() -> int:
     """Threads for CPU ray casting: the cores this process may run on (PRENOM_RENDER_THREADS overrides)."""
     override = os.environ.get("PRENOM_RENDER_THREADS")
     if override:
+        if not override.strip().isdigit():
+            raise InputValueError(f"PRENOM_RENDER_THREADS: expected a positive integer, got {override!r}")
         return max(1, int(override))
     try:
         return max(1, len(os.sched_getaffinity(0)))
