@@ -76,7 +76,7 @@ bench)
   stamp "tasks"
   tq="--tasks 5"; [ "$DRY" = 1 ] && tq="--tasks 1 --size 80 60 --views 4"
   # shellcheck disable=SC2086
-  timeout 60 python3 benchmarks/bench_tasks.py --device "$dev" $tq --out "$W/tasks_$dev.json" 2>&1 | tee -a "$log"
+  timeout 120 python3 benchmarks/bench_tasks.py --device "$dev" $tq --out "$W/tasks_$dev.json" 2>&1 | tee -a "$log"
   stamp "done"
   pack
   ;;
@@ -91,13 +91,13 @@ priors)
   wait
   stamp "priors trained"
   for c in "$W"/logs/*.log; do echo "== $c"; tail -3 "$c"; done | tee -a "$log"
-  py - "$W/priors" "$W/contact_sheet.png" <<'PY' 2>&1 | tee -a "$log"
+  py - "$W/priors" "$W/contact_sheet.png" "$dev" <<'PY' 2>&1 | tee -a "$log"
 import pathlib, sys
 from prenom_warp.priors import contact_sheet, load_prior
 paths = sorted(pathlib.Path(sys.argv[1]).glob("*.safetensors"))
 priors = [load_prior(p) for p in paths]
 if priors:
-    contact_sheet(priors, sys.argv[2], device="cpu", title="prior meshes M_k")
+    contact_sheet(priors, sys.argv[2], device=sys.argv[3], title="prior meshes M_k")  # no CPU compiler on the GPU machine
 print(f"{len(priors)} priors: " + ", ".join(p.stem for p in paths))
 PY
   pack

@@ -250,7 +250,7 @@ class BatchedTrainer:
         if self._graph is None:
             try:
                 # ObjectTrainer's capture recipe; it only needs _eager_step,
-                # iteration, optimizer and device, which a batch has too.
+                # _finish_iteration, optimizer and device, which a batch has too.
                 self._graph_inputs = self._captured_inputs()
                 self._graph = _CapturedStep(self)
                 return self._graph.last_values  # the capture ran this iteration's step
@@ -266,11 +266,16 @@ class BatchedTrainer:
         device tensors (``loss``, ``colour``, ``depth``, ``density``,
         ``hit_fraction``), entry k what object k's ObjectTrainer.step returns."""
         values = self._graph_step() if self._use_graph() else self._eager_step()
+        self._finish_iteration()
+        return dict(zip(_LOSS_KEYS, values.unbind(1)))
+
+    def _finish_iteration(self) -> None:
+        """Advance the iteration and refresh the grids when due (also run by
+        _CapturedStep after each warm-up step)."""
         self.iteration += 1
         cfg = self.config
         if cfg.sampling == "cdf" and cfg.grid_refresh_every and self.iteration % cfg.grid_refresh_every == 0:
             self.refresh_density_grids()
-        return dict(zip(_LOSS_KEYS, values.unbind(1)))
 
     @torch.no_grad()
     def refresh_density_grids(self, chunk: int = 1 << 18) -> torch.Tensor:

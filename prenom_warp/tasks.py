@@ -178,9 +178,9 @@ class _Stages:
     def __exit__(self, *exc):
         if self.timings is not None:
             if not str(self.device).startswith("cpu"):
-                import warp as wp
+                from .ops._common import warp
 
-                wp.synchronize_device(self.device)
+                warp().synchronize_device(self.device)  # an initialised runtime (warp() inits it)
             self.timings[self._name] = self.timings.get(self._name, 0.0) + time.perf_counter() - self._t0
 
 

@@ -24,9 +24,13 @@ def _run(cuda_graph: bool, sampling: str, steps: int):
     config = TrainerConfig(n_rays=512, sampling=sampling, seed=9, grid_resolution=16, grid_refresh_every=10,
                            cuda_graph=cuda_graph)  # fmt: skip
     trainer = ObjectTrainer(field, make_views(6), object_state(), config)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # a failed capture warns: make it fail the test
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         losses = [trainer.step() for _ in range(steps)]
+    # A failed capture warns and falls back to eager steps: make that fail the
+    # test (other warnings, e.g. torch's stream notes during warm-up, may pass).
+    failures = [str(w.message) for w in caught if "capture" in str(w.message)]
+    assert not failures, failures
     return trainer, torch.stack([torch.stack(list(l.values())) for l in losses]).cpu()
 
 
