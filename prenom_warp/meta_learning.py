@@ -250,15 +250,15 @@ class Reptile:
         target = self.config.meta_steps if meta_steps is None else int(meta_steps)
         bar = tqdm(total=target, initial=min(self.step, target), desc=desc, unit="meta-step", disable=not progress, dynamic_ncols=True)
         running = None
-        start = time.perf_counter()
+        started = time.perf_counter()
         try:
-            while self.step < target and (time_limit is None or time.perf_counter() - start < time_limit):
+            while self.step < target and (time_limit is None or time.perf_counter() - started < time_limit):
                 record = self.meta_step()
                 loss = record.get("loss_end")
                 if loss is not None:
                     running = loss if running is None else 0.8 * running + 0.2 * loss
-                    start = record.get("loss_start")
-                    bar.set_postfix(task_loss=f"{running:.4g}", start="-" if start is None else f"{start:.4g}",
+                    loss_start = record.get("loss_start")
+                    bar.set_postfix(task_loss=f"{running:.4g}", start="-" if loss_start is None else f"{loss_start:.4g}",
                                     beta=f"{record['beta']:.3g}")
                 bar.update(1)
                 if callback is not None:

@@ -112,6 +112,26 @@ def test_time_limit_stops_between_meta_steps(tmp_path):
     assert reptile.step == 2 and load_checkpoint(tmp_path / "c.safetensors")[1]["step"] == 2
 
 
+def test_time_limit_is_measured_from_the_run_start_with_loss_records(monkeypatch):
+    """A task trainer that reports losses must not disturb the time limit
+    (a record's loss_start once overwrote the run's start time, so the limit
+    was measured from the clock's origin instead: runs stopped early on
+    machines up for longer than the limit). The clock is faked to read 1e6 s
+    and up, 1 s per reading, so the check does not depend on the uptime."""
+    import itertools
+
+    import prenom_warp.meta_learning as meta_learning
+
+    clock = itertools.count(1_000_000.0, 1.0)
+    monkeypatch.setattr(meta_learning.time, "perf_counter", lambda: next(clock))
+    tasks = QuadraticTasks()
+    reptile = Reptile(THETA0, tasks, ReptileConfig(meta_steps=6))
+    probe = tasks(THETA0, 0, np.random.default_rng(0))[1]
+    assert probe.get("loss_start") is not None and probe.get("loss_end") is not None
+    reptile.run(time_limit=3600.0)
+    assert reptile.step == 6
+
+
 def test_non_finite_inner_result_is_skipped():
     def diverging(theta, step, rng):
         return torch.full_like(theta, float("nan")), {"loss_end": float("nan")}
