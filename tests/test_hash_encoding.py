@@ -468,6 +468,28 @@ def feature_major():
     set_forward_layout(previous)
 
 
+@pytest.fixture
+def point_major():
+    from prenom_warp.ops.hash_encoding import set_forward_layout
+
+    previous = set_forward_layout("point_major")
+    yield
+    set_forward_layout(previous)
+
+
+@pytest.mark.parametrize("name", ["default", "boundary"])
+def test_point_major_layout_matches_twin(device, name, point_major):
+    """The contiguous (n_points, n_levels * F) layout, selectable for callers that need it."""
+    config = CONFIGS[name]
+    points = _points(300, device)
+    params = _params(config, device)
+    cotangent = torch.randn(300, config.n_output_dims, generator=torch.Generator().manual_seed(2)).to(device)
+    (out, grad), (out_ref, grad_ref) = _both(points, params, config, cotangent)
+    assert out.is_contiguous()
+    torch.testing.assert_close(out, out_ref, **FWD_TOL)
+    torch.testing.assert_close(grad, grad_ref, **BWD_TOL)
+
+
 @pytest.mark.parametrize("name", ["default", "boundary", "f8"])
 def test_feature_major_layout_matches_twin(device, name, feature_major):
     """The feature-major forward gives the same features (as a transposed

@@ -315,12 +315,15 @@ def _backward_kernel(config: HashGridConfig):
 # as its transposed view, tiny-cuda-nn's column-major layout, whose stores
 # coalesce; torch's matmul reads a transposed operand without a copy.
 FORWARD_LAYOUTS = ("point_major", "feature_major")
-_forward_layout = os.environ.get("PRENOM_HASH_LAYOUT", "point_major")
+# Default "feature_major": on an H100 (results/gpu/94d7257) it encodes 2.1x
+# faster at 65536 x 32 points (1.37-1.41 vs 0.66 G points/s) and 1.1-1.2x at
+# 4096 x 32, and a full training step is 4-5 % faster; on the CPU both are equal.
+_forward_layout = os.environ.get("PRENOM_HASH_LAYOUT", "feature_major")
 
 
 def set_forward_layout(name: str) -> str:
     """Select the forward output layout (one of FORWARD_LAYOUTS, default
-    "point_major", or the environment variable PRENOM_HASH_LAYOUT); returns the previous one."""
+    "feature_major", or the environment variable PRENOM_HASH_LAYOUT); returns the previous one."""
     global _forward_layout
     if name not in FORWARD_LAYOUTS:
         raise InputValueError(f"forward layout: expected one of {FORWARD_LAYOUTS}, got {name!r}")
