@@ -236,6 +236,19 @@ def atomic_add_aggregated(target: wp.array2d(dtype=Any), k: int, i: int, value: 
     ...
 
 
+@wp.func
+def interpolate(level: HashLevel, params: wp.array2d(dtype=Any), k: int, x: wp.vec3):
+    """Trilinear interpolation of object k's table entries of ``level`` at x:
+    sum over the cell's 8 corners of w * params[k, entry]; zero where x is out
+    of the level's range."""
+    valid, cell, frac = locate(level, x)
+    acc = params.dtype()
+    if valid:
+        for corner in range(8):
+            acc += corner_weight(frac, corner) * params[k, corner_entry(level, cell, corner)]
+    return acc
+
+
 @wp.kernel
 def hash_grid_forward(
     points: wp.array2d(dtype=wp.vec3),
@@ -245,13 +258,7 @@ def hash_grid_forward(
 ):
     """out[k, i, l] = sum_corners w * params[k, entry]; zero where the point is out of range."""
     l, k, i = wp.tid()
-    level = levels[l]
-    valid, cell, frac = locate(level, points[k, i])
-    acc = params.dtype()
-    if valid:
-        for corner in range(8):
-            acc += corner_weight(frac, corner) * params[k, corner_entry(level, cell, corner)]
-    out[k, i, l] = acc
+    out[k, i, l] = interpolate(levels[l], params, k, points[k, i])
 
 
 @wp.kernel
@@ -268,12 +275,7 @@ def hash_grid_forward_feature_major(
     addresses, where the point-major layout strides them n_levels * F floats
     apart."""
     l, k, i = wp.tid()
-    level = levels[l]
-    valid, cell, frac = locate(level, points[k, i])
-    acc = params.dtype()
-    if valid:
-        for corner in range(8):
-            acc += corner_weight(frac, corner) * params[k, corner_entry(level, cell, corner)]
+    acc = interpolate(levels[l], params, k, points[k, i])
     for f in range(n_features):
         out[k, l * n_features + f, i] = acc[f]
 

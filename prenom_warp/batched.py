@@ -28,7 +28,6 @@ batched matmuls.
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from typing import Optional, Sequence
 
 import torch
@@ -37,7 +36,7 @@ from .errors import InputTypeError, InputValueError
 from .field import MAX_LOG_DENSITY, ObjectField
 from .ops.hash_encoding import HashGridConfig
 from .rays import ObjectState
-from .trainer import ObjectTrainer, TrainerConfig, TrainingView, _CapturedStep, _cuda_graphs_enabled, training_ops
+from .trainer import ObjectTrainer, TrainerConfig, TrainingView, _CapturedStep, graph_step, graphs_usable, training_ops
 
 __all__ = ["StackedFields", "BatchedTrainer", "batch_by_architecture"]
 
@@ -229,13 +228,7 @@ class BatchedTrainer:
         return torch.cat([losses.detach(), hit_fraction[:, None]], dim=1)
 
     def _use_graph(self) -> bool:
-        return (
-            self.device.type == "cuda"
-            and self.config.cuda_graph
-            and not self._graph_failed
-            and not self.fields.use_reference
-            and _cuda_graphs_enabled()
-        )
+        return graphs_usable(self.device, self.config, self._graph_failed, self.fields.use_reference)
 
     def _captured_inputs(self) -> tuple:
         """The identity of every tensor a captured step reads by address
@@ -248,18 +241,10 @@ class BatchedTrainer:
         if self._graph is not None and self._graph_inputs != self._captured_inputs():
             self._graph = None  # new pools or maps: capture again
         if self._graph is None:
-            try:
-                # ObjectTrainer's capture recipe; it only needs _eager_step,
-                # _finish_iteration, optimizer and device, which a batch has too.
-                self._graph_inputs = self._captured_inputs()
-                self._graph = _CapturedStep(self)
-                return self._graph.last_values  # the capture ran this iteration's step
-            except Exception as error:  # capture is an optimisation: fall back, never fail
-                self._graph, self._graph_failed = None, True
-                warnings.warn(f"CUDA graph capture of the batched step failed ({error}); running eagerly")
-                torch.cuda.synchronize(self.device)
-                return self._eager_step()
-        return self._graph.replay()
+            self._graph_inputs = self._captured_inputs()
+        # ObjectTrainer's capture recipe; it only needs _eager_step,
+        # _finish_iteration, optimizer and device, which a batch has too.
+        return graph_step(self, "batched step")
 
     def step(self) -> dict:
         """One iteration of every object; returns the losses as detached (K,)

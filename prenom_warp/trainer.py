@@ -426,13 +426,7 @@ class ObjectTrainer:
         return torch.cat([losses.detach(), rays.n_hit / n])
 
     def _use_graph(self) -> bool:
-        return (
-            self.device.type == "cuda"
-            and self.config.cuda_graph
-            and not self._graph_failed
-            and not self.field.use_reference
-            and _cuda_graphs_enabled()
-        )
+        return graphs_usable(self.device, self.config, self._graph_failed, self.field.use_reference)
 
     def step(self) -> dict:
         """One training iteration; returns the losses as detached 0-d device tensors
@@ -461,16 +455,7 @@ class ObjectTrainer:
             self.refresh_density_grid()
 
     def _graph_step(self) -> torch.Tensor:
-        if self._graph is None:
-            try:
-                self._graph = _CapturedStep(self)
-                return self._graph.last_values  # the capture ran this iteration's step
-            except Exception as error:  # capture is an optimisation: fall back, never fail
-                self._graph, self._graph_failed = None, True
-                warnings.warn(f"CUDA graph capture of the training step failed ({error}); running eagerly")
-                torch.cuda.synchronize(self.device)
-                return self._eager_step()
-        return self._graph.replay()
+        return graph_step(self, "training step")
 
     def _field_grid(self) -> torch.Tensor:
         from .mesh import field_density_grid
@@ -516,6 +501,32 @@ class ObjectTrainer:
         result = {k: float(v) for k, v in last.items()}
         result.update(iterations=done, seconds=time.perf_counter() - start)
         return result
+
+
+def graphs_usable(device: torch.device, config: TrainerConfig, failed: bool, use_reference: bool) -> bool:
+    """Whether a step on ``device`` runs as a CUDA graph: CUDA, config.cuda_graph,
+    no earlier failed capture, Warp ops (not the twins), PRENOM_CUDA_GRAPH not 0."""
+    return device.type == "cuda" and config.cuda_graph and not failed and not use_reference and _cuda_graphs_enabled()
+
+
+def graph_step(owner, what: str) -> torch.Tensor:
+    """Replay ``owner``'s captured step, capturing it first (a real step).
+
+    ``owner`` (an ObjectTrainer or a BatchedTrainer) has ``_graph``,
+    ``_graph_failed``, ``device`` and what :class:`_CapturedStep` needs. A
+    failed capture is an optimisation lost, not an error: it warns, marks the
+    owner so it does not try again, and runs the step eagerly.
+    """
+    if owner._graph is None:
+        try:
+            owner._graph = _CapturedStep(owner)
+            return owner._graph.last_values  # the capture ran this iteration's step
+        except Exception as error:
+            owner._graph, owner._graph_failed = None, True
+            warnings.warn(f"CUDA graph capture of the {what} failed ({error}); running eagerly")
+            torch.cuda.synchronize(owner.device)
+            return owner._eager_step()
+    return owner._graph.replay()
 
 
 class _CapturedStep:
