@@ -204,11 +204,25 @@ def render_scene_views(scene, records: Sequence[dict], meshes: Sequence[Any], de
     pose = look_at(target + distance * direction / np.linalg.norm(direction), target)
     truth = [RenderObject(o.mesh, o.T_world_object, o.instance_id, o.category) for o in scene.objects]
     mapped = [RenderObject(m, None, k + 1, "") for k, m in enumerate(meshes) if m is not None]
-    left = to_uint8(RaycastRenderer(truth + list(scene.background), device=device).render(intrinsics, pose).rgb[0])
-    right = to_uint8(RaycastRenderer(mapped + list(scene.background), device=device).render(intrinsics, pose).rgb[0])
+    # The overview camera may sit outside the room box (large objects push it
+    # back): the room's inward walls would then hide everything. Keep the
+    # table and drop background parts that enclose the objects (the room).
+    background = [b for b in scene.background if not _encloses(b, target)]
+    left = to_uint8(RaycastRenderer(truth + background, device=device).render(intrinsics, pose).rgb[0])
+    right = to_uint8(RaycastRenderer(mapped + background, device=device).render(intrinsics, pose).rgb[0])
     for r in records:
         right = _box_edges_image(right, intrinsics, pose, np.asarray(r["T_world_object"]), r["size"], (0, 170, 0), f"{r['id']} {r['category']}")
     return np.concatenate([label_image(left, "ground truth"), label_image(right, "reconstruction")], axis=1)
+
+
+def _encloses(part, point) -> bool:
+    """Whether a background RenderObject's bounding box contains ``point`` (world)."""
+    lo, hi = np.asarray(part.mesh.bounds)
+    if part.T_world_object is not None:
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        corners = corners @ np.asarray(part.T_world_object)[:3, :3].T + np.asarray(part.T_world_object)[:3, 3]
+        lo, hi = corners.min(axis=0), corners.max(axis=0)
+    return bool(np.all(point >= lo) and np.all(point <= hi))
 
 
 # --------------------------------------------------------------------------- report
