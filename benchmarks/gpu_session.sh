@@ -14,7 +14,8 @@
 #           architecture searches, bench-recon tables            (~9 min)
 # Expects warp-lang, trimesh, pymoo, dask from /tmp/site (benchmarks/
 # stage_warp_cuda.sh prints the two staging calls) and, for "apps", the Cube
-# Diorama room in $ROOM (default /tmp/room: carry a copy in the priors call).
+# Diorama room in $ROOM (default /tmp/room: carry a copy in the priors call;
+# benchmarks/stage_room.sh makes one small enough to travel beside the tree).
 # DRY=1 runs every stage on the CPU at toy sizes (a check before GPU time).
 # The device copy has no .git: PRENOM_COMMIT names the commit in the JSON.
 set -uo pipefail
