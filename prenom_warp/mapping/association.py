@@ -298,10 +298,17 @@ def farthest_point_sample(points: np.ndarray, n: int) -> np.ndarray:
         return points
     chosen = np.empty(n, dtype=np.int64)
     chosen[0] = 0
-    distance = np.linalg.norm(points - points[0], axis=1)
+    # Squared distances (same order, no sqrt) summed per axis: np.linalg.norm
+    # over (N, 3) rows is several times slower and this loop runs n times.
+    x, y, z = (np.ascontiguousarray(points[:, a], dtype=np.float64) for a in range(3))
+
+    def squared_distance(k: int) -> np.ndarray:
+        return (x - x[k]) ** 2 + (y - y[k]) ** 2 + (z - z[k]) ** 2
+
+    distance = squared_distance(0)
     for i in range(1, n):
         chosen[i] = int(np.argmax(distance))
-        distance = np.minimum(distance, np.linalg.norm(points - points[chosen[i]], axis=1))
+        np.minimum(distance, squared_distance(chosen[i]), out=distance)
     return points[chosen]
 
 
