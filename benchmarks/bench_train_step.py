@@ -36,22 +36,12 @@ from prenom_warp.field import NeRFArchitecture, ObjectField  # noqa: E402
 from prenom_warp.frames import CameraIntrinsics  # noqa: E402
 from prenom_warp.mesh import field_density_grid  # noqa: E402
 from prenom_warp.rays import ObjectState  # noqa: E402
+from prenom_warp.render import look_at  # noqa: E402
 from prenom_warp.trainer import ObjectTrainer, TrainerConfig, TrainingView  # noqa: E402
 
 # name -> (field.use_reference, TrainerConfig.cuda_graph)
 _IMPLS = {"warp_graph": (False, True), "warp_eager": (False, False), "twin": (True, False)}
 _LOOP = 20
-
-
-def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Camera-to-world pose, OpenCV axes (z forward, y down), world +z up."""
-    z = (target - eye) / np.linalg.norm(target - eye)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    T[:3, 3] = eye
-    return T
 
 
 def sphere_views(n_views: int = 8, width: int = 160, height: int = 120, radius: float = 0.1) -> list[TrainingView]:
@@ -63,7 +53,7 @@ def sphere_views(n_views: int = 8, width: int = 160, height: int = 120, radius: 
     for i in range(n_views):
         angle = 2 * np.pi * i / n_views
         eye = 0.4 * np.array([np.cos(angle), np.sin(angle), 0.4])
-        T = _look_at(eye, np.zeros(3))
+        T = look_at(eye, np.zeros(3))
         dirs = dirs_cam @ T[:3, :3].T
         b = dirs @ eye
         a = np.einsum("ij,ij->i", dirs, dirs)

@@ -216,13 +216,13 @@ def render_scene_views(scene, records: Sequence[dict], meshes: Sequence[Any], de
 
 
 def _encloses(part, point) -> bool:
-    """Whether a background RenderObject's bounding box contains ``point`` (world)."""
-    lo, hi = np.asarray(part.mesh.bounds)
+    """Whether a background RenderObject's world bounding box contains ``point``."""
+    import trimesh
+
+    corners = trimesh.bounds.corners(part.mesh.bounds)
     if part.T_world_object is not None:
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        corners = corners @ np.asarray(part.T_world_object)[:3, :3].T + np.asarray(part.T_world_object)[:3, 3]
-        lo, hi = corners.min(axis=0), corners.max(axis=0)
-    return bool(np.all(point >= lo) and np.all(point <= hi))
+        corners = trimesh.transform_points(corners, np.asarray(part.T_world_object))
+    return bool(np.all(point >= corners.min(axis=0)) and np.all(point <= corners.max(axis=0)))
 
 
 # --------------------------------------------------------------------------- report

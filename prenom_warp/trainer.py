@@ -399,8 +399,11 @@ class ObjectTrainer:
         streams of (config.seed, iteration), so a run is reproducible and a
         resumed one continues the same streams. Does not advance the iteration.
         """
+        return self._sample_rays(training_ops(self.field.use_reference))
+
+    def _sample_rays(self, ops):
         cfg, pool = self.config, self.pool
-        return training_ops(self.field.use_reference).sample_training_rays(
+        return ops.sample_training_rays(
             pool.uv, pool.rgb, pool.depth, pool.is_object, pool.offsets, pool.counts,
             self._ray_linear, self._ray_origin, self.density_grid if cfg.sampling == "cdf" else None,
             self._step_counter, cfg.n_rays, cfg.n_samples, cfg.n_coarse, cfg.seed, cfg.cdf_eps, check_values=False,
@@ -412,10 +415,11 @@ class ObjectTrainer:
         Returns (5,) float32 [loss, colour, depth, density, hit_fraction].
         """
         cfg = self.config
-        rays = self.sample_rays()
+        ops = training_ops(self.field.use_reference)
+        rays = self._sample_rays(ops)
         rgb, sigma = self.field(rays.points.view(-1, 3))
         n, s = cfg.n_rays, cfg.n_samples
-        losses = training_ops(self.field.use_reference).render_loss(
+        losses = ops.render_loss(
             rays.t, rays.delta, sigma.view(n, s), rgb.view(n, s, 3), rays.background, rays.rgb, rays.depth,
             rays.is_object, rays.hit, rays.n_hit, self.lambda_depth, self.lambda_density,
         )  # fmt: skip

@@ -47,17 +47,10 @@ def box_pose(yaw: float = BOX_YAW) -> np.ndarray:
 
 
 def look_at(eye, target=(0.05, -0.03, 0.05)) -> np.ndarray:
-    """Camera-to-world, OpenCV axes (z forward, y down), world +z up."""
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], axis=1)
-    T[:3, 3] = eye
-    return T
+    """Camera-to-world, OpenCV axes (z forward, y down), world +z up, at the box by default."""
+    from prenom_warp.render import look_at as render_look_at
+
+    return render_look_at(eye, target)
 
 
 CAMERA_EYES = [(0.55, -0.35, 0.45), (0.45, 0.40, 0.40), (-0.40, 0.35, 0.50), (-0.30, -0.50, 0.35)]

@@ -13,6 +13,7 @@ from prenom_warp.errors import InputValueError
 from prenom_warp.field import NeRFArchitecture, ObjectField
 from prenom_warp.frames import CameraIntrinsics
 from prenom_warp.rays import ObjectState
+from prenom_warp.render import look_at
 from prenom_warp.trainer import ObjectTrainer, TrainerConfig, TrainingView
 
 # A small network and batch: the equivalence does not depend on the sizes.
@@ -26,17 +27,6 @@ CONFIG = TrainerConfig(n_rays=96, n_samples=8, n_coarse=8, grid_resolution=8, gr
 LOSS_TOL = dict(rtol=2e-5, atol=1e-7)
 
 
-def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Camera-to-world pose, OpenCV axes, world +z up."""
-    z = (target - eye) / np.linalg.norm(target - eye)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    T[:3, 3] = eye
-    return T
-
-
 def _sphere_views(centre: np.ndarray, radius: float, n_views: int = 3, width: int = 32, height: int = 24) -> list:
     """RGB-D views of a coloured sphere (analytic ray casting), object id 1."""
     K = CameraIntrinsics(fx=30.0, fy=30.0, cx=(width - 1) / 2, cy=(height - 1) / 2, width=width, height=height)
@@ -46,7 +36,7 @@ def _sphere_views(centre: np.ndarray, radius: float, n_views: int = 3, width: in
     for i in range(n_views):
         angle = 2 * np.pi * i / n_views
         eye = centre + 4 * radius * np.array([np.cos(angle), np.sin(angle), 0.5])
-        T = _look_at(eye, centre)
+        T = look_at(eye, centre)
         dirs = dirs_cam @ T[:3, :3].T
         oc = eye - centre
         b, a = dirs @ oc, np.einsum("ij,ij->i", dirs, dirs)

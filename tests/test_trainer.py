@@ -16,6 +16,7 @@ from prenom_warp.field import NeRFArchitecture, ObjectField
 from prenom_warp.frames import CameraIntrinsics
 from prenom_warp.mesh import extract_mesh
 from prenom_warp.rays import ObjectState, pixel_rays
+from prenom_warp.render import look_at
 from prenom_warp.trainer import ObjectTrainer, TrainerConfig, TrainingView, build_pixel_pool
 
 # ---- the analytic scene -------------------------------------------------------
@@ -43,19 +44,6 @@ def object_state() -> ObjectState:
     T[:3, :3] = _rot_z(YAW)
     T[:3, 3] = CENTRE
     return ObjectState(T, SIZE)
-
-
-def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Camera-to-world pose (OpenCV axes: z forward, y down) at ``eye`` looking at ``target``."""
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.array([0.0, 0.0, 1.0]))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], axis=1)
-    T[:3, 3] = eye
-    return T
 
 
 def _hit_sphere(origin, dirs, centre, radius):

@@ -9,6 +9,7 @@ import torch
 from prenom_warp.errors import InputTypeError, InputValueError
 from prenom_warp.ops import training_batch as op
 from prenom_warp.reference import training_batch as twin
+from prenom_warp.render import look_at
 
 # Ray directions come from a mat33 product in both, in the same order, but
 # torch's CPU and CUDA kernels may still differ from Warp's by an ulp or two;
@@ -21,17 +22,6 @@ LOSS_TOL = dict(rtol=1e-5, atol=1e-7)
 GRAD_TOL = dict(rtol=1e-4, atol=1e-6)
 
 
-def _look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Camera-to-frame rotation of an OpenCV camera (z forward, y down) at centre looking at target."""
-    z = target - centre
-    z = z / np.linalg.norm(z)
-    up = np.array([0.0, 0.0, 1.0])
-    x = np.cross(z, up)
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    return np.stack([x, y, z], axis=1)
-
-
 def make_pool(device, n_views=3, width=24, height=20, seed=0):
     """A random pixel pool of views looking at the unit cube from ~2 units away."""
     rng = np.random.default_rng(seed)
@@ -40,7 +30,7 @@ def make_pool(device, n_views=3, width=24, height=20, seed=0):
     for v in range(n_views):
         angle = 2 * np.pi * v / n_views
         centre = np.array([0.5 + 2.0 * np.cos(angle), 0.5 + 2.0 * np.sin(angle), 1.2])
-        linears.append(_look_at(centre, np.array([0.5, 0.5, 0.5])) @ np.linalg.inv(K))
+        linears.append(look_at(centre, (0.5, 0.5, 0.5))[:3, :3] @ np.linalg.inv(K))
         origins.append(centre)
         counts.append(int(rng.integers(20, width * height)))
     n_pixels = sum(counts)

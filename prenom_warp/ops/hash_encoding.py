@@ -337,27 +337,19 @@ def _forward_feature_major(points, params, config) -> torch.Tensor:
     F = config.n_features_per_level
     n_objects, n_points = points.shape[:2]
     out = torch.empty(n_objects, config.n_output_dims, n_points, dtype=torch.float32, device=points.device)
-    if n_objects and n_points:
-        wp = warp()
-        inputs = [
-            warp_array(points, dtype=wp.vec3),
-            warp_array(params.view(n_objects, -1, F), dtype=_kernels().feature_vector(F)),
-            _level_table(config, points.device),
-            warp_array(out),
-            F,
-        ]
-        launch(_kernels().hash_grid_forward_feature_major, dim=(config.n_levels, n_objects, n_points),
-               inputs=inputs, device=points.device)  # fmt: skip
+    _launch_pass(_kernels().hash_grid_forward_feature_major, points, params.view(n_objects, -1, F), out, config,
+                 target_is_vector=False, extra=(F,))  # fmt: skip
     return out.transpose(1, 2)
 
 
-def _launch_pass(kernel, points, source, target, config) -> None:
-    """One (n_levels, n_objects, n_points) launch of ``kernel(points, source, levels, target)``.
+def _launch_pass(kernel, points, source, target, config, target_is_vector: bool = True, extra: tuple = ()) -> None:
+    """One (n_levels, n_objects, n_points) launch of ``kernel(points, source, levels, target, *extra)``.
 
     ``points`` is (n_objects, n_points, 3); ``source`` and ``target`` are
     float32 tensors whose last dim is F, viewed as arrays of vector(F): the
     tables (n_objects, n_entries_total, F) or the features (n_objects,
-    n_points, n_levels, F).
+    n_points, n_levels, F); ``target_is_vector=False`` passes ``target`` as
+    plain floats (the feature-major output).
     """
     n_objects, n_points = points.shape[:2]
     if n_objects == 0 or n_points == 0:
@@ -368,7 +360,8 @@ def _launch_pass(kernel, points, source, target, config) -> None:
         warp_array(points, dtype=wp.vec3),
         warp_array(source, dtype=vec),
         _level_table(config, points.device),
-        warp_array(target, dtype=vec),
+        warp_array(target, dtype=vec if target_is_vector else None),
+        *extra,
     ]
     launch(kernel, dim=(config.n_levels, n_objects, n_points), inputs=inputs, device=points.device)
 

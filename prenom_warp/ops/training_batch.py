@@ -214,7 +214,6 @@ def _check_loss_inputs(t, delta, sigma, rgb, background, target_rgb, target_dept
     ):
         check_tensor(name, value, dtype=f32, shape=shape, sizes=sizes, device=device)
     check_tensor("hit", hit, dtype=torch.bool, shape=("n_rays",), sizes=sizes, device=device)
-    return device
 
 
 def render_loss(
@@ -252,10 +251,9 @@ def render_loss(
         (4,) float32 [loss, colour, depth, density] (LOSS_NAMES),
         differentiable with respect to sigma and rgb.
     """
-    device = _check_loss_inputs(t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit)
+    _check_loss_inputs(t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit)
     lambda_depth = _check_float("lambda_depth", lambda_depth, minimum=0.0)
     lambda_density = _check_float("lambda_density", lambda_density, minimum=0.0)
-    del device
     return _RenderLoss.apply(
         t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit, lambda_depth, lambda_density
     )
