@@ -37,6 +37,12 @@ def _trainer(device, args, cuda_graph: bool) -> ObjectTrainer:
 
 
 def _kernel_rows(profile, steps: int) -> list[dict]:
+    """Per-step rows of every event with device time; ``kernel`` marks the
+    device-side ones (kernels, memsets, copies). CPU ops such as autograd
+    nodes or ``_HashGridEncode`` carry their children's device time too, so
+    only kernel rows may be summed."""
+    from torch.autograd import DeviceType
+
     rows = []
     for event in profile.key_averages():
         device_us = getattr(event, "device_time_total", None)
@@ -45,7 +51,8 @@ def _kernel_rows(profile, steps: int) -> list[dict]:
         if device_us <= 0 or event.key.startswith("ProfilerStep"):
             continue
         rows.append({"name": event.key, "gpu_us_per_step": device_us / steps, "calls_per_step": event.count / steps,
-                     "cpu_us_per_step": event.cpu_time_total / steps})  # fmt: skip
+                     "cpu_us_per_step": event.cpu_time_total / steps,
+                     "kernel": getattr(event, "device_type", None) == DeviceType.CUDA})  # fmt: skip
     rows.sort(key=lambda r: -r["gpu_us_per_step"])
     return rows
 
@@ -86,7 +93,7 @@ def main(argv=None) -> int:
         synchronize(device)
         graph_ms = (time.perf_counter() - start) * 1e3 / args.steps
     rows = _kernel_rows(prof, args.steps)
-    kernels = [r for r in rows if not r["name"].startswith("aten::") and not r["name"].startswith("cuda")]
+    kernels = [r for r in rows if r["kernel"]]
     gpu_us = sum(r["gpu_us_per_step"] for r in kernels)
     launches = sum(r["calls_per_step"] for r in kernels)
     print(f"== {environment(device)['device_name']}: {args.n_rays}x32 step, {args.steps} profiled steps ==")
