@@ -151,6 +151,51 @@ def _markdown(results: list, summary: dict, env: dict, args) -> str:
     return "\n".join(lines)
 
 
+def _summary(results: list, missing: list, budgets: list, seconds: float) -> dict:
+    per_budget = {b: float(np.mean([r["cd_reduction"] for res in results for r in res["table"] if r["iterations"] == b]))
+                  for b in budgets}
+    summary = {
+        "categories": [r["category"] for r in results],
+        "missing": missing,
+        "mean_reduction_per_budget": per_budget,
+        "mean_reduction": float(np.mean(list(per_budget.values()))),
+        "claim": CLAIM,
+        "seconds": seconds,
+    }
+    summary["passes"] = summary["mean_reduction"] >= CLAIM
+    return summary
+
+
+def _write(results: list, missing: list, priors: list, env: dict, args, seconds: float) -> None:
+    summary = _summary(results, missing, args.budgets, seconds)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(str(out / "eval_priors.json"), {"environment": env, "arguments": vars(args), "summary": summary, "results": results})
+    (out / "eval_priors.md").write_text(_markdown(results, summary, env, args))
+    if priors:
+        contact_sheet(priors, out / "contact_sheet.png", device="cpu" if env.get("device", "cpu") == "cpu" else "cuda",
+                      title="prior meshes M_k")
+    print((out / "eval_priors.md").read_text())
+    print(f"wrote {out}/eval_priors.json, eval_priors.md{', contact_sheet.png' if priors else ''} ({seconds:.0f} s)")
+
+
+def merge(folders: list, out: str) -> int:
+    """One table from runs over disjoint category lists (e.g. run in parallel on one GPU)."""
+    runs = [__import__("json").loads((pathlib.Path(f) / "eval_priors.json").read_text()) for f in folders]
+    first = runs[0]
+    args = argparse.Namespace(**first["arguments"])
+    args.out, args.merged_from = out, [str(f) for f in folders]
+    for other in runs[1:]:
+        for key in ("preset", "budgets", "n_test_tasks", "mesh_resolution", "n_samples", "seed", "n_rays"):
+            if other["arguments"][key] != first["arguments"][key]:
+                raise SystemExit(f"--merge: the runs differ in {key}: {first['arguments'][key]!r} vs {other['arguments'][key]!r}")
+    results = [r for run in runs for r in run["results"]]
+    missing = [c for run in runs for c in run["summary"]["missing"]]
+    seconds = max(run["summary"]["seconds"] for run in runs)  # they ran side by side
+    _write(results, missing, [], first["environment"], args, seconds)
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -164,7 +209,10 @@ def main(argv=None) -> int:
     parser.add_argument("--n-samples", type=int, default=None, help="surface samples per mesh (default: paper 100k, cpu 20k)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="build/eval_priors")
+    parser.add_argument("--merge", nargs="+", metavar="DIR", help="only merge the eval_priors.json of these runs into --out")
     args = parser.parse_args(argv)
+    if args.merge:
+        return merge(args.merge, args.out)
     small = args.preset == "cpu"
     args.n_test_tasks = args.n_test_tasks if args.n_test_tasks is not None else (2 if small else None)
     args.mesh_resolution = args.mesh_resolution or (64 if small else 128)
@@ -187,24 +235,7 @@ def main(argv=None) -> int:
     if not results:
         print("no prior to evaluate")
         return 1
-    per_budget = {b: float(np.mean([r["cd_reduction"] for res in results for r in res["table"] if r["iterations"] == b]))
-                  for b in args.budgets}
-    summary = {
-        "categories": [r["category"] for r in results],
-        "missing": missing,
-        "mean_reduction_per_budget": per_budget,
-        "mean_reduction": float(np.mean(list(per_budget.values()))),
-        "claim": CLAIM,
-        "seconds": time.perf_counter() - start,
-    }
-    summary["passes"] = summary["mean_reduction"] >= CLAIM
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(str(out / "eval_priors.json"), {"environment": env, "arguments": vars(args), "summary": summary, "results": results})
-    (out / "eval_priors.md").write_text(_markdown(results, summary, env, args))
-    contact_sheet(priors, out / "contact_sheet.png", device="cpu" if device.type == "cpu" else "cuda", title="prior meshes M_k")
-    print((out / "eval_priors.md").read_text())
-    print(f"wrote {out}/eval_priors.json, eval_priors.md, contact_sheet.png ({summary['seconds']:.0f} s)")
+    _write(results, missing, priors, env, args, time.perf_counter() - start)
     return 0
 
 

@@ -10,8 +10,8 @@
 #   bench   profile of the step, train-step / hash / batched / kernel / task
 #           benchmarks                                          (~6 min on an H100)
 #   priors  the nine category priors, meta-learned in parallel  (LIMIT seconds, default 420)
-#   apps    Dask 1 vs 2 workers, room mapping, demo, eval of the priors,
-#           architecture searches, bench-recon tables            (~9 min)
+#   apps    room mapping, demo, eval of the new priors (and of the previously
+#           shipped mug and mouse ones), bench-recon tables      (~5 min)
 # Expects warp-lang, trimesh, pymoo, dask from /tmp/site (benchmarks/
 # stage_warp_cuda.sh prints the two staging calls) and, for "apps", the Cube
 # Diorama room in $ROOM (default /tmp/room: carry a copy in the priors call;
@@ -83,7 +83,9 @@ bench)
   ;;
 priors)
   LIMIT="${LIMIT:-420}"
-  extra=(); [ "$DRY" = 1 ] && { LIMIT=60; extra=(--preset cpu --meta-steps 2 --inner-steps 5); }
+  # mug and mouse: the architectures the searches chose (issue 6); the others the authors'.
+  CONFIG="${CONFIG:-benchmarks/configs/priors_searched.json}"
+  extra=(--config "$CONFIG"); [ "$DRY" = 1 ] && { LIMIT=60; extra+=(--preset cpu --meta-steps 2 --inner-steps 5); }
   mkdir -p "$W/priors" "$W/runs" "$W/logs"
   for c in display laptop chair mug ball keyboard mouse book plant; do
     prenom train-prior --category "$c" --device "$dev" --out "$W/priors" --work-dir "$W/runs" --time-limit "$LIMIT" \
@@ -105,21 +107,7 @@ PY
   ;;
 apps)
   PRIORS="$WORK/priors/priors"
-  sq=(--preset paper --config benchmarks/configs/search_gpu.json --population 8 --generations 3)
-  tq=(--preset paper --config benchmarks/configs/search_gpu.json --population 4 --generations 2)
-  if [ "$DRY" = 1 ]; then
-    sq=(--preset tiny --population 4 --generations 2); tq=(--preset tiny --population 2 --generations 2)
-  fi
-  # Issue 13 on one GPU: the same search on 1 and on 2 Dask workers, alone on the machine.
-  for w in 1 2; do
-    stamp "search mouse, $w worker(s)"
-    s=$(date +%s)
-    prenom search-arch --category mouse --device "$dev" --workers "$w" --quiet "${tq[@]}" --out "$W/dask_${w}w" \
-      > "$W/dask_${w}w.log" 2>&1
-    echo "{\"workers\": $w, \"wall_s\": $(( $(date +%s) - s ))}" > "$W/dask_${w}w_wall.json"
-    tail -2 "$W/dask_${w}w.log" | tee -a "$log"
-  done
-  # Timed runs, alone on the machine: the real room mapped, the demo.
+  # Timed runs, alone on the machine: the real room mapped (with the new priors, and without), the demo.
   mf=(); [ "$DRY" = 1 ] && mf=(--max-frames 6 --iterations 5 --frame-iterations 2 --rays 256)
   for p in priors none; do
     pr=(--priors "$PRIORS"); [ "$p" = none ] && pr=(--no-priors)
@@ -133,27 +121,36 @@ apps)
     tail -6 "$W/eval_room_$p.log" | tee -a "$log"
   done
   stamp "demo"
+  mkdir -p "$W/shipped_before" && cp prenom_warp/priors/data/*.safetensors "$W/shipped_before/" 2>/dev/null
   cp "$PRIORS"/*.safetensors prenom_warp/priors/data/ 2>/dev/null
   dq=(); [ "$DRY" = 1 ] && dq=(--small)
   s=$(date +%s%N)
   prenom demo --device "$dev" "${dq[@]}" --out "$W/demo" > "$W/demo.log" 2>&1
   echo "{\"wall_s\": $(( ($(date +%s%N) - s) / 1000000 )).0e-3}" > "$W/demo_wall.json"
   tail -25 "$W/demo.log" | tee -a "$log"
-  rm -f prenom_warp/priors/data/*.safetensors
-  # Untimed work in parallel: the searches, the prior evaluation, the tables.
-  stamp "searches, eval_priors, bench-recon"
-  for c in mug book; do
-    prenom search-arch --category "$c" --device "$dev" --workers 2 --quiet "${sq[@]}" --out "$W/search_$c" \
-      > "$W/search_$c.log" 2>&1 &
-  done
+  cp "$W"/shipped_before/*.safetensors prenom_warp/priors/data/ 2>/dev/null
+  rm -rf "$W/shipped_before"
+  # Untimed work side by side: the new priors in three groups, the previously shipped mug and
+  # mouse priors (authors' architectures) for the searched-vs-default comparison, bench-recon.
+  stamp "eval_priors, bench-recon"
   eq=(--n-test-tasks 3); [ "$DRY" = 1 ] && eq=(--preset cpu --n-test-tasks 1 --budgets 5 10)
-  py benchmarks/eval_priors.py --device "$dev" --priors "$PRIORS" "${eq[@]}" --out "$W/eval_priors" \
-    > "$W/eval_priors.log" 2>&1 &
-  br=(--scenes s0,s1 --seeds 3 --iterations 120 --frames 50 --width 320 --height 240 --eval-samples 50000)
+  groups=("display laptop chair" "mug ball keyboard" "mouse book plant"); [ "$DRY" = 1 ] && groups=("mug" "mouse")
+  k=0
+  for g in "${groups[@]}"; do
+    # shellcheck disable=SC2086
+    py benchmarks/eval_priors.py --device "$dev" --priors "$PRIORS" --categories $g "${eq[@]}" --out "$W/eval_priors_$k" \
+      > "$W/eval_priors_$k.log" 2>&1 &
+    k=$((k + 1))
+  done
+  py benchmarks/eval_priors.py --device "$dev" --priors prenom_warp/priors/data --categories mug mouse "${eq[@]}" \
+    --out "$W/eval_priors_authors_arch" > "$W/eval_priors_authors_arch.log" 2>&1 &
+  br=(--scenes s0,s1 --seeds 2 --iterations 200 --frames 50 --width 320 --height 240 --eval-samples 50000)
   [ "$DRY" = 1 ] && br=(--small)
   prenom bench-recon --device "$dev" --priors "$PRIORS" "${br[@]}" --out "$W/bench_recon" > "$W/bench_recon.log" 2>&1 &
   wait
-  for f in search_mug search_book eval_priors bench_recon; do echo "== $f"; tail -12 "$W/$f.log"; done | tee -a "$log"
+  py benchmarks/eval_priors.py --merge $(for j in $(seq 0 $((k - 1))); do echo "$W/eval_priors_$j"; done) --out "$W/eval_priors" \
+    > "$W/eval_priors.log" 2>&1
+  for f in eval_priors eval_priors_authors_arch bench_recon; do echo "== $f"; tail -14 "$W/$f.log"; done | tee -a "$log"
   stamp "done"
   pack
   ;;

@@ -18,7 +18,7 @@ from .errors import InputTypeError, InputValueError
 from .field import ObjectField
 from .rays import ObjectState, normalised_to_object, object_to_world
 
-__all__ = ["field_density_grid", "extract_mesh", "DEFAULT_MESH_THRESHOLD"]
+__all__ = ["field_density_grid", "fill_enclosed_cavities", "extract_mesh", "DEFAULT_MESH_THRESHOLD"]
 
 # Marching-cubes level on raw density (authors' code: about 2.0).
 DEFAULT_MESH_THRESHOLD = 2.0
@@ -64,6 +64,39 @@ def field_density_grid(field: ObjectField, resolution: int = 64, chunk: int = 1 
     return values.reshape(resolution, resolution, resolution).contiguous()
 
 
+def fill_enclosed_cavities(grid: np.ndarray, threshold: float) -> np.ndarray:
+    """``grid`` with every empty region that does not reach the grid's border raised above ``threshold``.
+
+    Training only sees an object from outside: nothing constrains the density
+    inside a closed surface, and a trained field often leaves pockets of low
+    density there, which marching cubes turns into inner surfaces that no
+    camera can see (a ball reconstructed at 1.7 mm Chamfer reads 20 mm with
+    them). Filling them leaves the visible, outer surface alone: an empty
+    region connected to the box's faces (a mug's inside, the space under a
+    chair) is outside and stays empty.
+
+    Args:
+        grid: (R, R, R) raw densities.
+        threshold: the iso-level; "empty" is ``grid <= threshold``.
+
+    Returns:
+        A float32 copy in which enclosed empty vertices hold ``grid.max()``.
+    """
+    from scipy.ndimage import binary_fill_holes
+
+    grid = np.asarray(grid, dtype=np.float32)
+    if grid.ndim != 3:
+        raise InputValueError(f"grid: expected (R, R, R), got shape {grid.shape}")
+    occupied = grid > threshold
+    # scipy floods the empty space from the border with 6-connectivity: a
+    # pocket that touches the outside only through a grid edge or corner
+    # counts as enclosed (such a one-voxel leak is below what the grid resolves).
+    enclosed = binary_fill_holes(occupied) & ~occupied
+    out = grid.copy()
+    out[enclosed] = grid.max()
+    return out
+
+
 @torch.no_grad()
 def extract_mesh(
     field: ObjectField,
@@ -72,6 +105,7 @@ def extract_mesh(
     state: Optional[ObjectState] = None,
     world: bool = False,
     chunk: int = 1 << 18,
+    fill_cavities: bool = True,
 ):
     """Marching cubes on the field's density grid, vertex colours from the field.
 
@@ -84,6 +118,9 @@ def extract_mesh(
             world frame when ``world`` is True.
         world: map the vertices to the world frame (needs ``state``).
         chunk: points per field evaluation.
+        fill_cavities: fill empty pockets that do not reach the box's faces
+            first (:func:`fill_enclosed_cavities`), so the mesh is the outer,
+            observable surface; False meshes the raw density.
 
     Returns:
         trimesh.Trimesh with per-vertex RGBA colours (uint8), faces wound so
@@ -110,6 +147,8 @@ def extract_mesh(
             f"extract_mesh: the density on the {resolution}^3 grid spans [{low:.4g}, {high:.4g}] and never"
             f" crosses the threshold {threshold:g}: there is no surface (untrained or empty field?)"
         )
+    if fill_cavities:
+        grid = fill_enclosed_cavities(grid, threshold)
     spacing = 1.0 / (resolution - 1)
     # Density grows into the object: "ascent" is the winding whose normals point
     # outwards here (positive trimesh volume; checked in tests/test_mesh.py).

@@ -244,26 +244,33 @@ def _view_pixels(view: TrainingView) -> dict:
     }
 
 
-def build_pixel_pool(views: Sequence[TrainingView], device: torch.device) -> PixelPool:
-    """The pixel pools of ``views`` on ``device``; raises if a view has no drawable pixel."""
-    parts = []
-    for i, view in enumerate(views):
-        part = _view_pixels(view)
-        if part["uv"].shape[0] == 0:
-            raise InputValueError(f"views[{i}]: no drawable pixel in the box (all occluded by other instances)")
-        parts.append(part)
+_POOL_KEYS = ("uv", "rgb", "depth", "is_object")
+
+
+def _device_pixels(view: TrainingView, index: int, device: torch.device) -> dict:
+    """One view's drawable pixels as device tensors; raises if it has none."""
+    part = _view_pixels(view)
+    if part["uv"].shape[0] == 0:
+        raise InputValueError(f"views[{index}]: no drawable pixel in the box (all occluded by other instances)")
+    return {key: torch.from_numpy(np.ascontiguousarray(part[key])).to(device) for key in _POOL_KEYS}
+
+
+def _pool_from_parts(parts: Sequence[dict], device: torch.device) -> PixelPool:
+    """The PixelPool of per-view device parts (concatenated on the device)."""
     counts = np.array([p["uv"].shape[0] for p in parts], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-    cat = lambda key: torch.from_numpy(np.ascontiguousarray(np.concatenate([p[key] for p in parts]))).to(device)  # noqa: E731
+    cat = {key: torch.cat([p[key] for p in parts]) for key in _POOL_KEYS}
     return PixelPool(
-        uv=cat("uv"),
-        rgb=cat("rgb"),
-        depth=cat("depth"),
-        is_object=cat("is_object"),
+        **cat,
         view=torch.from_numpy(np.repeat(np.arange(len(parts), dtype=np.int64), counts)).to(device),
         offsets=torch.from_numpy(offsets).to(device),
         counts=torch.from_numpy(counts).to(device),
     )
+
+
+def build_pixel_pool(views: Sequence[TrainingView], device: torch.device) -> PixelPool:
+    """The pixel pools of ``views`` on ``device``; raises if a view has no drawable pixel."""
+    return _pool_from_parts([_device_pixels(v, i, device) for i, v in enumerate(views)], device)
 
 
 def training_ops(use_reference: bool):
@@ -332,6 +339,7 @@ class ObjectTrainer:
         self._graph: Optional["_CapturedStep"] = None
         self._graph_failed = False
         self.views: list[TrainingView] = []
+        self._view_parts: list[dict] = []  # per view, its drawable pixels on the device
         self.pool: Optional[PixelPool] = None
         self.state = state
         self.add_views(views)
@@ -340,12 +348,21 @@ class ObjectTrainer:
     # ---- data -------------------------------------------------------------
 
     def add_views(self, views: Sequence[TrainingView]) -> None:
-        """Add views (e.g. new keyframes) and rebuild the pixel pools."""
+        """Add views (e.g. new keyframes) and rebuild the pixel pools.
+
+        Each view's pixels are gathered and copied to the device once; a
+        rebuild concatenates the cached parts on the device. It still costs
+        a re-capture of the CUDA-graph step, so add views in groups (the
+        mapper flushes its keyframes every ``view_flush_every`` steps).
+        """
         views = list(views)
         if not all(isinstance(v, TrainingView) for v in views):
             raise InputTypeError("views: expected TrainingView objects")
+        first = len(self.views)
+        parts = [_device_pixels(v, first + i, self.device) for i, v in enumerate(views)]
         self.views.extend(views)
-        self.pool = build_pixel_pool(self.views, self.device)
+        self._view_parts.extend(parts)
+        self.pool = _pool_from_parts(self._view_parts, self.device)
         self._update_view_maps()
 
     def set_state(self, state: ObjectState) -> None:

@@ -107,3 +107,47 @@ def test_no_surface_is_a_clear_error():
         extract_mesh(fresh, resolution=16, world=True)
     with pytest.raises(InputValueError, match="resolution"):
         field_density_grid(fresh, 1)
+
+
+def _shell_grid(resolution: int, open_top: bool) -> np.ndarray:
+    """A hollow spherical shell (density 10 in the wall, 0 elsewhere), optionally cut open at the top."""
+    x = np.linspace(0.0, 1.0, resolution)
+    X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
+    r = np.sqrt((X - 0.5) ** 2 + (Y - 0.5) ** 2 + (Z - 0.5) ** 2)
+    wall = (r > 0.25) & (r < 0.35)
+    if open_top:
+        wall &= Z < 0.75  # a bowl: the inside now reaches the box through the top
+    return np.where(wall, 10.0, 0.0).astype(np.float32)
+
+
+def test_fill_enclosed_cavities_fills_a_closed_shell_and_keeps_an_open_one():
+    from skimage.measure import marching_cubes
+
+    from prenom_warp.mesh import fill_enclosed_cavities
+
+    closed = _shell_grid(40, open_top=False)
+    filled = fill_enclosed_cavities(closed, 2.0)
+    centre = (20, 20, 20)
+    assert closed[centre] == 0.0 and filled[centre] == 10.0  # the inside of the ball is solid now
+    assert filled[0, 0, 0] == 0.0  # the outside is untouched
+    np.testing.assert_array_equal(filled[closed > 2.0], closed[closed > 2.0])
+    # The inner sphere is gone: every vertex of the mesh sits on the outer radius.
+    v, _, _, _ = marching_cubes(filled, level=2.0, spacing=(1 / 39,) * 3)
+    r = np.linalg.norm(v - 0.5, axis=1)
+    assert r.min() > 0.3 and r.max() < 0.4
+    v_raw, _, _, _ = marching_cubes(closed, level=2.0, spacing=(1 / 39,) * 3)
+    assert np.linalg.norm(v_raw - 0.5, axis=1).min() < 0.27  # the raw grid has the inner sphere
+
+    bowl = _shell_grid(40, open_top=True)
+    np.testing.assert_array_equal(fill_enclosed_cavities(bowl, 2.0), bowl)  # its inside is seen from outside
+
+
+def test_extract_mesh_fills_cavities_unless_asked_not_to(fitted_field):
+    filled = extract_mesh(fitted_field, resolution=32)
+    raw = extract_mesh(fitted_field, resolution=32, fill_cavities=False)
+    # The fitted ellipsoid is solid: filling changes nothing there.
+    np.testing.assert_allclose(filled.vertices, raw.vertices, rtol=0, atol=0)
+    with pytest.raises(InputValueError, match="R, R, R"):
+        from prenom_warp.mesh import fill_enclosed_cavities
+
+        fill_enclosed_cavities(np.zeros((4, 4)), 2.0)

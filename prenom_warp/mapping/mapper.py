@@ -96,6 +96,10 @@ class MapperConfig:
             checkpoint after every this many frames, and in :meth:`Mapper.finish`
             after each object's training (0: never; :mod:`.resume`). A
             checkpoint of the default architecture is about 25 MB per object.
+        view_flush_every: an object's new keyframes join its trainer on
+            every this many of its iterations (1: at once). Each join
+            rebuilds the pixel pool and re-captures the CUDA-graph step
+            (about 4 eager steps), which made keyframes costly at 64 a track.
     """
 
     association: AssociationConfig = AssociationConfig()
@@ -122,11 +126,12 @@ class MapperConfig:
     min_output_observations: int = 3
     seed: int = 0
     checkpoint_every: int = 25  # acts only for a Mapper given a checkpoint path
+    view_flush_every: int = 25
 
     def __post_init__(self):
         if isinstance(self.checkpoint_every, bool) or not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
             raise InputValueError(f"mapper.checkpoint_every: expected an integer >= 0 (frames), got {self.checkpoint_every!r}")
-        for name in ("min_observations", "max_keyframes", "mesh_resolution", "min_output_observations"):
+        for name in ("min_observations", "max_keyframes", "mesh_resolution", "min_output_observations", "view_flush_every"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise InputValueError(f"mapper.{name}: expected an integer >= 1, got {value!r}")
@@ -253,8 +258,12 @@ class MappedObject:
             self.trainer.add_views(self._pending)
             self._pending = []
 
-    def step(self) -> None:
-        self.flush_views()
+    def step(self, flush_every: int = 1) -> None:
+        """One training step; keyframes that arrived meanwhile join first, but
+        only on every ``flush_every``-th iteration (a new pool means a new
+        CUDA-graph capture, so views are added in groups)."""
+        if self.iterations % flush_every == 0:
+            self.flush_views()
         start = time.perf_counter()
         self.trainer.step()
         self.train_seconds += time.perf_counter() - start
@@ -513,7 +522,7 @@ class Mapper:
             active = [o for o in self.objects.values() if o.initialised and o.budget_left(cfg)]
             if not active:
                 break
-            active[self._rotation % len(active)].step()
+            active[self._rotation % len(active)].step(cfg.view_flush_every)
             self._rotation += 1
             n_steps += 1
         self._synchronise()
@@ -548,7 +557,7 @@ class Mapper:
             start = time.perf_counter()
             trained = obj.budget_left(cfg)
             while obj.budget_left(cfg):
-                obj.step()
+                obj.step(cfg.view_flush_every)
             self._synchronise()
             self.timings["training"] += time.perf_counter() - start
             if trained and cfg.checkpoint_every:
