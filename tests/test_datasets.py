@@ -28,7 +28,7 @@ from prenom_warp.datasets import (
 )
 from prenom_warp.datasets.fusion import backproject, camera_rays, fit_box, frame_points, voxel_downsample
 from prenom_warp.datasets.tum import read_opencv_yaml
-from prenom_warp.errors import DatasetError
+from prenom_warp.errors import DatasetError, InputValueError
 from prenom_warp.frames import CameraIntrinsics
 
 from _dataset_fixtures import (  # the layouts' writers, shared with test_dataset_properties.py
@@ -111,6 +111,27 @@ def test_selection_crop_and_max_depth(cube_scene):
     # The cropped camera puts the same pixel on the same world point.
     kept = _crop_mask(a.instance_mask == 150, 5) & (a.depth <= 0.7)
     np.testing.assert_allclose(frame_points(b, 150), backproject(a.depth, a.intrinsics, a.T_world_camera, kept), atol=1e-12)
+
+
+def test_prefetched_frames_are_the_indexed_frames_in_order(cube_scene):
+    seq = CubeDioramaSequence(cube_scene)
+    for start, depth in ((0, 1), (1, 2), (0, 8)):
+        frames = list(seq.prefetched(start, depth=depth))
+        assert [f.index for f in frames] == seq.frame_numbers[start:]
+        for frame, i in zip(frames, range(start, len(seq))):
+            np.testing.assert_array_equal(frame.rgb, seq[i].rgb)
+            np.testing.assert_array_equal(frame.depth, seq[i].depth)
+    assert [f.index for f in seq.prefetched(0, 2)] == seq.frame_numbers[:2]
+    with pytest.raises(InputValueError, match="depth"):
+        next(seq.prefetched(depth=0))
+
+
+def test_prefetched_raises_a_bad_frame_in_its_turn(cube_scene):
+    (cube_scene / "images" / "2.png").unlink()  # the second frame (frames count from 1.png)
+    frames = CubeDioramaSequence(cube_scene).prefetched()
+    assert next(frames).index == 0  # read although the next one is already known to be bad
+    with pytest.raises(DatasetError, match=r"2\.png: missing file"):
+        next(frames)
 
 
 def _crop_mask(mask, c):

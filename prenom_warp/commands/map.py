@@ -179,9 +179,10 @@ def run(args: argparse.Namespace) -> int:
     sequence = open_sequence(args.scene, fmt, stride=args.stride, label_map=_label_map(args.label_map))
     n_frames = len(sequence) if args.max_frames is None else min(len(sequence), args.max_frames)
     mapper, resumed = _mapper(args, config, sequence, n_frames)
-    bar = tqdm(range(mapper.step_count, n_frames), desc="frames", unit="frame", file=sys.stderr)
-    for i in bar:
-        stats = mapper.process_frame(sequence[i])
+    bar = tqdm(total=n_frames, initial=mapper.step_count, desc="frames", unit="frame", file=sys.stderr)
+    for frame in sequence.prefetched(mapper.step_count, n_frames):  # the next frames load during this one's work
+        stats = mapper.process_frame(frame)
+        bar.update(1)
         bar.set_postfix(objects=stats["objects"], training=stats["training"])
     bar.close()
     frames_seconds = time.perf_counter() - start

@@ -208,6 +208,27 @@ class Sequence(abc.ABC):
         for i in range(len(self)):
             yield self[i]
 
+    def prefetched(self, start: int = 0, stop: Optional[int] = None, depth: int = 4) -> Iterator[RGBDFrame]:
+        """Frames ``start..stop-1`` in order, read ``depth`` frames ahead by a background thread.
+
+        Reading and decoding a frame's PNGs (about 35 ms for 640x480 RGB,
+        depth and instances) then overlaps with the caller's GPU work; OpenCV
+        and NumPy release the GIL while they decode. An error reading a frame
+        is raised when that frame's turn comes, as ``self[i]`` would raise it.
+        """
+        from concurrent.futures import ThreadPoolExecutor
+
+        stop = len(self) if stop is None else min(stop, len(self))
+        if isinstance(depth, bool) or not isinstance(depth, int) or depth < 1:
+            raise InputValueError(f"depth: expected an integer >= 1, got {depth!r}")
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="prefetch") as pool:
+            pending = [pool.submit(self.__getitem__, i) for i in range(start, min(start + depth, stop))]
+            for i in range(start, stop):
+                frame = pending.pop(0).result()
+                if i + depth < stop:
+                    pending.append(pool.submit(self.__getitem__, i + depth))
+                yield frame
+
     @property
     def frame_numbers(self) -> list[int]:
         """Position in the dataset's frame order of each selected frame (RGBDFrame.index)."""
