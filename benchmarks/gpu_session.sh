@@ -85,7 +85,8 @@ priors)
   LIMIT="${LIMIT:-420}"
   # mug and mouse: the architectures the searches chose (issue 6); the others the authors'.
   CONFIG="${CONFIG:-benchmarks/configs/priors_searched.json}"
-  extra=(--config "$CONFIG"); [ "$DRY" = 1 ] && { LIMIT=60; extra+=(--preset cpu --meta-steps 2 --inner-steps 5); }
+  extra=(--config "$CONFIG"); [ "${RESUME:-0}" = 1 ] && extra+=(--resume)  # a second call goes on from the checkpoints
+  [ "$DRY" = 1 ] && { LIMIT=60; extra+=(--preset cpu --meta-steps 2 --inner-steps 5); }
   mkdir -p "$W/priors" "$W/runs" "$W/logs"
   for c in display laptop chair mug ball keyboard mouse book plant; do
     prenom train-prior --category "$c" --device "$dev" --out "$W/priors" --work-dir "$W/runs" --time-limit "$LIMIT" \
