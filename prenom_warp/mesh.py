@@ -64,34 +64,51 @@ def field_density_grid(field: ObjectField, resolution: int = 64, chunk: int = 1 
     return values.reshape(resolution, resolution, resolution).contiguous()
 
 
-def fill_enclosed_cavities(grid: np.ndarray, threshold: float) -> np.ndarray:
+def fill_enclosed_cavities(grid: np.ndarray, threshold: float, seal_gaps: int = 1) -> np.ndarray:
     """``grid`` with every empty region that does not reach the grid's border raised above ``threshold``.
 
     Training only sees an object from outside: nothing constrains the density
     inside a closed surface, and a trained field often leaves pockets of low
     density there, which marching cubes turns into inner surfaces that no
-    camera can see (a ball reconstructed at 1.7 mm Chamfer reads 20 mm with
-    them). Filling them leaves the visible, outer surface alone: an empty
-    region connected to the box's faces (a mug's inside, the space under a
-    chair) is outside and stays empty.
+    camera can see (a ball reconstructed at 1.7 mm Chamfer reads 40 mm with
+    them; a mouse started from its prior had 70 % of its mesh area inside
+    the object). Filling them leaves the visible, outer surface alone: an
+    empty region connected to the box's faces (a mug's inside, the space
+    under a chair) is outside and stays empty.
 
     Args:
         grid: (R, R, R) raw densities.
         threshold: the iso-level; "empty" is ``grid <= threshold``.
+        seal_gaps: the outer surface counts as closed across holes up to
+            ``2 * seal_gaps`` vertices wide (a morphological closing of the
+            occupied vertices, this many 6-connected dilations then
+            erosions): the inside of a mouse reached the outside through
+            pinholes one or two vertices wide. Such holes are filled too.
+            0: only exactly enclosed pockets are filled.
 
     Returns:
         A float32 copy in which enclosed empty vertices hold ``grid.max()``.
     """
-    from scipy.ndimage import binary_fill_holes
+    from scipy.ndimage import binary_closing, binary_fill_holes, generate_binary_structure
 
     grid = np.asarray(grid, dtype=np.float32)
     if grid.ndim != 3:
         raise InputValueError(f"grid: expected (R, R, R), got shape {grid.shape}")
+    if isinstance(seal_gaps, bool) or not isinstance(seal_gaps, (int, np.integer)) or seal_gaps < 0:
+        raise InputValueError(f"seal_gaps: expected an integer >= 0, got {seal_gaps!r}")
     occupied = grid > threshold
+    closed = occupied
+    if seal_gaps:
+        k = int(seal_gaps)
+        # Padded with empty space, so that the closing does not glue the
+        # object to the box's faces, then cropped back.
+        padded = np.pad(occupied, k)
+        closed = binary_closing(padded, structure=generate_binary_structure(3, 1), iterations=k)[k:-k, k:-k, k:-k]
+        closed |= occupied
     # scipy floods the empty space from the border with 6-connectivity: a
     # pocket that touches the outside only through a grid edge or corner
     # counts as enclosed (such a one-voxel leak is below what the grid resolves).
-    enclosed = binary_fill_holes(occupied) & ~occupied
+    enclosed = binary_fill_holes(closed) & ~occupied
     out = grid.copy()
     out[enclosed] = grid.max()
     return out

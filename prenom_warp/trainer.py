@@ -550,30 +550,75 @@ def graph_step(owner, what: str) -> torch.Tensor:
     return owner._graph.replay()
 
 
+class _TrainingState:
+    """A copy of what an eager step changes (parameters, Adam's state, the
+    device step counters), to put back in place after warm-up steps.
+
+    ``owner``: an ObjectTrainer (``_step_counter``) or a BatchedTrainer
+    (``trainers``, each with its counter), with ``optimizer``. Adam state
+    that did not exist yet is reset to a fresh state's zeros (moments and
+    step count), which is what Adam's first step would have created.
+    """
+
+    @torch.no_grad()
+    def __init__(self, owner):
+        self.optimizer = owner.optimizer
+        self.params = [p for group in self.optimizer.param_groups for p in group["params"]]
+        self.values = [p.detach().clone() for p in self.params]
+        self.adam = {id(p): {k: v.clone() for k, v in self.optimizer.state[p].items() if torch.is_tensor(v)}
+                     for p in self.params if p in self.optimizer.state}
+        trainers = getattr(owner, "trainers", [owner])
+        self.counters = [t._step_counter for t in trainers]
+        self.counter_values = [c.clone() for c in self.counters]
+
+    @torch.no_grad()
+    def restore(self) -> None:
+        for p, value in zip(self.params, self.values):
+            p.copy_(value)
+        for p in self.params:
+            state = self.optimizer.state.get(p, {})
+            before = self.adam.get(id(p))
+            for key, tensor in state.items():
+                if not torch.is_tensor(tensor):
+                    continue
+                if before is not None and key in before:
+                    tensor.copy_(before[key])
+                else:
+                    tensor.zero_()
+        for counter, value in zip(self.counters, self.counter_values):
+            counter.copy_(value)
+
+
 class _CapturedStep:
     """A CUDA graph of :meth:`ObjectTrainer._eager_step` and its static outputs.
 
     PyTorch's recipe for whole-step capture: a few eager warm-up steps on a
     side stream (kernels compiled and loaded, Adam's state allocated, the
     caching allocator settled), then one step captured with the gradients set
-    to None so backward allocates them from the graph's private pool. Every
-    warm-up step is a real training step (same function, same random streams),
-    and so is the captured one, which is replayed once at capture. Warp
+    to None so backward allocates them from the graph's private pool. Warp
     kernels join the capture because they launch on torch's current stream.
+
+    The warm-up steps are undone: the parameters, Adam's state and the step
+    counters are put back in place (same addresses) before the capture, so a
+    step that captures is one iteration like any other, with the random
+    streams and the Adam step count of the eager path (the first capture used
+    to train three extra iterations, and every re-capture three more). The
+    captured step is replayed once at capture: that is this iteration's step.
     """
 
     WARMUP_STEPS = 3
 
-    def __init__(self, trainer: ObjectTrainer):
+    def __init__(self, trainer):
         device = trainer.device
+        saved = _TrainingState(trainer)
         side = torch.cuda.Stream(device)
         side.wait_stream(torch.cuda.current_stream(device))
         with torch.cuda.stream(side):
             for _ in range(self.WARMUP_STEPS):
                 trainer._eager_step()
-                trainer._finish_iteration()
         torch.cuda.current_stream(device).wait_stream(side)
         trainer.optimizer.zero_grad(set_to_none=True)
+        saved.restore()
         self.graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(self.graph):
             self.values = trainer._eager_step()

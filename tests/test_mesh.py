@@ -151,3 +151,20 @@ def test_extract_mesh_fills_cavities_unless_asked_not_to(fitted_field):
         from prenom_warp.mesh import fill_enclosed_cavities
 
         fill_enclosed_cavities(np.zeros((4, 4)), 2.0)
+
+
+def test_fill_seals_pinholes_but_not_openings():
+    from prenom_warp.mesh import fill_enclosed_cavities
+
+    shell = _shell_grid(40, open_top=False)
+    leaky = shell.copy()
+    # A pinhole: one vertex-wide channel from the centre straight out through the wall.
+    leaky[20, 20, 20:] = 0.0
+    assert fill_enclosed_cavities(leaky, 2.0, seal_gaps=0)[20, 20, 15] == 0.0  # the inside reaches the border
+    sealed = fill_enclosed_cavities(leaky, 2.0, seal_gaps=1)
+    assert sealed[20, 20, 15] == 10.0 and sealed[20, 20, 20] == 10.0
+    assert sealed[0, 0, 0] == 0.0
+    bowl = _shell_grid(40, open_top=True)  # an opening much wider than two vertices stays open
+    np.testing.assert_array_equal(fill_enclosed_cavities(bowl, 2.0, seal_gaps=1), bowl)
+    with pytest.raises(InputValueError, match="seal_gaps"):
+        fill_enclosed_cavities(shell, 2.0, seal_gaps=-1)

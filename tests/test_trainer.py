@@ -375,3 +375,33 @@ def test_view_box_derived_from_mask_and_validation():
     cfg = TrainerConfig(n_rays=100, adam_betas=(0.8, 0.9))
     assert TrainerConfig.from_dict(cfg.to_dict()) == cfg
     assert dataclasses.asdict(TrainerConfig())["n_rays"] == 4096
+
+
+@pytest.mark.parametrize("steps_before", [0, 2])
+def test_training_state_undoes_warmup_steps(steps_before):
+    """The CUDA-graph capture's warm-up steps are undone (prenom_warp.trainer._TrainingState):
+    after them, a trainer continues exactly like one that never ran them, also
+    from a fresh Adam (no state yet: reset to the zeros Adam's first step makes)."""
+    from prenom_warp.trainer import _TrainingState
+
+    def trainer():
+        field = ObjectField(TINY, seed=3)
+        return ObjectTrainer(field, make_views(4), object_state(), TrainerConfig(n_rays=128, sampling="cdf", seed=5))
+
+    warmed, plain = trainer(), trainer()
+    for t in (warmed, plain):
+        for _ in range(steps_before):
+            t.step()
+    saved = _TrainingState(warmed)
+    for _ in range(3):
+        warmed._eager_step()  # what a capture's warm-up runs
+    moved = [p.detach().clone() for p in warmed.field.parameters()]
+    saved.restore()
+    assert not all(torch.equal(a, b) for a, b in zip(moved, plain.field.parameters()))  # the warm-up did train
+    for _ in range(3):
+        got, want = warmed.step(), plain.step()
+        for key in want:
+            assert torch.equal(got[key], want[key]), key
+    for a, b in zip(warmed.field.parameters(), plain.field.parameters()):
+        assert torch.equal(a, b)
+    assert warmed.iteration == plain.iteration == steps_before + 3
