@@ -255,8 +255,7 @@ class BatchedTrainer:
         return dict(zip(_LOSS_KEYS, values.unbind(1)))
 
     def _finish_iteration(self) -> None:
-        """Advance the iteration and refresh the grids when due (also run by
-        _CapturedStep after each warm-up step)."""
+        """Advance the iteration and refresh the grids when due."""
         self.iteration += 1
         cfg = self.config
         if cfg.sampling == "cdf" and cfg.grid_refresh_every and self.iteration % cfg.grid_refresh_every == 0:
