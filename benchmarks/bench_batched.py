@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import os
 import sys
+import warnings
 
 import numpy as np
 import torch
@@ -59,7 +60,11 @@ def bench_device(device: torch.device, args) -> dict:
     rows, single_ms = [], None
     for n_objects in counts:
         batch = BatchedTrainer(make_trainers(n_objects, args, device))
-        batched_ms = time_median_ms(batch.step, device, warmup, repeats)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            batched_ms = time_median_ms(batch.step, device, warmup, repeats)
+        # A failed capture only warns and steps eagerly: keep why, next to the time.
+        graph_failed, graph_warnings = batch._graph_failed, sorted({str(w.message) for w in caught if "capture" in str(w.message)})
         batch = None  # free the batch (and its captured graph) before the separate trainers
         separate = make_trainers(n_objects, args, device)
         separate_ms = time_median_ms(lambda: [t.step() for t in separate], device, warmup, repeats)
@@ -76,6 +81,8 @@ def bench_device(device: torch.device, args) -> dict:
             "speedup_vs_separate": separate_ms / batched_ms,
             "batched_vs_one_object": batched_ms / single_ms,
             "batched_samples_per_s": n_samples / (batched_ms * 1e-3),
+            "batched_graph_failed": graph_failed,
+            "batched_graph_warnings": graph_warnings,
         }
         rows.append(row)
         print(
@@ -83,6 +90,8 @@ def bench_device(device: torch.device, args) -> dict:
             f" {row['batched_vs_one_object']:6.2f}x {row['batched_samples_per_s'] / 1e6:12.1f}",
             flush=True,
         )
+        for message in graph_warnings:
+            print(f"    K={n_objects}: {message}", flush=True)
         if cuda:
             torch.cuda.empty_cache()
     return {"environment": environment(device), "warmup": warmup, "repeats": repeats, "rows": rows}
