@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import time
 import warnings
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
@@ -187,6 +188,8 @@ class _Keyframe:
     lines: LineObservation
     frame_index: int = -1
     digest: Optional[str] = None  # of its frame's data, set by the first checkpoint (.resume)
+    # The digest being computed in the background (Mapper._digest_later); the checkpoint waits for it.
+    digest_future: Optional[Future] = dataclasses.field(default=None, compare=False, repr=False)
 
 
 class MappedObject:
@@ -342,6 +345,7 @@ class Mapper:
         # "frame", "detection" or "track", and a ``reason``), for run.json:
         # degenerate input must be reported, never dropped silently (issue 12).
         self.skipped: list[dict] = []
+        self._digest_pool: Optional[ThreadPoolExecutor] = None
 
     # ---- per frame ------------------------------------------------------------------
 
@@ -413,8 +417,28 @@ class Mapper:
             )
         )
 
+    def _digest_later(self, view: TrainingView, same_frame: Optional[Future]) -> Optional[Future]:
+        """The frame's checkpoint digest, computed in a background thread.
+
+        A checkpoint hashes every keyframe's images (SHA-256, about 6 MB a
+        640x480 frame): about 3 s for the room's 100 frames on the critical
+        path. hashlib releases the GIL, so threads hash while the mapper
+        trains. One digest per frame (its objects share it); none without
+        checkpoints.
+        """
+        if self.checkpoint_path is None or not self.config.checkpoint_every:
+            return None
+        if same_frame is not None:
+            return same_frame
+        if self._digest_pool is None:
+            self._digest_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="prenom-digest")
+        from .resume import frame_digest
+
+        return self._digest_pool.submit(frame_digest, view)
+
     def _collect_keyframes(self, frame: RGBDFrame, step: int, results) -> None:
         lines = None
+        digest = None
         for observation, track, _ in results:
             obj = self.objects.get(track.id)
             if obj is None:
@@ -426,7 +450,10 @@ class Mapper:
             detection = observation.detection
             mask = frame.instance_mask == detection.instance_id
             segments = object_lines(lines, mask, frame.depth, frame.intrinsics, frame.T_world_camera, self._state_config)
-            obj.add_keyframe(_Keyframe(step, TrainingView.from_frame(frame, detection), segments, frame.index))
+            keyframe = _Keyframe(step, TrainingView.from_frame(frame, detection), segments, frame.index)
+            digest = self._digest_later(keyframe.view, digest)
+            keyframe.digest_future = digest
+            obj.add_keyframe(keyframe)
 
     def _merge_tracks(self) -> None:
         keep = {i for i, o in self.objects.items() if o.initialised}

@@ -112,7 +112,14 @@ def _track_state(track: Track, arrays: dict) -> dict:
 
 def _keyframe_state(keyframe, key: str, arrays: dict, digests: dict) -> dict:
     if keyframe.digest is None:  # once per frame, cached on the keyframe
-        keyframe.digest = digests.setdefault(keyframe.step, frame_digest(keyframe.view))
+        future = getattr(keyframe, "digest_future", None)
+        if future is not None:  # computed in the background (Mapper._digest_later)
+            keyframe.digest = future.result()
+        elif keyframe.step in digests:
+            keyframe.digest = digests[keyframe.step]
+        else:
+            keyframe.digest = frame_digest(keyframe.view)
+        digests[keyframe.step] = keyframe.digest
     lines = keyframe.lines
     for name in ("anchors", "angles", "lengths", "R_camera_world"):
         arrays[f"{key}.{name}"] = np.asarray(getattr(lines, name), dtype=np.float64)
