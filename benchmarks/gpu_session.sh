@@ -49,7 +49,9 @@ tests)
          tests/test_render.py tests/test_training_batch.py tests/test_trainer_cuda.py tests/test_batched.py"
   k=cuda; [ "$DRY" = 1 ] && k="cpu and not hypothesis"
   # shellcheck disable=SC2086
-  py -m pytest -q -k "$k" -p no:cacheprovider $files 2>&1 | tee "$W/pytest.log" | tail -15 | tee -a "$log"
+  py -m pytest -q -k "$k" -p no:cacheprovider --tb=short -rw $files 2>&1 | tee "$W/pytest.log" | tail -15 | tee -a "$log"
+  cp "$W/pytest.log" "$OUT/tests_pytest.log"  # the failures in full: the tail above cuts them off
+  [ "$DRY" = 1 ] || timeout 120 python3 benchmarks/diagnose_capture.py --objects 1 2 8 2>&1 | tee "$OUT/diagnose_capture.log" | tail -40
   ;;
 bench)
   n=4096; [ "$DRY" = 1 ] && n=256
