@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import pathlib
 import sys
@@ -181,7 +182,7 @@ def _write(results: list, missing: list, priors: list, env: dict, args, seconds:
 
 def merge(folders: list, out: str) -> int:
     """One table from runs over disjoint category lists (e.g. run in parallel on one GPU)."""
-    runs = [__import__("json").loads((pathlib.Path(f) / "eval_priors.json").read_text()) for f in folders]
+    runs = [json.loads((pathlib.Path(f) / "eval_priors.json").read_text()) for f in folders]
     first = runs[0]
     args = argparse.Namespace(**first["arguments"])
     args.out, args.merged_from = out, [str(f) for f in folders]

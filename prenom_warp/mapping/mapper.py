@@ -417,7 +417,7 @@ class Mapper:
             )
         )
 
-    def _digest_later(self, view: TrainingView, same_frame: Optional[Future]) -> Optional[Future]:
+    def _digest_later(self, view: TrainingView) -> Optional[Future]:
         """The frame's checkpoint digest, computed in a background thread.
 
         A checkpoint hashes every keyframe's images (SHA-256, about 6 MB a
@@ -428,8 +428,6 @@ class Mapper:
         """
         if self.checkpoint_path is None or not self.config.checkpoint_every:
             return None
-        if same_frame is not None:
-            return same_frame
         if self._digest_pool is None:
             self._digest_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="prenom-digest")
         from .resume import frame_digest
@@ -451,7 +449,7 @@ class Mapper:
             mask = frame.instance_mask == detection.instance_id
             segments = object_lines(lines, mask, frame.depth, frame.intrinsics, frame.T_world_camera, self._state_config)
             keyframe = _Keyframe(step, TrainingView.from_frame(frame, detection), segments, frame.index)
-            digest = self._digest_later(keyframe.view, digest)
+            digest = digest or self._digest_later(keyframe.view)  # one per frame: its objects share it
             keyframe.digest_future = digest
             obj.add_keyframe(keyframe)
 

@@ -112,9 +112,8 @@ def _track_state(track: Track, arrays: dict) -> dict:
 
 def _keyframe_state(keyframe, key: str, arrays: dict, digests: dict) -> dict:
     if keyframe.digest is None:  # once per frame, cached on the keyframe
-        future = getattr(keyframe, "digest_future", None)
-        if future is not None:  # computed in the background (Mapper._digest_later)
-            keyframe.digest = future.result()
+        if keyframe.digest_future is not None:  # computed in the background (Mapper._digest_later)
+            keyframe.digest = keyframe.digest_future.result()
         elif keyframe.step in digests:
             keyframe.digest = digests[keyframe.step]
         else:
