@@ -70,9 +70,9 @@ def fill_enclosed_cavities(grid: np.ndarray, threshold: float, seal_gaps: int = 
     Training only sees an object from outside: nothing constrains the density
     inside a closed surface, and a trained field often leaves pockets of low
     density there, which marching cubes turns into inner surfaces that no
-    camera can see (a ball reconstructed at 1.7 mm Chamfer reads 40 mm with
-    them; a mouse started from its prior had 70 % of its mesh area inside
-    the object). Filling them leaves the visible, outer surface alone: an
+    camera can see (a ball reconstructed at 1.7 mm Chamfer reads 21 mm with
+    them, an accuracy of 40 mm; a mouse started from its prior had 70 % of
+    its mesh area more than 3 mm inside the object). Filling them leaves the visible, outer surface alone: an
     empty region connected to the box's faces (a mug's inside, the space
     under a chair) is outside and stays empty.
 
