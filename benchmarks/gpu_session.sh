@@ -9,7 +9,8 @@
 #   tests   CUDA tests: kernel ops, fused step ops, graph step, batched trainer
 #   bench   profile of the step, train-step / hash / batched / kernel / task
 #           benchmarks                                          (~6 min on an H100)
-#   priors  the nine category priors, meta-learned in parallel  (LIMIT seconds, default 420)
+#   priors  the nine category priors, meta-learned in parallel  (LIMIT seconds, default 420;
+#           CATEGORIES="book ..." for some only, CONFIG for their settings)
 #   apps    room mapping, demo, eval of the new priors (and of the previously
 #           shipped mug and mouse ones), bench-recon tables      (~5 min)
 # Expects warp-lang, trimesh, pymoo, dask from /tmp/site (benchmarks/
@@ -90,7 +91,8 @@ priors)
   extra=(--config "$CONFIG"); [ "${RESUME:-0}" = 1 ] && extra+=(--resume)  # a second call goes on from the checkpoints
   [ "$DRY" = 1 ] && { LIMIT=60; extra+=(--preset cpu --meta-steps 2 --inner-steps 5); }
   mkdir -p "$W/priors" "$W/runs" "$W/logs"
-  for c in display laptop chair mug ball keyboard mouse book plant; do
+  # shellcheck disable=SC2086
+  for c in ${CATEGORIES:-display laptop chair mug ball keyboard mouse book plant}; do
     prenom train-prior --category "$c" --device "$dev" --out "$W/priors" --work-dir "$W/runs" --time-limit "$LIMIT" \
       --write-partial --no-progress "${extra[@]}" > "$W/logs/$c.log" 2>&1 &
   done

@@ -296,19 +296,24 @@ def farthest_point_sample(points: np.ndarray, n: int) -> np.ndarray:
     """
     if len(points) <= n:
         return points
+    # float32 coordinates relative to the first point (metres; the ranking of
+    # distances is all that matters) and in-place ufuncs into preallocated
+    # buffers: half the time of the float64 allocate-per-step loop, which ran
+    # ~750 times a room sequence (issue 10).
+    coords = np.ascontiguousarray((points - points[0]).T, dtype=np.float32)  # (3, N)
     chosen = np.empty(n, dtype=np.int64)
-    chosen[0] = 0
-    # Squared distances (same order, no sqrt) summed per axis: np.linalg.norm
-    # over (N, 3) rows is several times slower and this loop runs n times.
-    x, y, z = (np.ascontiguousarray(points[:, a], dtype=np.float64) for a in range(3))
-
-    def squared_distance(k: int) -> np.ndarray:
-        return (x - x[k]) ** 2 + (y - y[k]) ** 2 + (z - z[k]) ** 2
-
-    distance = squared_distance(0)
-    for i in range(1, n):
-        chosen[i] = int(np.argmax(distance))
-        np.minimum(distance, squared_distance(chosen[i]), out=distance)
+    distance = np.full(coords.shape[1], np.inf, dtype=np.float32)
+    diff = np.empty_like(coords)
+    squared = np.empty(coords.shape[1], dtype=np.float32)
+    k = 0
+    for i in range(n):
+        chosen[i] = k
+        np.subtract(coords, coords[:, k : k + 1], out=diff)
+        np.multiply(diff, diff, out=diff)
+        np.add(diff[0], diff[1], out=squared)
+        np.add(squared, diff[2], out=squared)
+        np.minimum(distance, squared, out=distance)
+        k = int(distance.argmax())
     return points[chosen]
 
 
