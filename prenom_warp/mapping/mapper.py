@@ -50,6 +50,7 @@ from ..frames import RGBDFrame
 from ..rays import ObjectState
 from ..shapes import CATEGORIES
 from ..trainer import ObjectTrainer, TrainerConfig, TrainingView
+from ..warmup import start_warmup
 from .association import AssociationConfig, Associator, Track, observe
 from .canonicalisation import CanonicalisationConfig, canonicalise
 from .object_state import LineObservation, StateConfig, coarse_state, detect_lines, object_lines
@@ -305,6 +306,10 @@ class Mapper:
         run: JSON-safe identity of the run stored in each checkpoint (the
             sequence, its stride, ...); :meth:`from_checkpoint` refuses a
             checkpoint whose identity differs.
+        warm_up: start the one-time work of the first training step (torch's
+            optimizer import, CUDA context, Warp modules) on a background
+            thread now (:mod:`prenom_warp.warmup`); the first initialisation
+            waits for it.
 
     Use :meth:`process_frame` per frame, then :meth:`finish`; or :meth:`run`.
     :meth:`from_checkpoint` continues an interrupted run at frame
@@ -326,6 +331,7 @@ class Mapper:
         *,
         checkpoint_path=None,
         run: Optional[dict] = None,
+        warm_up: bool = True,
     ):
         self.config = config
         self.checkpoint_path = checkpoint_path
@@ -346,6 +352,9 @@ class Mapper:
         # degenerate input must be reported, never dropped silently (issue 12).
         self.skipped: list[dict] = []
         self._digest_pool: Optional[ThreadPoolExecutor] = None
+        # The first object's one-time costs (torch.optim's import, CUDA context, Warp
+        # modules) paid on a thread while the first frames are associated (warmup.py).
+        self._warmup = start_warmup(self.device) if warm_up else None
 
     # ---- per frame ------------------------------------------------------------------
 
@@ -486,6 +495,8 @@ class Mapper:
     def _initialise(self, obj: MappedObject, reason: str) -> None:
         """Coarse state, canonicalisation (with a prior), field and trainer of a ready object."""
         start = time.perf_counter()
+        if self._warmup is not None:
+            self._warmup.wait()  # before this thread's first Warp launch (warmup.py)
         cfg = self.config
         points = obj.track.points()
         state, coarse = coarse_state(points, [k.lines for k in obj.keyframes], self._state_config)

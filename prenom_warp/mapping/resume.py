@@ -361,7 +361,8 @@ def load_mapper(path, config, frames: Callable[[int], RGBDFrame], *, prior_looku
 
     arrays, document = load_checkpoint(path)
     _check(path, document, config, run)
-    mapper = Mapper(config, prior_lookup, run=document.get("run"))
+    # No background warm-up: restoring the trainers launches Warp kernels at once, on this thread.
+    mapper = Mapper(config, prior_lookup, run=document.get("run"), warm_up=False)
     try:
         _restore(mapper, document, arrays, _Frames(frames))
     except PrenomError:
