@@ -540,7 +540,12 @@ def graph_step(owner, what: str) -> torch.Tensor:
     """
     if owner._graph is None:
         try:
-            owner._graph = _CapturedStep(owner)
+            # A re-capture (new views, a new grid) needs no warm-up: the step's
+            # tensors have the shapes of the first capture's (n_rays x n_samples,
+            # whatever the pool), Adam's state exists and the kernels are loaded.
+            # It costs one step's host time instead of four (issue 10).
+            owner._graph = _CapturedStep(owner, warm_up=not getattr(owner, "_graph_captured", False))
+            owner._graph_captured = True
             return owner._graph.last_values  # the capture ran this iteration's step
         except Exception as error:
             owner._graph, owner._graph_failed = None, True
@@ -604,21 +609,23 @@ class _CapturedStep:
     streams and the Adam step count of the eager path (the first capture used
     to train three extra iterations, and every re-capture three more). The
     captured step is replayed once at capture: that is this iteration's step.
+    ``warm_up=False`` (a re-capture of a trainer captured before) skips them.
     """
 
     WARMUP_STEPS = 3
 
-    def __init__(self, trainer):
+    def __init__(self, trainer, warm_up: bool = True):
         device = trainer.device
-        saved = _TrainingState(trainer)
-        side = torch.cuda.Stream(device)
-        side.wait_stream(torch.cuda.current_stream(device))
-        with torch.cuda.stream(side):
-            for _ in range(self.WARMUP_STEPS):
-                trainer._eager_step()
-        torch.cuda.current_stream(device).wait_stream(side)
-        trainer.optimizer.zero_grad(set_to_none=True)
-        saved.restore()
+        if warm_up:
+            saved = _TrainingState(trainer)
+            side = torch.cuda.Stream(device)
+            side.wait_stream(torch.cuda.current_stream(device))
+            with torch.cuda.stream(side):
+                for _ in range(self.WARMUP_STEPS):
+                    trainer._eager_step()
+            torch.cuda.current_stream(device).wait_stream(side)
+            saved.restore()
+        trainer.optimizer.zero_grad(set_to_none=True)  # backward allocates them from the graph's pool
         self.graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(self.graph):
             self.values = trainer._eager_step()

@@ -62,3 +62,29 @@ def test_cuda_graph_recaptures_after_new_views():
     losses = [float(trainer.step()["loss"]) for _ in range(5)]
     assert trainer._graph is not None and trainer._graph is not first
     assert all(torch.isfinite(torch.tensor(losses)))
+
+
+def test_recapture_after_new_views_matches_the_eager_path():
+    """A re-capture skips the warm-up steps (graph_step): the trainer must still
+    train exactly as the eager path does across the view change."""
+    runs = []
+    for cuda_graph in (True, False):
+        field = ObjectField(TINY, seed=3, device=torch.device("cuda"))
+        config = TrainerConfig(n_rays=256, sampling="cdf", seed=4, grid_resolution=16, grid_refresh_every=7,
+                               cuda_graph=cuda_graph)  # fmt: skip
+        trainer = ObjectTrainer(field, make_views(4), object_state(), config)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            losses = [trainer.step()["loss"] for _ in range(6)]
+            first = trainer._graph
+            trainer.add_views(make_views(6)[4:])
+            losses += [trainer.step()["loss"] for _ in range(9)]
+        assert not [str(w.message) for w in caught if "capture" in str(w.message)]
+        if cuda_graph:
+            assert first is not None and trainer._graph is not None and trainer._graph is not first
+        runs.append((trainer, torch.stack(losses).cpu()))
+    (graph, graph_losses), (eager, eager_losses) = runs
+    assert graph.iteration == eager.iteration == 15
+    torch.testing.assert_close(graph_losses, eager_losses, rtol=1e-3, atol=1e-6)
+    for a, b in zip(graph.field.parameters(), eager.field.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-5)
