@@ -11,6 +11,7 @@
 #           benchmarks                                          (~6 min on an H100)
 #   priors  the nine category priors, meta-learned in parallel  (LIMIT seconds, default 420;
 #           CATEGORIES="book ..." for some only, CONFIG for their settings)
+#   map     the room mapped with and without priors, timed, evaluated, and profiled
 #   apps    room mapping, demo, eval of the new priors (and of the previously
 #           shipped mug and mouse ones), bench-recon tables      (~5 min)
 # Expects warp-lang, trimesh, pymoo, dask from /tmp/site (benchmarks/
@@ -156,6 +157,36 @@ apps)
   py benchmarks/eval_priors.py --merge $(for j in $(seq 0 $((k - 1))); do echo "$W/eval_priors_$j"; done) --out "$W/eval_priors" \
     > "$W/eval_priors.log" 2>&1
   for f in eval_priors eval_priors_authors_arch bench_recon; do echo "== $f"; tail -14 "$W/$f.log"; done | tee -a "$log"
+  stamp "done"
+  pack
+  ;;
+map)
+  # The room mapped end to end, timed alone on the machine (with the shipped priors plus any
+  # in $WORK/priors/priors, and without), evaluated; then once more under cProfile (slower:
+  # for where the time goes, not for the figure).
+  PRIORS="$WORK/priors/priors"; mkdir -p "$PRIORS"
+  mf=(); [ "$DRY" = 1 ] && mf=(--max-frames 6 --iterations 5 --frame-iterations 2 --rays 256)
+  for p in priors none; do
+    pr=(--priors "$PRIORS"); [ "$p" = none ] && pr=(--no-priors)
+    stamp "map room ($p)"
+    s=$(date +%s%N)
+    prenom map "$ROOM" --format cube-diorama --device "$dev" "${pr[@]}" "${mf[@]}" --out "$W/map_room_$p" \
+      > "$W/map_room_$p.log" 2>&1
+    echo "{\"priors\": \"$p\", \"wall_s\": $(( ($(date +%s%N) - s) / 1000000 )).0e-3}" > "$W/map_room_${p}_wall.json"
+    tail -12 "$W/map_room_$p.log" | tee -a "$log"
+    prenom eval "$W/map_room_$p" --gt "$ROOM" --out "$W/eval_room_$p" > "$W/eval_room_$p.log" 2>&1
+    tail -6 "$W/eval_room_$p.log" | tee -a "$log"
+  done
+  stamp "map room (priors) under cProfile"
+  python3 -m cProfile -o "$W/map_room.prof" -m prenom_warp.cli map "$ROOM" --format cube-diorama --device "$dev" \
+    --priors "$PRIORS" "${mf[@]}" --out "$W/map_room_profiled" > "$W/map_room_profiled.log" 2>&1
+  py - "$W/map_room.prof" > "$W/map_room_profile.txt" <<'PY'
+import pstats, sys
+stats = pstats.Stats(sys.argv[1])
+stats.sort_stats("cumulative").print_stats(70)
+stats.sort_stats("tottime").print_stats(40)
+PY
+  cp "$W/map_room_profile.txt" "$OUT/"
   stamp "done"
   pack
   ;;

@@ -561,7 +561,12 @@ class Mapper:
             active[self._rotation % len(active)].step(cfg.view_flush_every)
             self._rotation += 1
             n_steps += 1
-        self._synchronise()
+        if cfg.frame_seconds is not None or cfg.seconds is not None:
+            # Time budgets are spent on the host clock: count the queued work too.
+            self._synchronise()
+        # Otherwise the slice stays queued on the GPU while this thread associates the
+        # next frame (CPU work): "training" then counts launch time, and the device's
+        # share shows up wherever the next synchronisation happens.
         self.timings["training"] += time.perf_counter() - start
         return n_steps
 
