@@ -366,7 +366,7 @@ def cloud_tests(
     merged = voxel_downsample(np.concatenate([track_points, new_points]), config.voxel_size)
     a = farthest_point_sample(track_points, config.n_test_points)
     b = farthest_point_sample(merged, config.n_test_points)
-    ranksum_p = min(float(stats.ranksums(a[:, k], b[:, k]).pvalue) for k in range(3))
+    ranksum_p = float(stats.ranksums(a, b, axis=0).pvalue.min())  # per axis, in one call
     ttest_p = None
     if len(centroid_history) >= max(2, config.min_history):
         extent = track_points.max(axis=0) - track_points.min(axis=0)
