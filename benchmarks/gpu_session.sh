@@ -177,6 +177,12 @@ map)
     prenom eval "$W/map_room_$p" --gt "$ROOM" --out "$W/eval_room_$p" > "$W/eval_room_$p.log" 2>&1
     tail -6 "$W/eval_room_$p.log" | tee -a "$log"
   done
+  stamp "map room (priors), PRENOM_WARMUP=1"
+  s=$(date +%s%N)
+  PRENOM_WARMUP=1 prenom map "$ROOM" --format cube-diorama --device "$dev" --priors "$PRIORS" "${mf[@]}" \
+    --out "$W/map_room_warmup" > "$W/map_room_warmup.log" 2>&1
+  echo "{\"priors\": \"priors\", \"warmup\": 1, \"wall_s\": $(( ($(date +%s%N) - s) / 1000000 )).0e-3}" > "$W/map_room_warmup_wall.json"
+  tail -3 "$W/map_room_warmup.log" | tee -a "$log"
   stamp "map room (priors) under cProfile"
   python3 -m cProfile -o "$W/map_room.prof" -m prenom_warp.cli map "$ROOM" --format cube-diorama --device "$dev" \
     --priors "$PRIORS" "${mf[@]}" --out "$W/map_room_profiled" > "$W/map_room_profiled.log" 2>&1

@@ -1,22 +1,24 @@
 """One-time start-up work, done on a background thread while the first frames are associated.
 
-The first object a mapper initialises used to pay for everything the
-process had not done yet (issue 10; profile of the room on the CPU):
+The first object a mapper initialises pays for what the process has not
+done yet (issue 10): the CUDA context and cuBLAS come up at the first CUDA
+tensor and matmul; Warp initialises its runtime and loads (on a cold kernel
+cache: compiles) each kernel module at its first launch (about 4 s a module
+with the CPU compiler, about 1 s with NVRTC). None of it depends on the data
+and association needs neither, so :func:`start_warmup` can do it on a thread
+while the first frames are associated. The caller waits for the future
+before its own first launch (:meth:`WarmUp.wait`), so the main thread and
+the warm-up never load a Warp module at the same time.
 
-- ``torch.optim``'s first optimizer imports ``torch._dynamo``
-  (about 2 s on a 2-core CPU);
-- the CUDA context and cuBLAS come up at the first CUDA tensor and matmul;
-- Warp initialises its runtime and loads (on a cold kernel cache: compiles)
-  each kernel module at its first launch (about 4 s a module with the CPU
-  compiler, about 1 s with NVRTC).
-
-None of it depends on the data, and association needs neither torch's
-optimizers nor Warp, so :func:`start_warmup` does it all on a thread from
-the moment the mapper is made. Warp's compiler and module loads run in C
-with the GIL released, so they overlap the mapper's own work for real; the
-import is Python and shares the GIL. The caller waits for the future before
-its own first launch (:meth:`WarmUp.wait`), so the main thread and the
-warm-up never load a Warp module at the same time.
+What is left out, and why the mapper does not warm up by default: the other
+first-use cost, ``torch.optim``'s import of ``torch._dynamo`` at the first
+optimizer (about 2 s on a 2-core CPU), is Python and holds the GIL; on a
+thread it slowed association by more than it saved (the room on the CPU,
+warm kernel cache: 12.1 / 14.7 s against 10.2 / 10.6 s). Without it the
+thread is a wash on the CPU (11.3 / 9.5 s against 10.6 / 10.2 s). The
+mapper's ``warm_up`` argument (default: the ``PRENOM_WARMUP`` environment
+variable, off unless "1") is there to measure it where module loads and
+the CUDA context cost more.
 """
 
 from __future__ import annotations
@@ -45,16 +47,13 @@ def warm_up(device: torch.device, modules=TRAINING_KERNEL_MODULES) -> dict:
         modules: names of the ``prenom_warp.kernels`` modules to load.
 
     Returns:
-        seconds per stage: ``torch_optim`` (the import), ``device`` (CUDA
-        context and a matmul; 0 on the CPU), ``warp`` (runtime and modules).
+        seconds per stage: ``device`` (CUDA context and a matmul; 0 on the
+        CPU), ``warp`` (runtime and modules).
     """
     from .ops._common import warp
 
     device = torch.device(device)
     seconds = {}
-    start = time.perf_counter()
-    importlib.import_module("torch._dynamo")  # what the first torch.optim.Adam(...) imports
-    seconds["torch_optim"] = time.perf_counter() - start
     start = time.perf_counter()
     if device.type == "cuda":
         if device.index is None:

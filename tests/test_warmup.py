@@ -1,7 +1,5 @@
 """The background warm-up: it loads the mapping kernels, and the mapper waits for it."""
 
-import sys
-
 import torch
 
 from prenom_warp.warmup import TRAINING_KERNEL_MODULES, WarmUp, start_warmup, warm_up
@@ -15,15 +13,14 @@ def _loaded_modules() -> set:
 
 def test_warm_up_loads_the_mapping_kernel_modules_on_the_device():
     seconds = warm_up(torch.device("cpu"))
-    assert set(seconds) == {"torch_optim", "device", "warp"} and all(v >= 0 for v in seconds.values())
-    assert "torch._dynamo" in sys.modules  # what torch.optim's first optimizer would import
+    assert set(seconds) == {"device", "warp"} and all(v >= 0 for v in seconds.values())
     assert {f"prenom_warp.kernels.{name}" for name in TRAINING_KERNEL_MODULES} <= _loaded_modules()
 
 
 def test_start_warmup_runs_on_a_thread_and_wait_returns_once_done():
     handle = start_warmup("cpu")
     seconds = handle.wait()
-    assert set(seconds) == {"torch_optim", "device", "warp"}
+    assert set(seconds) == {"device", "warp"}
     assert handle.wait() is seconds and handle.waited >= 0  # a second wait returns at once
 
 

@@ -36,6 +36,7 @@ categories without a prior.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 import warnings
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -306,10 +307,11 @@ class Mapper:
         run: JSON-safe identity of the run stored in each checkpoint (the
             sequence, its stride, ...); :meth:`from_checkpoint` refuses a
             checkpoint whose identity differs.
-        warm_up: start the one-time work of the first training step (torch's
-            optimizer import, CUDA context, Warp modules) on a background
-            thread now (:mod:`prenom_warp.warmup`); the first initialisation
-            waits for it.
+        warm_up: start the one-time work of the first training step (CUDA
+            context, Warp modules) on a background thread now
+            (:mod:`prenom_warp.warmup`); the first initialisation waits for
+            it. None: the ``PRENOM_WARMUP`` environment variable ("1": on;
+            off by default, see the module for the measurements).
 
     Use :meth:`process_frame` per frame, then :meth:`finish`; or :meth:`run`.
     :meth:`from_checkpoint` continues an interrupted run at frame
@@ -331,7 +333,7 @@ class Mapper:
         *,
         checkpoint_path=None,
         run: Optional[dict] = None,
-        warm_up: bool = True,
+        warm_up: Optional[bool] = None,
     ):
         self.config = config
         self.checkpoint_path = checkpoint_path
@@ -354,6 +356,8 @@ class Mapper:
         self._digest_pool: Optional[ThreadPoolExecutor] = None
         # The first object's one-time costs (torch.optim's import, CUDA context, Warp
         # modules) paid on a thread while the first frames are associated (warmup.py).
+        if warm_up is None:
+            warm_up = os.environ.get("PRENOM_WARMUP", "0") == "1"
         self._warmup = start_warmup(self.device) if warm_up else None
 
     # ---- per frame ------------------------------------------------------------------
