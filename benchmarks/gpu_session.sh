@@ -47,8 +47,8 @@ pack() {  # everything under $W into <= 15 MB parts: at most 8 files come back
 
 case "$stage" in
 tests)
-  files="tests/test_hash_encoding.py tests/test_volume_rendering.py tests/test_sampling.py tests/test_density_grid.py
-         tests/test_render.py tests/test_training_batch.py tests/test_trainer_cuda.py tests/test_batched.py"
+  files="${TESTS:-tests/test_hash_encoding.py tests/test_volume_rendering.py tests/test_sampling.py tests/test_density_grid.py
+         tests/test_render.py tests/test_training_batch.py tests/test_trainer_cuda.py tests/test_batched.py}"
   k=cuda; [ "$DRY" = 1 ] && k="cpu and not hypothesis"
   # shellcheck disable=SC2086
   py -m pytest -q -k "$k" -p no:cacheprovider --tb=short -rw $files 2>&1 | tee "$W/pytest.log" | tail -15 | tee -a "$log"
@@ -115,7 +115,8 @@ apps)
   PRIORS="$WORK/priors/priors"
   # Timed runs, alone on the machine: the real room mapped (with the new priors, and without), the demo.
   mf=(); [ "$DRY" = 1 ] && mf=(--max-frames 6 --iterations 5 --frame-iterations 2 --rays 256)
-  for p in priors none; do
+  # shellcheck disable=SC2086
+  for p in ${MAPS:-priors none}; do
     pr=(--priors "$PRIORS"); [ "$p" = none ] && pr=(--no-priors)
     stamp "map room ($p)"
     s=$(date +%s%N)
@@ -166,7 +167,8 @@ map)
   # for where the time goes, not for the figure).
   PRIORS="$WORK/priors/priors"; mkdir -p "$PRIORS"
   mf=(); [ "$DRY" = 1 ] && mf=(--max-frames 6 --iterations 5 --frame-iterations 2 --rays 256)
-  for p in priors none; do
+  # shellcheck disable=SC2086
+  for p in ${MAPS:-priors none}; do
     pr=(--priors "$PRIORS"); [ "$p" = none ] && pr=(--no-priors)
     stamp "map room ($p)"
     s=$(date +%s%N)
