@@ -45,6 +45,19 @@ pack() {  # everything under $W into <= 15 MB parts: at most 8 files come back
   ls -la "$OUT" | tee -a "$log"
 }
 
+map_room() {  # $1: priors (those in $PRIORS, then the shipped ones) or none; $2: log lines to show. Timed, evaluated.
+  local p="$1" s pr=(--priors "$PRIORS")
+  [ "$p" = none ] && pr=(--no-priors)
+  stamp "map room ($p)"
+  s=$(date +%s%N)
+  prenom map "$ROOM" --format cube-diorama --device "$dev" "${pr[@]}" "${mf[@]}" --out "$W/map_room_$p" \
+    > "$W/map_room_$p.log" 2>&1
+  echo "{\"priors\": \"$p\", \"wall_s\": $(( ($(date +%s%N) - s) / 1000000 )).0e-3}" > "$W/map_room_${p}_wall.json"
+  tail -"$2" "$W/map_room_$p.log" | tee -a "$log"
+  prenom eval "$W/map_room_$p" --gt "$ROOM" --out "$W/eval_room_$p" > "$W/eval_room_$p.log" 2>&1
+  tail -6 "$W/eval_room_$p.log" | tee -a "$log"
+}
+
 case "$stage" in
 tests)
   files="${TESTS:-tests/test_hash_encoding.py tests/test_volume_rendering.py tests/test_sampling.py tests/test_density_grid.py
@@ -116,17 +129,7 @@ apps)
   # Timed runs, alone on the machine: the real room mapped (with the new priors, and without), the demo.
   mf=(); [ "$DRY" = 1 ] && mf=(--max-frames 6 --iterations 5 --frame-iterations 2 --rays 256)
   # shellcheck disable=SC2086
-  for p in ${MAPS:-priors none}; do
-    pr=(--priors "$PRIORS"); [ "$p" = none ] && pr=(--no-priors)
-    stamp "map room ($p)"
-    s=$(date +%s%N)
-    prenom map "$ROOM" --format cube-diorama --device "$dev" "${pr[@]}" "${mf[@]}" --out "$W/map_room_$p" \
-      > "$W/map_room_$p.log" 2>&1
-    echo "{\"priors\": \"$p\", \"wall_s\": $(( ($(date +%s%N) - s) / 1000000 )).0e-3}" > "$W/map_room_${p}_wall.json"
-    tail -3 "$W/map_room_$p.log" | tee -a "$log"
-    prenom eval "$W/map_room_$p" --gt "$ROOM" --out "$W/eval_room_$p" > "$W/eval_room_$p.log" 2>&1
-    tail -6 "$W/eval_room_$p.log" | tee -a "$log"
-  done
+  for p in ${MAPS:-priors none}; do map_room "$p" 3; done
   stamp "demo"
   mkdir -p "$W/shipped_before" && cp prenom_warp/priors/data/*.safetensors "$W/shipped_before/" 2>/dev/null
   cp "$PRIORS"/*.safetensors prenom_warp/priors/data/ 2>/dev/null
@@ -168,17 +171,7 @@ map)
   PRIORS="$WORK/priors/priors"; mkdir -p "$PRIORS"
   mf=(); [ "$DRY" = 1 ] && mf=(--max-frames 6 --iterations 5 --frame-iterations 2 --rays 256)
   # shellcheck disable=SC2086
-  for p in ${MAPS:-priors none}; do
-    pr=(--priors "$PRIORS"); [ "$p" = none ] && pr=(--no-priors)
-    stamp "map room ($p)"
-    s=$(date +%s%N)
-    prenom map "$ROOM" --format cube-diorama --device "$dev" "${pr[@]}" "${mf[@]}" --out "$W/map_room_$p" \
-      > "$W/map_room_$p.log" 2>&1
-    echo "{\"priors\": \"$p\", \"wall_s\": $(( ($(date +%s%N) - s) / 1000000 )).0e-3}" > "$W/map_room_${p}_wall.json"
-    tail -12 "$W/map_room_$p.log" | tee -a "$log"
-    prenom eval "$W/map_room_$p" --gt "$ROOM" --out "$W/eval_room_$p" > "$W/eval_room_$p.log" 2>&1
-    tail -6 "$W/eval_room_$p.log" | tee -a "$log"
-  done
+  for p in ${MAPS:-priors none}; do map_room "$p" 12; done
   stamp "map room (priors), PRENOM_WARMUP=1"
   s=$(date +%s%N)
   PRENOM_WARMUP=1 prenom map "$ROOM" --format cube-diorama --device "$dev" --priors "$PRIORS" "${mf[@]}" \
