@@ -539,19 +539,23 @@ def graph_step(owner, what: str) -> torch.Tensor:
     owner so it does not try again, and runs the step eagerly.
     """
     if owner._graph is None:
-        try:
-            # A re-capture (new views, a new grid) needs no warm-up: the step's
-            # tensors have the shapes of the first capture's (n_rays x n_samples,
-            # whatever the pool), Adam's state exists and the kernels are loaded.
-            # It costs one step's host time instead of four (issue 10).
-            owner._graph = _CapturedStep(owner, warm_up=not getattr(owner, "_graph_captured", False))
-            owner._graph_captured = True
-            return owner._graph.last_values  # the capture ran this iteration's step
-        except Exception as error:
-            owner._graph, owner._graph_failed = None, True
-            warnings.warn(f"CUDA graph capture of the {what} failed ({error}); running eagerly")
-            torch.cuda.synchronize(owner.device)
-            return owner._eager_step()
+        # A re-capture (new views, a new grid) needs no warm-up: the step's
+        # tensors have the shapes of the first capture's (n_rays x n_samples,
+        # whatever the pool), Adam's state exists and the kernels are loaded.
+        # It costs one step's host time instead of four (issue 10). Should it
+        # fail all the same, the full recipe is tried before giving up.
+        attempts = (False, True) if getattr(owner, "_graph_captured", False) else (True,)
+        for warm_up in attempts:
+            try:
+                owner._graph = _CapturedStep(owner, warm_up=warm_up)
+                owner._graph_captured = True
+                return owner._graph.last_values  # the capture ran this iteration's step
+            except Exception as error:  # noqa: BLE001 - any capture failure falls back
+                owner._graph, failure = None, error
+                torch.cuda.synchronize(owner.device)
+        owner._graph_failed = True
+        warnings.warn(f"CUDA graph capture of the {what} failed ({failure}); running eagerly")
+        return owner._eager_step()
     return owner._graph.replay()
 
 
