@@ -123,18 +123,30 @@ def yaw_bounds_kernel(
     points: wp.array(dtype=wp.vec3),
     cos_yaw: wp.array(dtype=float),
     sin_yaw: wp.array(dtype=float),
+    stride: int,
     lo: wp.array2d(dtype=float),
     hi: wp.array2d(dtype=float),
 ):
-    """Per-yaw axis-aligned bounds of the rotated cloud; thread (g, p), lo/hi pre-set to +inf/-inf.
+    """Per-yaw axis-aligned bounds of the rotated cloud; lo/hi pre-set to +inf/-inf.
 
-    Min and max are order-independent, so the atomics give exact bounds.
+    Thread (g, t) takes points t, t + stride, ... (consecutive threads read
+    consecutive points) and adds its own bounds with six atomics: one atomic
+    per point made every point of a yaw wait on the same six addresses
+    (25 ms for 65536 points x 180 yaws on an H100, 0.3x the torch twin).
+    Min and max are order-independent, so the bounds are exact.
     """
-    g, p = wp.tid()
-    q = yaw_rotate(points[p], cos_yaw[g], sin_yaw[g])
+    g, t = wp.tid()
+    c = cos_yaw[g]
+    s = sin_yaw[g]
+    low = wp.vec3(wp.inf)
+    high = wp.vec3(-wp.inf)
+    for p in range(t, points.shape[0], stride):
+        q = yaw_rotate(points[p], c, s)
+        low = wp.min(low, q)
+        high = wp.max(high, q)
     for a in range(3):
-        wp.atomic_min(lo, g, a, q[a])
-        wp.atomic_max(hi, g, a, q[a])
+        wp.atomic_min(lo, g, a, low[a])
+        wp.atomic_max(hi, g, a, high[a])
 
 
 @wp.func
@@ -156,13 +168,22 @@ def yaw_scores_kernel(
     lo: wp.array(dtype=wp.vec3),
     hi: wp.array(dtype=wp.vec3),
     grid: wp.array3d(dtype=float),
+    stride: int,
     scores: wp.array(dtype=float),
 ):
-    """scores[g] += density of point p normalised under yaw g; thread (g, p), scores pre-zeroed.
+    """scores[g] += density of the points normalised under yaw g; scores pre-zeroed.
 
-    The float atomic sum depends on the thread order (not bit-reproducible).
+    Thread (g, t) sums points t, t + stride, ... and adds its sum with one
+    atomic (as yaw_bounds_kernel). The float sum depends on that order and
+    the atomics' (not bit-reproducible).
     """
-    g, p = wp.tid()
-    q = yaw_rotate(points[p], cos_yaw[g], sin_yaw[g])
-    x = yaw_normalise(q, lo[g], hi[g])
-    wp.atomic_add(scores, g, grid_trilinear(grid, x))
+    g, t = wp.tid()
+    c = cos_yaw[g]
+    s = sin_yaw[g]
+    low = lo[g]
+    high = hi[g]
+    total = float(0.0)
+    for p in range(t, points.shape[0], stride):
+        q = yaw_rotate(points[p], c, s)
+        total += grid_trilinear(grid, yaw_normalise(q, low, high))
+    wp.atomic_add(scores, g, total)

@@ -88,6 +88,11 @@ def query_density_grid(points: torch.Tensor, grid: torch.Tensor) -> torch.Tensor
     return _QueryDensityGrid.apply(points, grid)
 
 
+# 256 threads per yaw: 180 yaws x 256 = 46080 threads, enough to fill a GPU,
+# with 256-fold fewer atomics on each yaw's score and bounds than one thread per point.
+YAW_THREADS_PER_YAW = 256
+
+
 def yaw_sweep_scores(points: torch.Tensor, grid: torch.Tensor, yaws: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Accumulated prior density of the cloud normalised under each candidate yaw.
 
@@ -131,15 +136,19 @@ def yaw_sweep_scores(points: torch.Tensor, grid: torch.Tensor, yaws: torch.Tenso
     hi = torch.full((n_yaws, 3), float("-inf"), dtype=torch.float32, device=device)
     wp_points = warp_array(points, wp.vec3)
     trig = [warp_array(cos_yaw), warp_array(sin_yaw)]
+    # Threads per yaw: each takes every stride-th point and adds its partial
+    # result with one atomic per yaw (kernels: yaw_bounds_kernel).
+    stride = min(n_points, YAW_THREADS_PER_YAW)
     with torch.no_grad():
-        launch(k.yaw_bounds_kernel, (n_yaws, n_points), [wp_points, *trig, warp_array(lo), warp_array(hi)], device)
+        launch(k.yaw_bounds_kernel, (n_yaws, stride), [wp_points, *trig, stride, warp_array(lo), warp_array(hi)], device)
         _check_bounds(lo, hi)
         launch(
             k.yaw_scores_kernel,
-            (n_yaws, n_points),
-            [wp_points, *trig, warp_array(lo, wp.vec3), warp_array(hi, wp.vec3), warp_array(grid), warp_array(scores)],
+            (n_yaws, stride),
+            [wp_points, *trig, warp_array(lo, wp.vec3), warp_array(hi, wp.vec3), warp_array(grid), stride,
+             warp_array(scores)],
             device,
-        )
+        )  # fmt: skip
     return scores, hi - lo
 
 
