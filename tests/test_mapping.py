@@ -85,6 +85,21 @@ def test_main_clusters_drop_small_outlier_clusters():
     assert len(kept) == 500 and kept[:, 0].max() <= 0.1
 
 
+def test_farthest_point_sample_is_the_greedy_float64_sampling():
+    """The float32 in-place loop picks what the plain greedy definition picks:
+    each point the farthest (Euclidean, metres) from those chosen so far."""
+    rng = np.random.default_rng(3)
+    points = rng.random((3000, 3)) * [0.3, 0.2, 0.1] + [2.0, -1.0, 0.5]  # a cloud away from the origin
+    chosen = [0]
+    distance = np.linalg.norm(points - points[0], axis=1)
+    for _ in range(99):
+        chosen.append(int(distance.argmax()))
+        distance = np.minimum(distance, np.linalg.norm(points - points[chosen[-1]], axis=1))
+    np.testing.assert_array_equal(assoc.farthest_point_sample(points, 100), points[chosen])
+    small = points[:50]
+    np.testing.assert_array_equal(assoc.farthest_point_sample(small, 100), small)  # fewer points than asked: all
+
+
 def test_box_iou_and_projected_box():
     assert assoc.box_iou((0, 0, 10, 10), (5, 0, 15, 10)) == pytest.approx(50 / 150)
     assert assoc.box_iou((0, 0, 10, 10), (20, 20, 30, 30)) == 0.0
