@@ -405,3 +405,53 @@ def test_training_state_undoes_warmup_steps(steps_before):
     for a, b in zip(warmed.field.parameters(), plain.field.parameters()):
         assert torch.equal(a, b)
     assert warmed.iteration == plain.iteration == steps_before + 3
+
+
+class _FakeCapture:
+    """Stands in for _CapturedStep (CUDA-only): records each attempt, fails as told."""
+
+    attempts: list = []
+    fail_without_warm_up = False
+    fail_always = False
+
+    def __init__(self, owner, warm_up=True):
+        _FakeCapture.attempts.append(warm_up)
+        if self.fail_always or (self.fail_without_warm_up and not warm_up):
+            raise RuntimeError("capture failed")
+        self.last_values = torch.tensor([float(len(_FakeCapture.attempts))])
+
+    def replay(self):
+        return self.last_values
+
+
+@pytest.mark.parametrize(
+    "captured_before, fail_without, fail_always, attempts, fell_back",
+    [
+        (False, False, False, [True], False),  # a first capture warms up
+        (True, False, False, [False], False),  # a re-capture does not
+        (True, True, False, [False, True], False),  # ... unless it fails: then the full recipe
+        (True, False, True, [False, True], True),  # both fail: eager from now on, with a warning
+    ],
+)
+def test_graph_step_warms_up_only_the_first_capture(monkeypatch, captured_before, fail_without, fail_always, attempts, fell_back):
+    import prenom_warp.trainer as trainer_module
+
+    monkeypatch.setattr(trainer_module, "_CapturedStep", _FakeCapture)
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: None)
+    monkeypatch.setattr(_FakeCapture, "attempts", [])
+    monkeypatch.setattr(_FakeCapture, "fail_without_warm_up", fail_without)
+    monkeypatch.setattr(_FakeCapture, "fail_always", fail_always)
+    eager = torch.tensor([-1.0])
+    owner = type("Owner", (), {})()
+    owner._graph, owner._graph_failed, owner.device = None, False, torch.device("cpu")
+    owner._eager_step = lambda: eager
+    if captured_before:
+        owner._graph_captured = True
+    if fell_back:
+        with pytest.warns(UserWarning, match="capture of the training step failed"):
+            values = trainer_module.graph_step(owner, "training step")
+        assert values is eager and owner._graph_failed and owner._graph is None
+    else:
+        values = trainer_module.graph_step(owner, "training step")
+        assert values is owner._graph.last_values and owner._graph_captured and not owner._graph_failed
+    assert _FakeCapture.attempts == attempts
