@@ -154,6 +154,7 @@ class BatchedTrainer:
         self._graph: Optional[_CapturedStep] = None
         self._graph_inputs: tuple = ()
         self._graph_failed = False
+        self._graph_captured = False  # once True, re-captures skip the warm-up (graph_step)
 
     @classmethod
     def from_fields(

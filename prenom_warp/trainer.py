@@ -338,6 +338,7 @@ class ObjectTrainer:
         self._step_counter = torch.zeros(1, dtype=torch.int64, device=self.device)
         self._graph: Optional["_CapturedStep"] = None
         self._graph_failed = False
+        self._graph_captured = False  # once True, re-captures skip the warm-up (graph_step)
         self.views: list[TrainingView] = []
         self._view_parts: list[dict] = []  # per view, its drawable pixels on the device
         self.pool: Optional[PixelPool] = None
@@ -534,9 +535,10 @@ def graph_step(owner, what: str) -> torch.Tensor:
     """Replay ``owner``'s captured step, capturing it first (a real step).
 
     ``owner`` (an ObjectTrainer or a BatchedTrainer) has ``_graph``,
-    ``_graph_failed``, ``device`` and what :class:`_CapturedStep` needs. A
-    failed capture is an optimisation lost, not an error: it warns, marks the
-    owner so it does not try again, and runs the step eagerly.
+    ``_graph_failed``, ``_graph_captured``, ``device`` and what
+    :class:`_CapturedStep` needs. A failed capture is an optimisation lost,
+    not an error: it warns, marks the owner so it does not try again, and
+    runs the step eagerly.
     """
     if owner._graph is None:
         # A re-capture (new views, a new grid) needs no warm-up: the step's
@@ -544,7 +546,7 @@ def graph_step(owner, what: str) -> torch.Tensor:
         # whatever the pool), Adam's state exists and the kernels are loaded.
         # It costs one step's host time instead of four (issue 10). Should it
         # fail all the same, the full recipe is tried before giving up.
-        attempts = (False, True) if getattr(owner, "_graph_captured", False) else (True,)
+        attempts = (False, True) if owner._graph_captured else (True,)
         for warm_up in attempts:
             try:
                 owner._graph = _CapturedStep(owner, warm_up=warm_up)

@@ -433,7 +433,9 @@ class _FakeCapture:
         (True, False, True, [False, True], True),  # both fail: eager from now on, with a warning
     ],
 )
-def test_graph_step_warms_up_only_the_first_capture(monkeypatch, captured_before, fail_without, fail_always, attempts, fell_back):
+def test_graph_step_warms_up_only_the_first_capture(
+    monkeypatch, captured_before, fail_without, fail_always, attempts, fell_back
+):
     import prenom_warp.trainer as trainer_module
 
     monkeypatch.setattr(trainer_module, "_CapturedStep", _FakeCapture)
@@ -444,9 +446,8 @@ def test_graph_step_warms_up_only_the_first_capture(monkeypatch, captured_before
     eager = torch.tensor([-1.0])
     owner = type("Owner", (), {})()
     owner._graph, owner._graph_failed, owner.device = None, False, torch.device("cpu")
+    owner._graph_captured = captured_before
     owner._eager_step = lambda: eager
-    if captured_before:
-        owner._graph_captured = True
     if fell_back:
         with pytest.warns(UserWarning, match="capture of the training step failed"):
             values = trainer_module.graph_step(owner, "training step")

@@ -354,8 +354,8 @@ class Mapper:
         # degenerate input must be reported, never dropped silently (issue 12).
         self.skipped: list[dict] = []
         self._digest_pool: Optional[ThreadPoolExecutor] = None
-        # The first object's one-time costs (torch.optim's import, CUDA context, Warp
-        # modules) paid on a thread while the first frames are associated (warmup.py).
+        # Optionally the first object's one-time costs (CUDA context, Warp modules)
+        # paid on a thread while the first frames are associated (warmup.py).
         if warm_up is None:
             warm_up = os.environ.get("PRENOM_WARMUP", "0") == "1"
         self._warmup = start_warmup(self.device) if warm_up else None
