@@ -15,10 +15,13 @@ first-use cost, ``torch.optim``'s import of ``torch._dynamo`` at the first
 optimizer (about 2 s on a 2-core CPU), is Python and holds the GIL; on a
 thread it slowed association by more than it saved (the room on the CPU,
 warm kernel cache: 12.1 / 14.7 s against 10.2 / 10.6 s). Without it the
-thread is a wash on the CPU (11.3 / 9.5 s against 10.6 / 10.2 s). The
-mapper's ``warm_up`` argument (default: the ``PRENOM_WARMUP`` environment
-variable, off unless "1") is there to measure it where module loads and
-the CUDA context cost more.
+thread still costs more than it saves on the CPU: Warp's module loading
+hashes the kernels in Python, under the GIL (benchmarks/profile_mapping.py,
+one process per run, median of 2: 13.3 s against 11.4 s; association 7.4
+against 5.5 s, initialisation 4.0 against 4.2 s). The mapper's ``warm_up``
+argument (default: the ``PRENOM_WARMUP`` environment variable, off unless
+"1") is there to measure it on a GPU, where the CUDA context and NVRTC
+compiles on a cold cache cost more; drop it if it does not pay there.
 """
 
 from __future__ import annotations
