@@ -100,7 +100,8 @@ class WarmUp:
 
 
 def start_warmup(device: torch.device, modules=TRAINING_KERNEL_MODULES) -> WarmUp:
-    """:func:`warm_up` on a daemon thread of its own; returns the handle to wait on."""
+    """:func:`warm_up` on a thread of its own (not a daemon: interpreter exit
+    waits for it); returns the handle to wait on."""
     executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="prenom-warmup")
     future = executor.submit(warm_up, torch.device(device), modules)
     executor.shutdown(wait=False)  # the thread ends with its one job
