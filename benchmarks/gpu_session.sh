@@ -45,14 +45,16 @@ pack() {  # everything under $W into <= 15 MB parts: at most 8 files come back
   ls -la "$OUT" | tee -a "$log"
 }
 
-map_room() {  # $1: priors (those in $PRIORS, then the shipped ones), none, or warmup (priors with
-  # PRENOM_WARMUP=1); $2: log lines to show. Timed, evaluated.
-  local p="$1" s w=0 pr=(--priors "$PRIORS")
+map_room() {  # $1: priors (those in $PRIORS, then the shipped ones), none, warmup (priors with
+  # PRENOM_WARMUP=1) or cold (priors, an empty Warp kernel cache: a first run's compiles);
+  # $2: log lines to show. Timed, evaluated.
+  local p="$1" s w=0 pr=(--priors "$PRIORS") cache="$WARP_CACHE_PATH"
   [ "$p" = none ] && pr=(--no-priors)
   [ "$p" = warmup ] && w=1
+  [ "$p" = cold ] && cache="$(mktemp -d)"
   stamp "map room ($p)"
   s=$(date +%s%N)
-  PRENOM_WARMUP=$w prenom map "$ROOM" --format cube-diorama --device "$dev" "${pr[@]}" "${mf[@]}" --out "$W/map_room_$p" \
+  WARP_CACHE_PATH="$cache" PRENOM_WARMUP=$w prenom map "$ROOM" --format cube-diorama --device "$dev" "${pr[@]}" "${mf[@]}" --out "$W/map_room_$p" \
     > "$W/map_room_$p.log" 2>&1
   echo "{\"priors\": \"$p\", \"wall_s\": $(( ($(date +%s%N) - s) / 1000000 )).0e-3}" > "$W/map_room_${p}_wall.json"
   tail -"$2" "$W/map_room_$p.log" | tee -a "$log"
@@ -168,12 +170,13 @@ apps)
   ;;
 map)
   # The room mapped end to end, timed alone on the machine (with the shipped priors plus any
-  # in $WORK/priors/priors, without, and with the background warm-up), evaluated; then once
+  # in $WORK/priors/priors: first with an empty kernel cache, then warm; without; and with the
+  # background warm-up), evaluated; then once
   # more under cProfile (slower: for where the time goes, not for the figure).
   PRIORS="$WORK/priors/priors"; mkdir -p "$PRIORS"
   mf=(); [ "$DRY" = 1 ] && mf=(--max-frames 6 --iterations 5 --frame-iterations 2 --rays 256)
   # shellcheck disable=SC2086
-  for p in ${MAPS:-priors none warmup}; do map_room "$p" 12; done
+  for p in ${MAPS:-cold priors none warmup}; do map_room "$p" 12; done
   stamp "map room (priors) under cProfile"
   python3 -m cProfile -o "$W/map_room.prof" -m prenom_warp.cli map "$ROOM" --format cube-diorama --device "$dev" \
     --priors "$PRIORS" "${mf[@]}" --out "$W/map_room_profiled" > "$W/map_room_profiled.log" 2>&1
