@@ -438,3 +438,25 @@ def test_real_room_annotations(cube_diorama_room):
         inside = np.all(np.abs(local) <= ann.size / 2 + 0.002, axis=1)  # 2 mm: a pixel footprint at 1-2 m
         assert inside.mean() > 0.995
         print(f"{ann.name}: size {np.round(ann.size * 1000, 1)} mm, centre {np.round(ann.T_world_object[:3, 3], 4)}")
+
+
+@pytest.mark.parametrize("id_offset", [0, 70_000, -40])
+def test_detections_from_mask_boxes_and_ids_for_small_large_and_negative_ids(id_offset):
+    # Small ids take find_objects directly, large or negative ones the np.unique
+    # renumbering: both must give every id's tight box, in id order.
+    from prenom_warp.datasets.base import detections_from_mask, instance_ids
+
+    rng = np.random.default_rng(3)
+    mask = np.zeros((48, 64), np.int32)
+    for instance_id, (y, x, h, w) in zip((3, 7, 250), ((2, 5, 10, 20), (20, 30, 15, 9), (40, 0, 8, 64))):
+        mask[y : y + h, x : x + w] = instance_id
+    mask[rng.random(mask.shape) < 0.02] = 7  # scattered pixels widen id 7's box
+    mask = np.where(mask > 0, mask + id_offset, 0).astype(np.int32)
+    ids = sorted(set(np.unique(mask).tolist()) - {0})
+    detections = detections_from_mask(mask, {i: f"c{i}" for i in ids}, {ids[0]: 0.5})
+    assert [d.instance_id for d in detections] == ids
+    for det in detections:
+        rows, cols = np.nonzero(mask == det.instance_id)
+        assert det.box == (cols.min(), rows.min(), cols.max() + 1, rows.max() + 1)
+        assert det.label == f"c{det.instance_id}" and det.score == (0.5 if det.instance_id == ids[0] else 1.0)
+    np.testing.assert_array_equal(instance_ids(mask), np.unique(mask))

@@ -88,14 +88,9 @@ def detections_from_mask(
         Detections sorted by instance id; boxes (x_min, y_min, x_max, y_max)
         in pixels, max exclusive (frames.Detection).
     """
-    ids, inverse = np.unique(mask, return_inverse=True)
-    # find_objects wants labels 1..n: the position in ``ids`` plus one.
-    slices = ndimage.find_objects(inverse.reshape(mask.shape) + 1)
     scores = scores or {}
     detections = []
-    for instance_id, box in zip(ids.tolist(), slices):
-        if instance_id == 0 or box is None:
-            continue
+    for instance_id, box in _instance_boxes(mask):
         rows, cols = box
         detections.append(
             Detection(
@@ -106,6 +101,39 @@ def detections_from_mask(
             )
         )
     return detections
+
+
+# Instance ids below this are labels for scipy's find_objects as they are (a
+# list of this many entries at most); larger ids are renumbered first.
+_DIRECT_ID_LIMIT = 1 << 16
+
+
+def _small_ids(mask: np.ndarray) -> bool:
+    return mask.size > 0 and int(mask.min()) >= 0 and int(mask.max()) < _DIRECT_ID_LIMIT
+
+
+def _instance_boxes(mask: np.ndarray) -> list[tuple[int, tuple[slice, slice]]]:
+    """(id, (row slice, column slice)) of every non-zero id of an int mask, by id.
+
+    Small non-negative ids (instance masks read from PNGs) go to
+    find_objects directly, a single pass; the renumbering by np.unique that
+    any other ids need is a sort of the whole image, 30 times slower at
+    640x480 (it was half of a frame's decoding time).
+    """
+    if _small_ids(mask):
+        slices = ndimage.find_objects(mask)  # entry i: label i + 1, None where absent
+        return [(i + 1, box) for i, box in enumerate(slices) if box is not None]
+    ids, inverse = np.unique(mask, return_inverse=True)
+    # find_objects wants labels 1..n: the position in ``ids`` plus one.
+    slices = ndimage.find_objects(inverse.reshape(mask.shape) + 1)
+    return [(i, box) for i, box in zip(ids.tolist(), slices) if i != 0 and box is not None]
+
+
+def instance_ids(mask: np.ndarray) -> np.ndarray:
+    """The distinct ids of an int mask, ascending (np.unique's result; a bincount for small ids)."""
+    if _small_ids(mask):
+        return np.flatnonzero(np.bincount(mask.ravel()))
+    return np.unique(mask)
 
 
 class Sequence(abc.ABC):
@@ -306,7 +334,7 @@ class Sequence(abc.ABC):
         """Map each id's label; ids without a category are zeroed in ``mask`` (in place)."""
         categories = {}
         drop = []
-        for instance_id in np.unique(mask).tolist():
+        for instance_id in instance_ids(mask).tolist():
             if instance_id == 0:
                 continue
             if instance_id not in labels:
