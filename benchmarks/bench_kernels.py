@@ -145,27 +145,36 @@ def bench_sampling(bench: Bench, n_rays: int, n_samples: int, size: str):
     grid = _blob_grid(64, device)
     mods = {"warp": sampling_ops, "torch": sampling_ref}
 
-    def box_and_stratified(impl):
-        mod = mods[impl]
+    def box_and_stratified(check: bool):
+        def make(impl):
+            mod = mods[impl]
 
-        def run():
-            t_near, t_far, hit = mod.ray_box_intersect(rays_o, rays_d)
-            return mod.stratified_samples(rays_o, rays_d, t_near, t_far, hit, n_samples, 0)
+            def run():
+                t_near, t_far, hit = mod.ray_box_intersect(rays_o, rays_d, check_values=check)
+                return mod.stratified_samples(rays_o, rays_d, t_near, t_far, hit, n_samples, 0, check_values=check)
 
-        return run
+            return run
+
+        return make
 
     t_near, t_far, hit = sampling_ops.ray_box_intersect(rays_o, rays_d)
 
-    def cdf(impl):
-        mod = mods[impl]
+    def cdf(check: bool):
+        def make(impl):
+            mod = mods[impl]
 
-        def run():
-            return mod.cdf_samples(rays_o, rays_d, t_near, t_far, hit, grid, n_samples, n_samples, 0)
+            def run():
+                return mod.cdf_samples(rays_o, rays_d, t_near, t_far, hit, grid, n_samples, n_samples, 0, check_values=check)
 
-        return run
+            return run
 
-    bench.compare("ray_box+stratified", size, n_rays * n_samples, "samples", box_and_stratified)
-    bench.compare("cdf_samples", size, n_rays * n_samples, "samples", cdf)
+        return make
+
+    # Checked (the default: one host sync for the values) and unchecked (check_values=False,
+    # as a caller that made the rays itself); the twins never check.
+    for check, suffix in ((True, ""), (False, " unchecked")):
+        bench.compare("ray_box+stratified" + suffix, size, n_rays * n_samples, "samples", box_and_stratified(check))
+        bench.compare("cdf_samples" + suffix, size, n_rays * n_samples, "samples", cdf(check))
 
 
 def bench_density_grid(bench: Bench, n_points: int, size: str):

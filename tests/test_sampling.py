@@ -251,3 +251,32 @@ def test_bad_inputs_raise_named_errors():
         ops.cdf_samples(o, d, t_near, t_far, hit, grid, 0, 8, seed=0)
     with pytest.raises(InputValueError, match="eps"):
         ops.cdf_samples(o, d, t_near, t_far, hit, grid, 8, 8, seed=0, eps=-1.0)
+
+
+def test_check_values_false_gives_the_same_samples_and_skips_only_the_value_checks(device):
+    o, d = _hitting_rays(200, device, seed=4)
+    grid = (torch.rand(8, 8, 8, generator=torch.Generator().manual_seed(5)) * 3).to(device)
+    checked = ops.ray_box_intersect(o, d)
+    unchecked = ops.ray_box_intersect(o, d, check_values=False)
+    for a, b in zip(checked, unchecked):
+        assert torch.equal(a, b)
+    t_near, t_far, hit = checked
+    for sample in (
+        lambda **kw: ops.stratified_samples(o, d, t_near, t_far, hit, 16, 3, **kw),
+        lambda **kw: ops.cdf_samples(o, d, t_near, t_far, hit, grid, 16, 12, 3, **kw),
+    ):
+        for a, b in zip(sample(), sample(check_values=False)):
+            assert torch.equal(a, b)
+    # Unchecked, a NaN origin is the caller's business: no error (outputs of the right shape).
+    nan_o = o.clone()
+    nan_o[0, 0] = math.nan
+    with pytest.raises(InputValueError, match="rays_o"):
+        ops.ray_box_intersect(nan_o, d)
+    assert ops.ray_box_intersect(nan_o, d, check_values=False)[0].shape == (200,)
+    reversed_far = t_near - 1.0
+    with pytest.raises(InputValueError, match="reversed"):
+        ops.stratified_samples(o, d, t_near, reversed_far, hit, 4, 0)
+    assert ops.stratified_samples(o, d, t_near, reversed_far, hit, 4, 0, check_values=False)[0].shape == (200, 4)
+    # Shapes and dtypes are still checked.
+    with pytest.raises(InputTypeError, match="rays_o"):
+        ops.ray_box_intersect(o.double(), d, check_values=False)

@@ -118,6 +118,14 @@ def warp_array(tensor: torch.Tensor, dtype=None, ctype: bool = False):
     return wp.from_torch(tensor.detach(), dtype=dtype, requires_grad=False, return_ctype=ctype)
 
 
+def warp_ctype(tensor: torch.Tensor, dtype=None):
+    """``warp_array(tensor, dtype, ctype=True)``: the light launch descriptor,
+    for kernels whose argument types are all concrete (every kernel but the
+    generic hash-encoding ones). A full ``wp.array`` per argument was most of
+    a standalone op's host time (0.53 -> 0.27 ms a render_rays call on the CPU)."""
+    return warp_array(tensor, dtype, ctype=True)
+
+
 def launch(kernel, dim, inputs: list, device: torch.device) -> None:
     """Launch ``kernel`` over ``dim`` threads on ``device`` (torch's current stream on CUDA)."""
     wp = warp()

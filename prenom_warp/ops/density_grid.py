@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 from ..errors import InputTypeError, InputValueError
-from ._common import check_tensor, launch, warp, warp_array
+from ._common import check_tensor, launch, warp, warp_ctype
 
 __all__ = ["query_density_grid", "yaw_sweep_scores", "density_grid_points", "check_grid"]
 
@@ -45,7 +45,7 @@ class _QueryDensityGrid(torch.autograd.Function):
         launch(
             k.query_kernel,
             points.shape[0],
-            [warp_array(points, wp.vec3), warp_array(grid), warp_array(out)],
+            [warp_ctype(points, wp.vec3), warp_ctype(grid), warp_ctype(out)],
             points.device,
         )
         ctx.save_for_backward(points)
@@ -64,7 +64,7 @@ class _QueryDensityGrid(torch.autograd.Function):
         launch(
             k.query_backward_kernel,
             points.shape[0],
-            [warp_array(points, wp.vec3), warp_array(grad_out), warp_array(grad_grid)],
+            [warp_ctype(points, wp.vec3), warp_ctype(grad_out), warp_ctype(grad_grid)],
             points.device,
         )
         return None, grad_grid
@@ -134,19 +134,19 @@ def yaw_sweep_scores(points: torch.Tensor, grid: torch.Tensor, yaws: torch.Tenso
     sin_yaw = torch.sin(yaws).contiguous()
     lo = torch.full((n_yaws, 3), float("inf"), dtype=torch.float32, device=device)
     hi = torch.full((n_yaws, 3), float("-inf"), dtype=torch.float32, device=device)
-    wp_points = warp_array(points, wp.vec3)
-    trig = [warp_array(cos_yaw), warp_array(sin_yaw)]
+    wp_points = warp_ctype(points, wp.vec3)
+    trig = [warp_ctype(cos_yaw), warp_ctype(sin_yaw)]
     # Threads per yaw: each takes every stride-th point and adds its partial
     # result with one atomic per yaw (kernels: yaw_bounds_kernel).
     stride = min(n_points, YAW_THREADS_PER_YAW)
     with torch.no_grad():
-        launch(k.yaw_bounds_kernel, (n_yaws, stride), [wp_points, *trig, stride, warp_array(lo), warp_array(hi)], device)
+        launch(k.yaw_bounds_kernel, (n_yaws, stride), [wp_points, *trig, stride, warp_ctype(lo), warp_ctype(hi)], device)
         _check_bounds(lo, hi)
         launch(
             k.yaw_scores_kernel,
             (n_yaws, stride),
-            [wp_points, *trig, warp_array(lo, wp.vec3), warp_array(hi, wp.vec3), warp_array(grid), stride,
-             warp_array(scores)],
+            [wp_points, *trig, warp_ctype(lo, wp.vec3), warp_ctype(hi, wp.vec3), warp_ctype(grid), stride,
+             warp_ctype(scores)],
             device,
         )  # fmt: skip
     return scores, hi - lo

@@ -17,7 +17,7 @@ import math
 import torch
 
 from ..errors import InputTypeError, InputValueError
-from ._common import check_tensor, launch, warp, warp_array
+from ._common import check_tensor, launch, warp, warp_ctype
 from .density_grid import check_grid
 
 __all__ = ["ray_box_intersect", "stratified_samples", "cdf_samples"]
@@ -143,7 +143,7 @@ def _check_float(name: str, value, minimum: float | None = None) -> float:
 
 
 def ray_box_intersect(
-    rays_o: torch.Tensor, rays_d: torch.Tensor, t_min: float = 0.0
+    rays_o: torch.Tensor, rays_d: torch.Tensor, t_min: float = 0.0, *, check_values: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Intersect rays with the unit cube [0, 1]^3 (slab method).
 
@@ -156,6 +156,9 @@ def ray_box_intersect(
         rays_o: (n_rays, 3) float32 origins, normalised object frame.
         rays_d: (n_rays, 3) float32 directions, finite and non-zero (any length).
         t_min: lower bound of t (0: nothing behind the camera).
+        check_values: check the rays' and intervals' values (one host sync,
+            most of the op's time on a GPU); False skips it for rays the
+            caller made itself (shapes, dtypes and devices are checked anyway).
 
     Returns:
         t_near: (n_rays,) float32, max(entry, t_min); t_far: (n_rays,) float32
@@ -174,9 +177,10 @@ def ray_box_intersect(
     t_near = torch.empty(n_rays, dtype=torch.float32, device=device)
     t_far = torch.empty_like(t_near)
     hit = torch.empty(n_rays, dtype=torch.bool, device=device)
-    inputs = [warp_array(rays_o, wp.vec3), warp_array(rays_d, wp.vec3), t_min]
-    launch(k.ray_box_kernel, n_rays, [*inputs, warp_array(t_near), warp_array(t_far), warp_array(hit)], device)
-    _check_rays_values(rays_o, rays_d, t_near, t_far)
+    inputs = [warp_ctype(rays_o, wp.vec3), warp_ctype(rays_d, wp.vec3), t_min]
+    launch(k.ray_box_kernel, n_rays, [*inputs, warp_ctype(t_near), warp_ctype(t_far), warp_ctype(hit)], device)
+    if check_values:
+        _check_rays_values(rays_o, rays_d, t_near, t_far)
     return t_near, t_far, hit
 
 
@@ -193,6 +197,8 @@ def stratified_samples(
     hit: torch.Tensor,
     n_samples: int,
     seed: int,
+    *,
+    check_values: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One jittered sample in each of ``n_samples`` equal bins of [t_near, t_far].
 
@@ -205,6 +211,8 @@ def stratified_samples(
         t_near, t_far: (n_rays,) float32, finite with t_far >= t_near where
             hit (ray_box_intersect's output; checked). hit: (n_rays,) bool.
         n_samples: samples per ray, >= 1. seed: any int (used mod 2^32).
+        check_values: check the intervals' values (one host sync); False
+            skips it (as :func:`ray_box_intersect`'s ``check_values``).
 
     Returns:
         t: (n_rays, n_samples) float32 sorted, in [t_near, t_far]; delta:
@@ -220,15 +228,16 @@ def stratified_samples(
     _check_interval(t_near, t_far, hit, sizes, device)
     n_samples = _check_count("n_samples", n_samples)
     seed = _check_seed(seed)
-    _check_interval_values(rays_d, t_near, t_far, hit)
+    if check_values:
+        _check_interval_values(rays_d, t_near, t_far, hit)
     k = _kernels()
     wp = warp()
     t, delta = _empty_samples(rays_o.shape[0], n_samples, device)
-    inputs = [warp_array(rays_d, wp.vec3), warp_array(t_near), warp_array(t_far), warp_array(hit)]
+    inputs = [warp_ctype(rays_d, wp.vec3), warp_ctype(t_near), warp_ctype(t_far), warp_ctype(hit)]
     launch(
         k.stratified_kernel,
         rays_o.shape[0],
-        [*inputs, 1.0 / n_samples, wp.uint32(seed), warp_array(t), warp_array(delta)],
+        [*inputs, 1.0 / n_samples, wp.uint32(seed), warp_ctype(t), warp_ctype(delta)],
         device,
     )
     return t, delta
@@ -245,6 +254,8 @@ def cdf_samples(
     n_samples: int,
     seed: int,
     eps: float = 1e-4,
+    *,
+    check_values: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The paper's probabilistic ray sampling, steered by a prior density grid.
 
@@ -266,6 +277,8 @@ def cdf_samples(
             passes over the bins, no per-thread array).
         n_samples: samples per ray (N_r, paper: 32), >= 1.
         seed: any int (used mod 2^32). eps: escape threshold (paper: 1e-4).
+        check_values: check the intervals' and the grid's values (one host
+            sync); False skips it (as :func:`ray_box_intersect`'s).
 
     Returns:
         t, delta: (n_rays, n_samples) float32 as :func:`stratified_samples`.
@@ -282,17 +295,18 @@ def cdf_samples(
     n_samples = _check_count("n_samples", n_samples)
     seed = _check_seed(seed)
     eps = _check_float("eps", eps, minimum=0.0)
-    _check_interval_values(rays_d, t_near, t_far, hit, density_grid)
+    if check_values:
+        _check_interval_values(rays_d, t_near, t_far, hit, density_grid)
     k = _kernels()
     wp = warp()
     t, delta = _empty_samples(rays_o.shape[0], n_samples, device)
-    rays = [warp_array(rays_o, wp.vec3), warp_array(rays_d, wp.vec3)]
-    interval = [warp_array(t_near), warp_array(t_far), warp_array(hit)]
+    rays = [warp_ctype(rays_o, wp.vec3), warp_ctype(rays_d, wp.vec3)]
+    interval = [warp_ctype(t_near), warp_ctype(t_far), warp_ctype(hit)]
     counts = [n_coarse, 1.0 / n_coarse, 1.0 / n_samples, wp.uint32(seed), eps]
     launch(
         k.cdf_kernel,
         rays_o.shape[0],
-        [*rays, *interval, warp_array(density_grid), *counts, warp_array(t), warp_array(delta)],
+        [*rays, *interval, warp_ctype(density_grid), *counts, warp_ctype(t), warp_ctype(delta)],
         device,
     )
     return t, delta

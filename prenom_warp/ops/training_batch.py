@@ -16,7 +16,7 @@ from typing import NamedTuple, Optional
 import torch
 
 from ..errors import InputValueError
-from ._common import check_tensor, launch, warp, warp_array
+from ._common import check_tensor, launch, warp, warp_ctype
 from .density_grid import check_grid
 from .sampling import _check_count, _check_float, _check_seed
 
@@ -184,7 +184,7 @@ def sample_training_rays(
         n_hit=torch.zeros((1,), dtype=f32, device=device),
     )
     grid = density_grid if density_grid is not None else torch.zeros((2, 2, 2), dtype=f32, device=device)
-    c = lambda tensor, dtype=None: warp_array(tensor, dtype, ctype=True)  # noqa: E731
+    c = warp_ctype
     inputs = [
         c(pool_uv, wp.vec2), c(pool_rgb, wp.vec3), c(pool_depth), c(pool_is_object),
         c(view_offsets), c(view_counts), c(ray_linear, wp.mat33), c(ray_origin, wp.vec3),
@@ -261,7 +261,7 @@ def render_loss(
 
 def _views(tensors, vectors):
     wp = warp()
-    return [warp_array(x, wp.vec3 if vec else None, ctype=True) for x, vec in zip(tensors, vectors)]
+    return [warp_ctype(x, wp.vec3 if vec else None) for x, vec in zip(tensors, vectors)]
 
 
 # Which render_loss inputs are (.., 3) vectors, in argument order t .. n_hit.
@@ -286,7 +286,7 @@ class _RenderLoss(torch.autograd.Function):
         inputs = (t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit)
         outputs = (colour, depth, opacity, weights, transmittance_after)
         args = [*_views(inputs, _INPUT_IS_VEC3), l_d, l_s, *_views(outputs, (True, False, False, False, False))]
-        launch(k.render_loss_forward, n_rays, [*args, warp_array(losses, ctype=True)], device)
+        launch(k.render_loss_forward, n_rays, [*args, warp_ctype(losses)], device)
         ctx.save_for_backward(*inputs, *outputs)
         ctx.lambdas = (l_d, l_s)
         return losses

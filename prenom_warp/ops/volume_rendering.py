@@ -11,7 +11,7 @@ from typing import Optional
 
 import torch
 
-from ._common import check_tensor, launch, warp, warp_array
+from ._common import check_tensor, launch, warp, warp_ctype
 
 __all__ = ["render_rays"]
 
@@ -102,17 +102,17 @@ def _forward(t, delta, sigma, rgb, background, *, store_transmittance: bool):
         # strides it may refuse (torch calls any empty tensor contiguous).
         return colour, depth, opacity, weights, transmittance_after
     inputs = [
-        warp_array(t),
-        warp_array(delta),
-        warp_array(sigma),
-        warp_array(rgb, dtype=wp.vec3),
-        warp_array(background, dtype=wp.vec3),
+        warp_ctype(t),
+        warp_ctype(delta),
+        warp_ctype(sigma),
+        warp_ctype(rgb, dtype=wp.vec3),
+        warp_ctype(background, dtype=wp.vec3),
         int(store_transmittance),
-        warp_array(colour, dtype=wp.vec3),
-        warp_array(depth),
-        warp_array(opacity),
-        warp_array(weights),
-        warp_array(transmittance_after),
+        warp_ctype(colour, dtype=wp.vec3),
+        warp_ctype(depth),
+        warp_ctype(opacity),
+        warp_ctype(weights),
+        warp_ctype(transmittance_after),
     ]
     launch(_kernels().render_rays_forward, n_rays, inputs, sigma.device)
     return colour, depth, opacity, weights, transmittance_after
@@ -123,8 +123,8 @@ def _cotangent(grad: Optional[torch.Tensor], like: torch.Tensor, dtype=None):
     was not used) becomes a zero-size view of ``like`` that the kernel never
     reads, so no zero tensor is allocated and filled."""
     if grad is None:
-        return warp_array(like[:0], dtype=dtype), 0
-    return warp_array(grad.contiguous(), dtype=dtype), 1
+        return warp_ctype(like[:0], dtype=dtype), 0
+    return warp_ctype(grad.contiguous(), dtype=dtype), 1
 
 
 class _RenderRays(torch.autograd.Function):
@@ -171,13 +171,13 @@ def _backward(saved, cotangents):
     g_opacity, has_opacity = _cotangent(grad_opacity, opacity)
     g_weights, has_weights = _cotangent(grad_weights, weights)
     inputs = [
-        warp_array(t),
-        warp_array(delta),
-        warp_array(rgb, dtype=wp.vec3),
-        warp_array(background, dtype=wp.vec3),
-        warp_array(weights),
-        warp_array(transmittance_after),
-        warp_array(opacity),
+        warp_ctype(t),
+        warp_ctype(delta),
+        warp_ctype(rgb, dtype=wp.vec3),
+        warp_ctype(background, dtype=wp.vec3),
+        warp_ctype(weights),
+        warp_ctype(transmittance_after),
+        warp_ctype(opacity),
         g_colour,
         g_depth,
         g_opacity,
@@ -186,9 +186,9 @@ def _backward(saved, cotangents):
         has_depth,
         has_opacity,
         has_weights,
-        warp_array(grad_sigma),
-        warp_array(grad_rgb, dtype=wp.vec3),
-        warp_array(grad_background, dtype=wp.vec3),
+        warp_ctype(grad_sigma),
+        warp_ctype(grad_rgb, dtype=wp.vec3),
+        warp_ctype(grad_background, dtype=wp.vec3),
     ]
     launch(_kernels().render_rays_backward, n_rays, inputs, weights.device)
     return grad_sigma, grad_rgb, grad_background

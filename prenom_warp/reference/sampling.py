@@ -19,13 +19,14 @@ __all__ = ["ray_box_intersect", "stratified_samples", "cdf_samples"]
 
 
 def ray_box_intersect(
-    rays_o: torch.Tensor, rays_d: torch.Tensor, t_min: float = 0.0
+    rays_o: torch.Tensor, rays_d: torch.Tensor, t_min: float = 0.0, *, check_values: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Slab test of rays against the unit cube [0, 1]^3 (normalised object frame).
 
     Args:
         rays_o, rays_d: (n_rays, 3) float32; rays_d non-zero (not necessarily unit).
         t_min: lower bound of t (e.g. 0: nothing behind the camera).
+        check_values: accepted and ignored (twins do not validate).
 
     Returns:
         t_near, t_far: (n_rays,) float32 with t_near = max(entry, t_min);
@@ -86,8 +87,11 @@ def stratified_samples(
     hit: torch.Tensor,
     n_samples: int,
     seed: int,
+    *,
+    check_values: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One jittered sample in each of n_samples equal bins of [t_near, t_far].
+    """One jittered sample in each of n_samples equal bins of [t_near, t_far]
+    (``check_values`` is accepted and ignored: twins do not validate).
 
     Returns:
         t, delta: (n_rays, n_samples) float32; t sorted, delta by the design
@@ -153,8 +157,11 @@ def cdf_samples(
     n_samples: int,
     seed: int,
     eps: float = 1e-4,
+    *,
+    check_values: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The paper's probabilistic ray sampling from a prior density grid.
+    """The paper's probabilistic ray sampling from a prior density grid
+    (``check_values`` is accepted and ignored: twins do not validate).
 
     n_coarse equal bins of [t_near, t_far]; sigma_i = max(grid(x_i), 0) at the
     bin centres, rho_occ_i = 1 - exp(-sigma_i h) (h: bin length in the
