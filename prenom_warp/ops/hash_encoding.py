@@ -45,7 +45,7 @@ import numpy as np
 import torch
 
 from ..errors import InputTypeError, InputValueError
-from ._common import check_tensor, launch, warp, warp_array
+from ._common import check_tensor, launch, warp, warp_array, warp_ctype
 
 __all__ = [
     "FORWARD_LAYOUTS",
@@ -342,6 +342,14 @@ def _forward_feature_major(points, params, config) -> torch.Tensor:
     return out.transpose(1, 2)
 
 
+# The concrete overload each generic kernel got at its first launch, by
+# (kernel, F, target layout, extra argument types): later launches pass
+# ctypes descriptors to it, about a third of full wp.array views' host cost
+# (the kernels are generic over the feature vector type, so a first launch
+# with full arrays lets Warp infer and instantiate the overload).
+_overloads: dict = {}
+
+
 def _launch_pass(kernel, points, source, target, config, target_is_vector: bool = True, extra: tuple = ()) -> None:
     """One (n_levels, n_objects, n_points) launch of ``kernel(points, source, levels, target, *extra)``.
 
@@ -356,14 +364,19 @@ def _launch_pass(kernel, points, source, target, config, target_is_vector: bool 
         return  # empty batch: nothing to launch
     wp = warp()
     vec = _kernels().feature_vector(config.n_features_per_level)
-    inputs = [
-        warp_array(points, dtype=wp.vec3),
-        warp_array(source, dtype=vec),
-        _level_table(config, points.device),
-        warp_array(target, dtype=vec if target_is_vector else None),
-        *extra,
-    ]
-    launch(kernel, dim=(config.n_levels, n_objects, n_points), inputs=inputs, device=points.device)
+    target_dtype = vec if target_is_vector else None
+    levels = _level_table(config, points.device)
+    dim = (config.n_levels, n_objects, n_points)
+    key = (id(kernel), config.n_features_per_level, target_is_vector, tuple(type(x) for x in extra))
+    concrete = _overloads.get(key)
+    if concrete is None:
+        inputs = [warp_array(points, dtype=wp.vec3), warp_array(source, dtype=vec), levels,
+                  warp_array(target, dtype=target_dtype), *extra]  # fmt: skip
+        launch(kernel, dim=dim, inputs=inputs, device=points.device)
+        _overloads[key] = kernel.get_overload(kernel.infer_argument_types(inputs)) if kernel.is_generic else kernel
+        return
+    inputs = [warp_ctype(points, wp.vec3), warp_ctype(source, vec), levels, warp_ctype(target, target_dtype), *extra]
+    launch(concrete, dim=dim, inputs=inputs, device=points.device)
 
 
 class _HashGridEncode(torch.autograd.Function):
