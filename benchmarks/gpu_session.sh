@@ -95,6 +95,9 @@ bench)
   kq=""; [ "$DRY" = 1 ] && kq="--quick"
   # shellcheck disable=SC2086
   timeout 120 python3 benchmarks/bench_kernels.py --device "$dev" $kq --out "$W" 2>&1 | tee -a "$log"
+  stamp "host overhead"
+  # shellcheck disable=SC2086
+  timeout 60 python3 benchmarks/bench_host_overhead.py --device "$dev" $q --out "$W/host_overhead_$dev.json" 2>&1 | tee -a "$log"
   stamp "tasks"
   tq="--tasks 5"; [ "$DRY" = 1 ] && tq="--tasks 1 --size 80 60 --views 4"
   # shellcheck disable=SC2086

@@ -1,0 +1,102 @@
+"""Host cost of one standalone op call: each Warp op and its torch twin on a
+tiny batch (4 rays x 8 samples, 32 points), where kernel time is negligible
+and what is left is validation, tensor-to-Warp conversion and launch (or,
+for the twin, its torch ops' dispatch).
+
+On a GPU this is the floor under every standalone op's time (issue 2's
+">= 20x its twin" is bounded by it for the small ops); on the CPU it also
+includes the tiny kernels. Each figure is a median of ``--repeats`` calls,
+synchronised on both ends (benchmarks/_timing.py).
+
+    python benchmarks/bench_host_overhead.py --device cuda --out build/bench/host_overhead_cuda.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _timing import environment, select_devices, time_median_ms, write_json  # noqa: E402
+
+from prenom_warp.ops import density_grid as grid_ops  # noqa: E402
+from prenom_warp.ops import hash_encoding as hash_ops  # noqa: E402
+from prenom_warp.ops import sampling as sampling_ops  # noqa: E402
+from prenom_warp.ops import volume_rendering as render_ops  # noqa: E402
+from prenom_warp.reference import density_grid as grid_ref  # noqa: E402
+from prenom_warp.reference import hash_encoding as hash_ref  # noqa: E402
+from prenom_warp.reference import sampling as sampling_ref  # noqa: E402
+from prenom_warp.reference import volume_rendering as render_ref  # noqa: E402
+
+N_RAYS, N_SAMPLES = 4, 8
+
+
+def _calls(device: torch.device) -> dict:
+    """op name -> {"warp": fn, "torch": fn}, each a no-argument call of the op on tiny inputs."""
+    g = torch.Generator().manual_seed(0)
+    rand = lambda *shape: torch.rand(*shape, generator=g).to(device)  # noqa: E731
+    rays_o = (rand(N_RAYS, 3) * 0.2 + torch.tensor([0.4, 0.4, -1.0], device=device)).contiguous()
+    rays_d = torch.zeros(N_RAYS, 3, device=device)
+    rays_d[:, 2] = 1.0
+    grid = rand(16, 16, 16)
+    t_near, t_far, hit = sampling_ops.ray_box_intersect(rays_o, rays_d)
+    t, delta = sampling_ops.stratified_samples(rays_o, rays_d, t_near, t_far, hit, N_SAMPLES, 0)
+    sigma, rgb, background = rand(N_RAYS, N_SAMPLES), rand(N_RAYS, N_SAMPLES, 3), rand(N_RAYS, 3)
+    points = rand(N_RAYS * N_SAMPLES, 3)
+    config = hash_ops.HashGridConfig(n_levels=16, n_features_per_level=2, log2_hashmap_size=12)
+    params = hash_ops.init_hash_grid_params(config, device=device)
+    pair = lambda make: {"warp": make(sampling_ops), "torch": make(sampling_ref)}  # noqa: E731
+    calls = {
+        "ray_box_intersect": pair(lambda m: lambda: m.ray_box_intersect(rays_o, rays_d)),
+        "ray_box_intersect unchecked": pair(lambda m: lambda: m.ray_box_intersect(rays_o, rays_d, check_values=False)),
+        "stratified_samples": pair(lambda m: lambda: m.stratified_samples(rays_o, rays_d, t_near, t_far, hit, N_SAMPLES, 0)),
+        "cdf_samples": pair(lambda m: lambda: m.cdf_samples(rays_o, rays_d, t_near, t_far, hit, grid, N_SAMPLES, N_SAMPLES, 0)),
+        "cdf_samples unchecked": pair(
+            lambda m: lambda: m.cdf_samples(rays_o, rays_d, t_near, t_far, hit, grid, N_SAMPLES, N_SAMPLES, 0, check_values=False)
+        ),
+        "render_rays (no grad)": {m: (lambda mod: lambda: mod.render_rays(t, delta, sigma, rgb, background))(mod)
+                                  for m, mod in (("warp", render_ops), ("torch", render_ref))},
+        "query_density_grid (no grad)": {m: (lambda mod: lambda: mod.query_density_grid(points, grid))(mod)
+                                         for m, mod in (("warp", grid_ops), ("torch", grid_ref))},
+        "hash_grid_encode (no grad)": {m: (lambda mod: lambda: mod.hash_grid_encode(points, params, config))(mod)
+                                       for m, mod in (("warp", hash_ops), ("torch", hash_ref))},
+    }  # fmt: skip
+    return calls
+
+
+def bench_device(device: torch.device, warmup: int, repeats: int) -> dict:
+    rows = []
+    print(f"== {environment(device)['device_name']} ({device}), median of {repeats}, {N_RAYS} rays x {N_SAMPLES} samples ==")
+    with torch.no_grad():
+        for name, fns in _calls(device).items():
+            try:
+                medians = {impl: time_median_ms(fn, device, warmup, repeats) * 1e3 for impl, fn in fns.items()}
+            except TypeError as error:
+                if "check_values" not in str(error):
+                    raise
+                print(f"{name:30s} (no check_values in this tree: skipped)")  # timing a tree older than the option
+                continue
+            rows.append({"op": name, "warp_us": medians["warp"], "torch_us": medians["torch"]})
+            print(f"{name:30s} warp {medians['warp']:8.1f} us   torch {medians['torch']:8.1f} us", flush=True)
+    return {"environment": environment(device), "warmup": warmup, "repeats": repeats, "rows": rows}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="auto", help="cpu, cuda, all or auto (cuda if present, else cpu)")
+    parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--out", default=None, help="JSON file to write")
+    args = parser.parse_args(argv)
+    results = {name: bench_device(torch.device(name), args.warmup, args.repeats) for name in select_devices(args.device)}
+    if args.out:
+        write_json(args.out, {"benchmark": "host_overhead", "n_rays": N_RAYS, "n_samples": N_SAMPLES, "results": results})
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
