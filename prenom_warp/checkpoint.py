@@ -54,8 +54,11 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_folder",
     "write_archive",
+    "write_archive_in_background",
+    "PendingWrite",
     "read_archive",
     "save_checkpoint",
+    "save_checkpoint_in_background",
     "load_checkpoint",
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_FORMAT_VERSION",
@@ -231,10 +234,24 @@ def write_archive(path: PathLike, arrays: Mapping, document: dict, *, format: st
         format: the file's format name, checked by :func:`read_archive`.
         version: the format version (integer >= 1).
     """
+    host, text = _snapshot(arrays, document, version, copy=False)
+    return _write_snapshot(path, host, text, format, version)
+
+
+def _snapshot(arrays: Mapping, document: dict, version: int, copy: bool) -> tuple[dict, str]:
+    """The host arrays and canonical JSON text an archive will hold; ``copy``: arrays that
+    share no memory with the caller's (a device tensor's host copy is private already)."""
     if isinstance(version, bool) or not isinstance(version, int) or version < 1:
         raise InputValueError(f"version: expected an integer >= 1, got {version!r}")
-    host = {str(name): _as_numpy(str(name), value) for name, value in arrays.items()}
-    text = canonical_json(document)
+    host = {}
+    for name, value in arrays.items():
+        array = _as_numpy(str(name), value)
+        on_device = getattr(getattr(value, "device", None), "type", "cpu") != "cpu"
+        host[str(name)] = array.copy() if copy and not on_device else array
+    return host, canonical_json(document)
+
+
+def _write_snapshot(path: PathLike, host: dict, text: str, format: str, version: int) -> pathlib.Path:
     metadata = {
         "format": str(format),
         "format_version": str(version),
@@ -242,6 +259,53 @@ def write_archive(path: PathLike, arrays: Mapping, document: dict, *, format: st
         "sha256": content_digest(host, text),
     }
     return atomic_write_bytes(path, _serialize(host, metadata))
+
+
+class PendingWrite:
+    """An archive being written by :func:`write_archive_in_background`.
+
+    ``wait()`` blocks until the file is in place and returns its path, or
+    re-raises the write's error. Until then ``path`` keeps its previous
+    content (the write is atomic), so a process that dies meanwhile leaves
+    the previous archive behind, whole.
+    """
+
+    def __init__(self, future, path: pathlib.Path):
+        self._future, self.path = future, path
+
+    def done(self) -> bool:
+        return self._future.done()
+
+    def wait(self) -> pathlib.Path:
+        return self._future.result()
+
+
+_writer_pool = None
+
+
+def _writer():
+    # One writer thread for the process, created on first use; not a daemon,
+    # so an interpreter that exits waits for a write in flight to finish.
+    global _writer_pool
+    if _writer_pool is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _writer_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="archive-writer")
+    return _writer_pool
+
+
+def write_archive_in_background(path: PathLike, arrays: Mapping, document: dict, *, format: str, version: int) -> PendingWrite:
+    """:func:`write_archive`, with the checksum, serialisation, write and fsync on a background thread.
+
+    What the file will hold is fixed when this returns: tensors are copied to
+    the host, numpy arrays copied, the document serialised here, so the
+    caller may change its state at once (a mapper goes on with its next
+    frame while its checkpoint is written). Writes run one at a time, in the
+    order asked for. The same bytes as :func:`write_archive`.
+    """
+    host, text = _snapshot(arrays, document, version, copy=True)
+    path = pathlib.Path(path)
+    return PendingWrite(_writer().submit(_write_snapshot, path, host, text, format, version), path)
 
 
 def _header(path: pathlib.Path, data: bytes, error: Type[Exception]) -> dict:
@@ -329,6 +393,11 @@ def read_archive(path: PathLike, *, format: str, version: int, error: Type[Excep
 def save_checkpoint(path: PathLike, arrays: Mapping, state: dict) -> pathlib.Path:
     """Atomically write a resumable state: arrays (parameters, RNG states) + a JSON state dict."""
     return write_archive(path, arrays, state, format=CHECKPOINT_FORMAT, version=CHECKPOINT_FORMAT_VERSION)
+
+
+def save_checkpoint_in_background(path: PathLike, arrays: Mapping, state: dict) -> PendingWrite:
+    """:func:`save_checkpoint` on the background writer (:func:`write_archive_in_background`)."""
+    return write_archive_in_background(path, arrays, state, format=CHECKPOINT_FORMAT, version=CHECKPOINT_FORMAT_VERSION)
 
 
 def load_checkpoint(path: PathLike) -> tuple[dict, dict]:

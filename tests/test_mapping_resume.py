@@ -114,8 +114,9 @@ def reference(scene, tmp_path_factory):
     copies = []
 
     class Recording(Mapper):
-        def save_checkpoint(self, p):
-            super().save_checkpoint(p)
+        def save_checkpoint(self, p, background=False):
+            super().save_checkpoint(p, background=background)  # the mapper's own checkpoints: in the background
+            self.wait_for_checkpoint()
             copies.append(shutil.copy(p, folder / f"{len(copies):02d}.safetensors"))
 
     sequence = open_sequence(scene)
@@ -299,6 +300,54 @@ def test_map_command_resumes_an_interrupted_run(scene, tmp_path, monkeypatch, ca
     assert not (out / "work").exists()
     assert main(argv + ["--out", str(tmp_path / "never"), "--resume"]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- background writes
+
+
+def test_background_write_holds_the_state_at_the_call_and_the_same_bytes(tmp_path):
+    from prenom_warp.checkpoint import save_checkpoint_in_background
+
+    table = np.arange(6, dtype=np.float32)
+    weights = torch.arange(4, dtype=torch.float32)
+    state = {"step": 7, "history": [1.5, 2.5]}
+    pending = save_checkpoint_in_background(tmp_path / "bg.safetensors", {"table": table, "w": weights}, state)
+    table += 100.0  # the caller goes on at once: the file must hold the values at the call
+    weights.mul_(-1.0)
+    state["step"] = 8
+    assert pending.wait() == tmp_path / "bg.safetensors" and pending.done()
+    arrays, back = load_checkpoint(tmp_path / "bg.safetensors")
+    assert back == {"step": 7, "history": [1.5, 2.5]}
+    assert np.array_equal(arrays["table"], np.arange(6, dtype=np.float32)) and np.array_equal(arrays["w"], np.arange(4, dtype=np.float32))
+    same = save_checkpoint(tmp_path / "fg.safetensors", {"table": np.arange(6, dtype=np.float32), "w": torch.arange(4.0)}, back)
+    assert same.read_bytes() == (tmp_path / "bg.safetensors").read_bytes()
+
+
+def test_a_failed_background_checkpoint_is_raised_by_the_next_wait_and_keeps_the_old_file(scene, tmp_path, monkeypatch):
+    from prenom_warp.datasets import open_sequence
+    from prenom_warp.mapping import Mapper
+
+    path = tmp_path / "mapper.safetensors"
+    mapper = Mapper(_config(), prior_lookup=_tiny_prior, checkpoint_path=path, run=_run_identity(scene))
+    sequence = open_sequence(scene)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for i in range(EVERY):
+            mapper.process_frame(sequence[i])
+        mapper.wait_for_checkpoint()
+        assert load_checkpoint(path)[1]["step_count"] == EVERY
+
+        def failing_fsync(fd):
+            raise OSError("disk full")
+
+        monkeypatch.setattr(os, "fsync", failing_fsync)
+        for i in range(EVERY, 2 * EVERY):
+            mapper.process_frame(sequence[i])  # its checkpoint is written (and fails) on the writer thread
+        with pytest.raises(OSError, match="disk full"):
+            mapper.wait_for_checkpoint()
+    monkeypatch.undo()
+    assert load_checkpoint(path)[1]["step_count"] == EVERY  # the previous checkpoint, whole
+    mapper.wait_for_checkpoint()  # the error was raised once; nothing is pending now
 
 
 # --------------------------------------------------------------------------- atomic folders

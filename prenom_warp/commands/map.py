@@ -179,15 +179,19 @@ def run(args: argparse.Namespace) -> int:
     sequence = open_sequence(args.scene, fmt, stride=args.stride, label_map=_label_map(args.label_map))
     n_frames = len(sequence) if args.max_frames is None else min(len(sequence), args.max_frames)
     mapper, resumed = _mapper(args, config, sequence, n_frames)
-    bar = tqdm(total=n_frames, initial=mapper.step_count, desc="frames", unit="frame", file=sys.stderr)
-    for frame in sequence.prefetched(mapper.step_count, n_frames):  # the next frames load during this one's work
-        stats = mapper.process_frame(frame)
-        bar.update(1)
-        bar.set_postfix(objects=stats["objects"], training=stats["training"])
-    bar.close()
-    frames_seconds = time.perf_counter() - start
-    with tqdm(total=len(mapper.objects), desc="finish", unit="object", file=sys.stderr) as finish_bar:
-        objects = mapper.finish(progress=lambda obj: finish_bar.update(1))
+    try:
+        bar = tqdm(total=n_frames, initial=mapper.step_count, desc="frames", unit="frame", file=sys.stderr)
+        for frame in sequence.prefetched(mapper.step_count, n_frames):  # the next frames load during this one's work
+            stats = mapper.process_frame(frame)
+            bar.update(1)
+            bar.set_postfix(objects=stats["objects"], training=stats["training"])
+        bar.close()
+        frames_seconds = time.perf_counter() - start
+        with tqdm(total=len(mapper.objects), desc="finish", unit="object", file=sys.stderr) as finish_bar:
+            objects = mapper.finish(progress=lambda obj: finish_bar.update(1))
+    except BaseException:
+        _finish_checkpoint(mapper)  # interrupted (Ctrl-C, an error): the checkpoint being written lands first
+        raise
     mapping_seconds = time.perf_counter() - start
     records = []
     for obj in objects:
@@ -220,6 +224,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"\nskipped: {counts} (reasons in run.json)")
     print(f"\n{len(objects)} objects from {n_frames} frames, mapped in {mapping_seconds:.1f} s on {device}; wrote {args.out}")
     return 0
+
+
+def _finish_checkpoint(mapper) -> None:
+    """Wait for a checkpoint still being written; a failed write is reported, not raised
+    (the error that interrupted the run is the one to see)."""
+    try:
+        mapper.wait_for_checkpoint()
+    except Exception as error:  # noqa: BLE001 - reported, then the interrupting error propagates
+        print(f"prenom map: the last checkpoint could not be written ({error}); --resume uses the one before", file=sys.stderr)
 
 
 def _mapper(args, config, sequence, n_frames: int):

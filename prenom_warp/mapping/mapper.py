@@ -303,7 +303,10 @@ class Mapper:
         prior_lookup: ``category -> prior or None`` (default: :func:`lookup_prior`
             over ``config.prior_paths``; tests pass their own).
         checkpoint_path: the checkpoint file written every
-            ``config.checkpoint_every`` frames (None: no checkpoints).
+            ``config.checkpoint_every`` frames (None: no checkpoints), in the
+            background (:meth:`save_checkpoint`): the state is taken at that
+            frame, the file is in place by the next checkpoint, by
+            :meth:`wait_for_checkpoint` or when :meth:`finish` returns.
         run: JSON-safe identity of the run stored in each checkpoint (the
             sequence, its stride, ...); :meth:`from_checkpoint` refuses a
             checkpoint whose identity differs.
@@ -345,6 +348,7 @@ class Mapper:
         self.objects: dict[int, MappedObject] = {}
         self.step_count = 0
         self.timings = {"association": 0.0, "keyframes": 0.0, "initialisation": 0.0, "training": 0.0, "meshing": 0.0}
+        self._pending_checkpoint = None  # a PendingWrite while a checkpoint is written in the background
         self._state_config = config.state
         self._priors: dict[str, Any] = {}
         self._prior_lookup = prior_lookup or (lambda category: lookup_prior(category, config.prior_paths))
@@ -612,6 +616,7 @@ class Mapper:
             self.timings["meshing"] += time.perf_counter() - start
             if progress is not None:
                 progress(obj)
+        self.wait_for_checkpoint()  # the last checkpoint is on disk (or its error raised) when finish returns
         return [self.objects[i] for i in sorted(self.objects)]
 
     def _skip_track(self, obj: MappedObject) -> None:
@@ -646,13 +651,31 @@ class Mapper:
 
     def _checkpoint(self) -> None:
         if self.checkpoint_path is not None:
-            self.save_checkpoint(self.checkpoint_path)
+            # In the background: a room checkpoint is ~90 MB, 0.35-0.8 s of hashing and
+            # writing on a CPU, which the next frames' work no longer waits for.
+            self.save_checkpoint(self.checkpoint_path, background=True)
 
-    def save_checkpoint(self, path) -> None:
-        """Write the mapper's whole state atomically to ``path`` (:mod:`.resume`)."""
+    def save_checkpoint(self, path, background: bool = False) -> None:
+        """Write the mapper's whole state atomically to ``path`` (:mod:`.resume`).
+
+        ``background``: the state is taken now (copied), the file written on a
+        background thread; :meth:`wait_for_checkpoint` (and the next
+        checkpoint, and :meth:`finish`) wait for it and raise its error, if
+        any. Until it is in place ``path`` holds the previous checkpoint, whole.
+        """
         from .resume import save_mapper
 
-        save_mapper(self, path)
+        self.wait_for_checkpoint()  # one write at a time, in order
+        if background:
+            self._pending_checkpoint = save_mapper(self, path, background=True)
+        else:
+            save_mapper(self, path)
+
+    def wait_for_checkpoint(self) -> None:
+        """Block until a checkpoint being written in the background is on disk (re-raises a failed write's error)."""
+        pending, self._pending_checkpoint = self._pending_checkpoint, None
+        if pending is not None:
+            pending.wait()
 
     @classmethod
     def from_checkpoint(

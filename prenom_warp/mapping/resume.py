@@ -33,12 +33,12 @@ import dataclasses
 import hashlib
 import json
 import pathlib
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, Union
 
 import numpy as np
 import torch
 
-from ..checkpoint import CheckpointError, canonical_json, load_checkpoint, save_checkpoint
+from ..checkpoint import CheckpointError, PendingWrite, canonical_json, load_checkpoint, save_checkpoint, save_checkpoint_in_background
 from ..datasets.fusion import PointFusion
 from ..errors import PrenomError
 from ..frames import RGBDFrame
@@ -174,8 +174,13 @@ def _config_dict(config) -> dict:
     return data
 
 
-def save_mapper(mapper, path) -> pathlib.Path:
-    """Write ``mapper``'s state to ``path`` atomically (module docstring)."""
+def save_mapper(mapper, path, background: bool = False) -> Union[pathlib.Path, PendingWrite]:
+    """Write ``mapper``'s state to ``path`` atomically (module docstring).
+
+    ``background``: take the state now but write it on the checkpoint
+    writer's thread (:func:`~prenom_warp.checkpoint.write_archive_in_background`);
+    returns the PendingWrite to wait on instead of the path.
+    """
     arrays: dict = {}
     digests: dict = {}
     associator = mapper.associator
@@ -198,7 +203,7 @@ def save_mapper(mapper, path) -> pathlib.Path:
                         tracks=[_track_state(t, arrays) for t in associator.tracks]),
         objects=[_object_state(o, arrays, digests) for o in mapper.objects.values()],
     )
-    return save_checkpoint(path, arrays, document)
+    return (save_checkpoint_in_background if background else save_checkpoint)(path, arrays, document)
 
 
 # --------------------------------------------------------------------------- reading
