@@ -53,7 +53,8 @@ def run_once(frames, config: MapperConfig, warm_up: bool, checkpoints: str = "no
     with tempfile.TemporaryDirectory() as folder:
         path = None if checkpoints == "none" else os.path.join(folder, "mapper.safetensors")
         start = time.perf_counter()
-        mapper = (_ForegroundCheckpoints if checkpoints == "foreground" else Mapper)(config, checkpoint_path=path, warm_up=warm_up)
+        kind = _ForegroundCheckpoints if checkpoints == "foreground" else Mapper
+        mapper = kind(config, checkpoint_path=path, warm_up=warm_up)
         for frame in frames:
             mapper.process_frame(frame)
         if mapper._warmup is not None:
@@ -111,7 +112,8 @@ def _parent(args) -> int:
     medians = {}
     for warm in settings:
         mine = [r for r in runs if r["warm_up"] == warm]
-        medians["on" if warm else "off"] = {k: statistics.median(r[k] for r in mine) for k in mine[0] if k not in ("warm_up", "checkpoints")}
+        stages = [k for k in mine[0] if k not in ("warm_up", "checkpoints")]
+        medians["on" if warm else "off"] = {k: statistics.median(r[k] for r in mine) for k in stages}
     for name, stages in medians.items():
         print(f"warm-up {name}: " + ", ".join(f"{k} {v:.2f} s" for k, v in stages.items()))
     if args.out:

@@ -318,7 +318,8 @@ def test_background_write_holds_the_state_at_the_call_and_the_same_bytes(tmp_pat
     assert pending.wait() == tmp_path / "bg.safetensors" and pending.done()
     arrays, back = load_checkpoint(tmp_path / "bg.safetensors")
     assert back == {"step": 7, "history": [1.5, 2.5]}
-    assert np.array_equal(arrays["table"], np.arange(6, dtype=np.float32)) and np.array_equal(arrays["w"], np.arange(4, dtype=np.float32))
+    assert np.array_equal(arrays["table"], np.arange(6, dtype=np.float32))
+    assert np.array_equal(arrays["w"], np.arange(4, dtype=np.float32))
     same = save_checkpoint(tmp_path / "fg.safetensors", {"table": np.arange(6, dtype=np.float32), "w": torch.arange(4.0)}, back)
     assert same.read_bytes() == (tmp_path / "bg.safetensors").read_bytes()
 

@@ -38,7 +38,14 @@ from typing import Any, Callable, Optional, Union
 import numpy as np
 import torch
 
-from ..checkpoint import CheckpointError, PendingWrite, canonical_json, load_checkpoint, save_checkpoint, save_checkpoint_in_background
+from ..checkpoint import (
+    CheckpointError,
+    PendingWrite,
+    canonical_json,
+    load_checkpoint,
+    save_checkpoint,
+    save_checkpoint_in_background,
+)
 from ..datasets.fusion import PointFusion
 from ..errors import PrenomError
 from ..frames import RGBDFrame
