@@ -228,3 +228,29 @@ def test_benchmarks_run_at_tiny_size(tmp_path):
     assert bench_hash_backward.main(["--device", "cpu", "--quick", "--repeats", "1", "--log2-table", "10", "--out", str(out)]) == 0
     rows = json.loads(out.read_text())["results"]["cpu"]["rows"]
     assert {r["what"].split()[0] for r in rows} >= {"backward[atomic]", "backward[paired]", "backward[aggregated]"}
+
+
+@pytest.mark.parametrize("sampling", ["uniform", "cdf"])
+def test_steps_make_no_host_sync_a_cuda_graph_capture_would_refuse(sampling, monkeypatch):
+    # A CUDA graph capture fails on any device-to-host read. On the CPU, make every
+    # host-synchronising tensor read raise and run the single-object and the batched
+    # step (sampling, encoding, MLP, loss, backward). Adam is left out: on the CPU it is
+    # not the capturable variant the trainers use on CUDA, and reads its step count.
+    config = dataclasses.replace(CONFIG, sampling=sampling)
+    single = _trainers(config, n_objects=1)[0]
+    batch = BatchedTrainer(_trainers(config, n_objects=2))
+    for owner in (single, batch):
+        owner._eager_step()  # first steps create Adam's state and load the kernels, outside the check
+        monkeypatch.setattr(owner.optimizer, "step", lambda *args, **kwargs: None)
+
+    def refuse(name):
+        def read(self, *args, **kwargs):
+            raise AssertionError(f"host sync in a step: Tensor.{name}")
+
+        return read
+
+    for name in ("__bool__", "item", "tolist", "cpu", "numpy", "__int__", "__float__", "__index__", "nonzero"):
+        monkeypatch.setattr(torch.Tensor, name, refuse(name))
+    monkeypatch.setattr(torch, "nonzero", refuse("torch.nonzero"))
+    single._eager_step()
+    batch._eager_step()
