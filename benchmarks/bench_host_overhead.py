@@ -48,22 +48,23 @@ def _calls(device: torch.device) -> dict:
     points = rand(N_RAYS * N_SAMPLES, 3)
     config = hash_ops.HashGridConfig(n_levels=16, n_features_per_level=2, log2_hashmap_size=12)
     params = hash_ops.init_hash_grid_params(config, device=device)
-    pair = lambda make: {"warp": make(sampling_ops), "torch": make(sampling_ref)}  # noqa: E731
+    def both(warp_module, twin_module, call) -> dict:
+        """The same call on the Warp op's module and on its twin's."""
+        return {"warp": lambda: call(warp_module), "torch": lambda: call(twin_module)}
+
+    sampling, render = (sampling_ops, sampling_ref), (render_ops, render_ref)
+    grid_q, hashing = (grid_ops, grid_ref), (hash_ops, hash_ref)
     calls = {
-        "ray_box_intersect": pair(lambda m: lambda: m.ray_box_intersect(rays_o, rays_d)),
-        "ray_box_intersect unchecked": pair(lambda m: lambda: m.ray_box_intersect(rays_o, rays_d, check_values=False)),
-        "stratified_samples": pair(lambda m: lambda: m.stratified_samples(rays_o, rays_d, t_near, t_far, hit, N_SAMPLES, 0)),
-        "cdf_samples": pair(lambda m: lambda: m.cdf_samples(rays_o, rays_d, t_near, t_far, hit, grid, N_SAMPLES, N_SAMPLES, 0)),
-        "cdf_samples unchecked": pair(
-            lambda m: lambda: m.cdf_samples(rays_o, rays_d, t_near, t_far, hit, grid, N_SAMPLES, N_SAMPLES, 0, check_values=False)
-        ),
-        "render_rays (no grad)": {m: (lambda mod: lambda: mod.render_rays(t, delta, sigma, rgb, background))(mod)
-                                  for m, mod in (("warp", render_ops), ("torch", render_ref))},
-        "query_density_grid (no grad)": {m: (lambda mod: lambda: mod.query_density_grid(points, grid))(mod)
-                                         for m, mod in (("warp", grid_ops), ("torch", grid_ref))},
-        "hash_grid_encode (no grad)": {m: (lambda mod: lambda: mod.hash_grid_encode(points, params, config))(mod)
-                                       for m, mod in (("warp", hash_ops), ("torch", hash_ref))},
-    }  # fmt: skip
+        "ray_box_intersect": both(*sampling, lambda m: m.ray_box_intersect(rays_o, rays_d)),
+        "ray_box_intersect unchecked": both(*sampling, lambda m: m.ray_box_intersect(rays_o, rays_d, check_values=False)),
+        "stratified_samples": both(*sampling, lambda m: m.stratified_samples(rays_o, rays_d, t_near, t_far, hit, N_SAMPLES, 0)),
+        "cdf_samples": both(*sampling, lambda m: m.cdf_samples(rays_o, rays_d, t_near, t_far, hit, grid, N_SAMPLES, N_SAMPLES, 0)),
+        "cdf_samples unchecked": both(*sampling, lambda m: m.cdf_samples(rays_o, rays_d, t_near, t_far, hit, grid,
+                                                                         N_SAMPLES, N_SAMPLES, 0, check_values=False)),
+        "render_rays (no grad)": both(*render, lambda m: m.render_rays(t, delta, sigma, rgb, background)),
+        "query_density_grid (no grad)": both(*grid_q, lambda m: m.query_density_grid(points, grid)),
+        "hash_grid_encode (no grad)": both(*hashing, lambda m: m.hash_grid_encode(points, params, config)),
+    }
     return calls
 
 
