@@ -428,8 +428,11 @@ def test_real_room_annotations(cube_diorama_room):
         annotations = seq.annotations
     assert [(a.name, a.category) for a in annotations] == [("book", "book"), ("laptop", "laptop"), ("cup", "mug"), ("bluebell", "plant")]
     frame = seq[60]
+    quarter_turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     for ann, obj in zip(annotations, meta["objects"]):
         R = np.asarray(obj["X_WO"])[:3, :3]
+        if ann.name == "laptop":  # canonical frame: +x into the screen, which is on X_WO's +y side
+            R = R @ quarter_turn
         np.testing.assert_allclose(ann.T_world_object[:3, :3], R, atol=1e-6)  # X_WO's rotation (float32)
         box = np.asarray(obj["bound_box"])
         assert np.prod(ann.size) < np.prod(box[1] - box[0])  # tighter than the loose bound_box
@@ -438,6 +441,28 @@ def test_real_room_annotations(cube_diorama_room):
         inside = np.all(np.abs(local) <= ann.size / 2 + 0.002, axis=1)  # 2 mm: a pixel footprint at 1-2 m
         assert inside.mean() > 0.995
         print(f"{ann.name}: size {np.round(ann.size * 1000, 1)} mm, centre {np.round(ann.T_world_object[:3, 3], 4)}")
+
+
+def test_real_room_laptop_canonical_frame_puts_the_screen_along_plus_x(cube_diorama_room):
+    """The laptop's canonical +x points into the screen (docs/shapes.md): its tall lid is on the +x side.
+
+    Without the quarter turn (``canonical_yaw_deg={}``) the lid is on X_WO's +y side.
+    """
+    for yaws, axis in ((None, 0), ({}, 1)):
+        seq = open_sequence(cube_diorama_room, annotation_stride=10, canonical_yaw_deg=yaws)
+        (laptop,) = [a for a in seq.annotations if a.name == "laptop"]
+        local = np.concatenate([frame_points(seq[i], 200) for i in range(0, 100, 10)]) - laptop.T_world_object[:3, 3]
+        local = local @ laptop.T_world_object[:3, :3]
+        lid = local[local[:, 2] > local[:, 2].max() - 0.3 * np.ptp(local[:, 2])]  # the top 30 % of its height
+        # The lid's top leans back past the hinge: its mean is a third of the box out along the axis.
+        assert lid[:, axis].mean() > 0.3 * laptop.size[axis] and abs(lid[:, 1 - axis].mean()) < 0.05 * laptop.size[1 - axis]
+
+
+def test_canonical_yaw_option_rejects_turns_that_are_not_quarter_turns(cube_diorama_room):
+    with pytest.raises(InputValueError, match="multiple of 90"):
+        open_sequence(cube_diorama_room, canonical_yaw_deg={"laptop": 45.0})
+    with pytest.raises(TypeError, match="mapping"):
+        open_sequence(cube_diorama_room, canonical_yaw_deg=[("laptop", 90.0)])
 
 
 @pytest.mark.parametrize("id_offset", [0, 70_000, -40])

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from prenom_warp.datasets.fusion import voxel_downsample
+from prenom_warp.errors import InputValueError
 from prenom_warp.frames import CameraIntrinsics, Detection
 from prenom_warp.mapping import association as assoc
 from prenom_warp.mapping import canonicalisation as canon
@@ -533,3 +534,104 @@ def test_map_command_on_the_real_room(cube_diorama_room, tmp_path, capsys):
     for record in records:
         assert record["mesh"] and (out / record["mesh"]).stat().st_size > 0
     assert "against the ground truth" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------- re-checking the canonical yaw
+
+
+def _mapper_with_one_mug(tmp_path, recheck_every_deg=45.0):
+    """A mapper that has initialised one rendered mug (a mesh prior), and the rest of its frames."""
+    from prenom_warp.mapping import Mapper, MapperConfig
+    from prenom_warp.scenes import SceneConfig, generate_scene
+    from prenom_warp.trainer import TrainerConfig
+
+    scene = generate_scene(5, SceneConfig(n_frames=24, width=160, height=120, focal=222.2, cx=79.5, cy=59.5), categories=["mug"])
+    config = MapperConfig(
+        trainer=TrainerConfig(n_rays=128, n_samples=8, n_coarse=8),
+        canonicalisation=canon.CanonicalisationConfig(icp=False, recheck_every_deg=recheck_every_deg),
+        frame_iterations=1,
+        iterations=3,
+        mesh_resolution=16,
+    )
+    prior = _trained_prior()
+    mapper = Mapper(config, prior_lookup=lambda category: prior)
+    frames = list(scene.frames)
+    while not any(o.initialised for o in mapper.objects.values()):
+        mapper.process_frame(frames.pop(0))
+    (obj,) = mapper.objects.values()
+    return mapper, obj, frames
+
+
+@pytest.mark.filterwarnings("ignore::prenom_warp.mapping.MapperWarning")
+@pytest.mark.parametrize("moved_deg, restarts", [(12.0, False), (90.0, True)])
+def test_yaw_recheck_restarts_an_object_only_when_its_yaw_moved_beyond_the_icp_range(tmp_path, monkeypatch, moved_deg, restarts):
+    mapper, obj, frames = _mapper_with_one_mug(tmp_path)
+    first = dict(obj.info["canonicalisation"])
+    assert first["viewpoint_range_deg"] >= mapper.config.min_viewpoint_range_deg
+    real = canon.canonicalise
+
+    def moved(points, state, prior, config, state_config, device=None):  # the sweep of the grown cloud finds another yaw
+        result = real(points, state, prior, config, state_config, device)
+        T = _yaw_pose(first["yaw_deg"] + moved_deg, state.T_world_object[:3, 3])
+        result.state = ObjectState(T, result.state.size)
+        result.yaw_deg = result.sweep_yaw_deg = first["yaw_deg"] + moved_deg
+        return result
+
+    monkeypatch.setattr("prenom_warp.mapping.mapper.canonicalise", moved)
+    trainer_before, state_before = obj.trainer, obj.state
+    while "yaw_rechecks" not in obj.info:
+        assert frames, "the viewpoint range never grew by recheck_every_deg"
+        mapper.process_frame(frames.pop(0))
+    (event,) = obj.info["yaw_rechecks"]
+    assert event["restarted"] is restarts and event["change_deg"] == pytest.approx(moved_deg, abs=1e-6)
+    assert event["viewpoint_range_deg"] >= first["viewpoint_range_deg"] + 45.0
+    assert obj.info["canonicalisation"]["viewpoint_range_deg"] == event["viewpoint_range_deg"]
+    if restarts:
+        assert obj.trainer is not trainer_before and obj.info["canonicalisation"]["yaw_deg"] == pytest.approx(first["yaw_deg"] + moved_deg)
+        np.testing.assert_allclose(obj.state.T_world_object[:3, :3], _yaw_pose(first["yaw_deg"] + moved_deg, [0, 0, 0])[:3, :3])
+        assert event["discarded_iterations"] > 0 and obj.iterations <= 1  # the frame's slice may have stepped once since
+        assert len(obj.trainer.views) == len(obj.keyframes) and not obj._pending
+    else:
+        assert obj.trainer is trainer_before and obj.state is state_before
+        assert obj.info["canonicalisation"]["yaw_deg"] == first["yaw_deg"] and event["discarded_iterations"] == 0
+
+
+@pytest.mark.filterwarnings("ignore::prenom_warp.mapping.MapperWarning")
+def test_yaw_recheck_off_keeps_the_first_canonicalisation(tmp_path):
+    mapper, obj, frames = _mapper_with_one_mug(tmp_path, recheck_every_deg=0.0)
+    trainer = obj.trainer
+    for frame in frames:
+        mapper.process_frame(frame)
+    assert "yaw_rechecks" not in obj.info and obj.trainer is trainer
+
+
+def test_canonicalisation_config_rejects_bad_recheck_degrees():
+    for bad in (-1.0, 400.0, True, "45"):
+        with pytest.raises(InputValueError, match="recheck"):
+            canon.CanonicalisationConfig(recheck_every_deg=bad)
+
+
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore::prenom_warp.mapping.MapperWarning")
+def test_shipped_mug_prior_finds_the_rooms_cup_handle_online(cube_diorama_room):
+    """Online over the real room with the shipped mug prior: the cup (handle along world +x, X_WO yaw 0)
+    ends within 10 deg of yaw 0, whatever its first, partial-view sweep said (docs/mapping.md)."""
+    from prenom_warp.datasets import open_sequence
+    from prenom_warp.mapping import Mapper, MapperConfig
+    from prenom_warp.priors import find_prior
+    from prenom_warp.trainer import TrainerConfig
+
+    prior = find_prior("mug")
+    if prior is None:
+        pytest.skip("the shipped mug prior is not in the package")
+    config = MapperConfig(trainer=TrainerConfig(n_rays=64, n_samples=8, n_coarse=8), frame_iterations=None, iterations=1, mesh_resolution=16)
+    mapper = Mapper(config, prior_lookup=lambda category: prior if category == "mug" else None)
+    sequence = open_sequence(cube_diorama_room, stride=2)
+    for frame in sequence:
+        frame.detections = [d for d in frame.detections if d.label == "mug"]
+        mapper.process_frame(frame)
+    (cup,) = [o for o in mapper.objects.values() if o.category == "mug"]
+    yaw = np.degrees(canon.state_yaw(cup.state, np.eye(3)))
+    assert abs(yaw) < 10.0, (yaw, cup.info)
+    for event in cup.info.get("yaw_rechecks", []):
+        assert event["restarted"] == (abs(event["change_deg"]) > config.canonicalisation.max_yaw_deg)

@@ -17,6 +17,14 @@ Conversions applied once on load:
   box. The ground-truth box takes X_WO's rotation, and its centre and size
   either from explicit ``size`` (centred on ``bound_box``) or from the
   object's depth points fused over the frames (fusion.fit_box).
+- canonical frames: X_WO's axes are those the asset was modelled in, not
+  the category's canonical frame (docs/shapes.md). Where they differ by a
+  quarter turn about up, :data:`CANONICAL_YAW_DEG` (by object name) turns
+  the ground-truth frame into the canonical one, so that a prior's yaw can
+  be compared with it: the room's laptop has its screen on X_WO's +y side
+  (a top-down height map of its fused depth, docs/datasets.md), and +x
+  points into the screen in the canonical frame. Objects that name their
+  ``category`` (our generated scenes) are in canonical frames already.
 """
 
 from __future__ import annotations
@@ -25,22 +33,29 @@ import json
 import math
 import pathlib
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Optional, Union
 
 import numpy as np
 
-from ..errors import DatasetError, InputValueError
+from ..errors import DatasetError, InputTypeError, InputValueError
 from ..frames import CameraIntrinsics, ObjectAnnotation
 from . import fusion
 from ._io import read_depth_png, read_image, read_rgb, read_text, require_file, rigid_pose
 from .base import RawFrame, Sequence, _positive_int, positive_number
 from .labels import CUBE_DIORAMA_LABELS, DatasetWarning
 
-__all__ = ["CubeDioramaSequence", "GL_TO_CV"]
+__all__ = ["CubeDioramaSequence", "GL_TO_CV", "CANONICAL_YAW_DEG"]
 
 # OpenGL/Blender camera axes (x right, y up, z backward) -> OpenCV (x right, y down, z forward).
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+# Yaw (degrees about X_WO's +z, a multiple of 90) from an asset's Blender frame to its
+# category's canonical frame, by Cube Diorama object name (module docstring). The
+# room's cup has its handle along X_WO's +x already (0); the book and the bluebell
+# have no canonical yaw to compare (no book prior; the plant is symmetric).
+CANONICAL_YAW_DEG: dict[str, float] = {"laptop": 90.0}
 
 # How far (metres) the fitted box may stick out of ``bound_box`` before a
 # warning: the depth PNG quantises at 0.05 mm and bound_box is float32, so
@@ -71,6 +86,9 @@ class CubeDioramaSequence(Sequence):
             (fusion.fit_box). 0 by default: the rendered depth has no flying
             pixels (isolated points are removed anyway), and a percentile cuts
             real thin parts (the bluebell's leaves lose 8 mm at 0.1 %).
+        canonical_yaw_deg: {object name: degrees, a multiple of 90} turning
+            an object's X_WO frame into its category's canonical frame
+            (default :data:`CANONICAL_YAW_DEG`; ``{}``: keep X_WO's axes).
         **options: Sequence options (stride, frame_range, label_map,
             max_depth, edge_crop).
 
@@ -89,6 +107,7 @@ class CubeDioramaSequence(Sequence):
         annotation_stride: int = 1,
         voxel_size: float = 0.002,
         size_tail: float = 0.0,
+        canonical_yaw_deg: Optional[Mapping[str, float]] = None,
         **options,
     ):
         root = pathlib.Path(root)
@@ -100,6 +119,7 @@ class CubeDioramaSequence(Sequence):
         if not (isinstance(size_tail, (int, float)) and not isinstance(size_tail, bool) and 0 <= size_tail < 0.5):
             raise InputValueError(f"size_tail: expected a fraction in [0, 0.5), got {size_tail!r}")
         self.size_tail = float(size_tail)
+        self.canonical_yaw_deg = _quarter_turns(CANONICAL_YAW_DEG if canonical_yaw_deg is None else canonical_yaw_deg)
         super().__init__(root, **options)
 
     # --- index and calibration ------------------------------------------------------
@@ -203,9 +223,14 @@ class CubeDioramaSequence(Sequence):
         frame = np.eye(4)
         frame[:3, :3] = _nearest_rotation(X_WO[:3, :3], where)
         frame[:3, 3] = X_WO[:3, 3]
+        turn = 0.0 if "category" in obj else self.canonical_yaw_deg.get(str(obj["name"]), 0.0)
+        frame[:3, :3] = frame[:3, :3] @ _rotation_z(turn)
         bound_box = _bound_box(obj, where)
         if "size" in obj:
-            T, size = _explicit_box(frame, np.asarray(obj["size"], dtype=np.float64), bound_box, where)
+            size = np.asarray(obj["size"], dtype=np.float64)
+            if size.shape == (3,) and round(turn / 90.0) % 2:
+                size = size[[1, 0, 2]]  # the written size is along X_WO's axes
+            T, size = _explicit_box(frame, size, bound_box, where)
         else:
             # Isolated points are removed before counting: in small images an
             # object's points can all be isolated, and fit_box would get none.
@@ -240,6 +265,23 @@ def _read_instance_png(path: pathlib.Path) -> np.ndarray:
     if not (np.array_equal(channels[:, :, 0], channels[:, :, 1]) and np.array_equal(channels[:, :, 0], channels[:, :, 2])):
         raise DatasetError(f"{path}: expected the instance id in each of R, G and B, but the channels differ")
     return channels[:, :, 0].astype(np.int32)
+
+
+def _quarter_turns(yaws: Mapping[str, float]) -> dict[str, float]:
+    if not isinstance(yaws, Mapping):
+        raise InputTypeError(f"canonical_yaw_deg: expected a mapping {{object name: degrees}}, got {type(yaws).__name__}")
+    out = {}
+    for name, value in yaws.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value % 90.0:
+            raise InputValueError(f"canonical_yaw_deg[{name!r}]: expected a multiple of 90 degrees, got {value!r}")
+        out[str(name)] = float(value)
+    return out
+
+
+def _rotation_z(degrees: float) -> np.ndarray:
+    """Rotation by a multiple of 90 degrees about z, with exact zeros and ones."""
+    c, s = [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)][round(degrees / 90.0) % 4]
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _nearest_rotation(M: np.ndarray, where: str) -> np.ndarray:

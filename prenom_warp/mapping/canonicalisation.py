@@ -68,6 +68,15 @@ class CanonicalisationConfig:
             this (authors: 30 degrees).
         n_reference_points: points sampled on the prior mesh.
         seed: seed of the reference sampling.
+        recheck_every_deg: the online mapper sweeps the yaw again each time
+            an object's viewpoint range has grown by this many degrees since
+            its last canonicalisation (0: never; the paper canonicalises
+            once). A sweep over a partial cloud can pick the wrong yaw: the
+            Cube Diorama mug seen over its first 60 degrees scores its handle
+            a quarter turn off, and over 150 degrees it is found
+            (docs/mapping.md, "Re-checking the canonical yaw").
+        recheck_until_deg: no re-check after a canonicalisation that had
+            this much viewpoint range.
     """
 
     n_yaws: int = 180
@@ -79,6 +88,8 @@ class CanonicalisationConfig:
     max_yaw_deg: float = 30.0
     n_reference_points: int = 5000
     seed: int = 0
+    recheck_every_deg: float = 45.0
+    recheck_until_deg: float = 180.0
 
     def __post_init__(self):
         if isinstance(self.n_yaws, bool) or not isinstance(self.n_yaws, int) or self.n_yaws < 1:
@@ -88,6 +99,10 @@ class CanonicalisationConfig:
         for name in ("icp_max_distance", "max_translation", "max_yaw_deg"):
             if not getattr(self, name) > 0:
                 raise InputValueError(f"canonicalisation.{name}: expected a positive number")
+        for name in ("recheck_every_deg", "recheck_until_deg"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 360.0:
+                raise InputValueError(f"canonicalisation.{name}: expected degrees in [0, 360], got {value!r}")
 
 
 @dataclasses.dataclass

@@ -395,9 +395,12 @@ class Mapper:
         self._merge_tracks()
         self.timings["keyframes"] += time.perf_counter() - start
         if not self.config.offline:
+            seen = {track.id for _, track, _ in results}
             for obj in list(self.objects.values()):
                 if not obj.initialised and self._ready(obj):
                     self._initialise(obj, reason="ready")
+                elif obj.id in seen and self._wants_yaw_recheck(obj):
+                    self._recheck_yaw(obj)
         n_steps = 0 if self.config.offline else self._train_slice()
         if self.config.checkpoint_every and self.step_count % self.config.checkpoint_every == 0:
             self._checkpoint()
@@ -519,12 +522,67 @@ class Mapper:
         if prior is not None:
             result = canonicalise(points, state, prior, cfg.canonicalisation, self._state_config, self.device)
             state = result.state
-            info["canonicalisation"] = result.info()
-        obj.state, obj.prior, obj.info = state, prior, info
+            info["canonicalisation"] = dict(result.info(), viewpoint_range_deg=obj.track.viewpoint_range(self._state_config.up))
+        obj.prior, obj.info = prior, info
+        self._start_training(obj, state)
+        self.timings["initialisation"] += time.perf_counter() - start
+
+    def _start_training(self, obj: MappedObject, state: ObjectState) -> None:
+        """Set the object's state and give it a fresh field (its prior's, else random) and trainer."""
+        obj.state = state
         obj.track.box = (state.T_world_object, state.size)
-        field = self._field(prior, obj.id)
-        grid = None if prior is None else torch.as_tensor(np.asarray(prior.density_grid), dtype=torch.float32)
+        field = self._field(obj.prior, obj.id)
+        grid = None if obj.prior is None else torch.as_tensor(np.asarray(obj.prior.density_grid), dtype=torch.float32)
         obj.trainer = ObjectTrainer(field, [k.view for k in obj.keyframes], self.nerf_state(state), self.trainer_config(obj.id), density_grid=grid)
+        obj._pending = []  # every keyframe is in the new trainer
+
+    # ---- re-checking the canonical yaw ----------------------------------------------------
+
+    def _wants_yaw_recheck(self, obj: MappedObject) -> bool:
+        """Whether an initialised object's viewpoint range grew enough to sweep its yaw again."""
+        cfg = self.config.canonicalisation
+        canon = obj.info.get("canonicalisation")
+        if not obj.initialised or cfg.recheck_every_deg <= 0 or not isinstance(canon, dict) or not canon.get("yaw_search"):
+            return False
+        last = canon.get("viewpoint_range_deg")  # absent in checkpoints of older runs: no re-check
+        if last is None or last >= cfg.recheck_until_deg:
+            return False
+        return obj.track.viewpoint_range(self._state_config.up) >= last + cfg.recheck_every_deg
+
+    def _recheck_yaw(self, obj: MappedObject) -> None:
+        """Canonicalise again from the grown cloud; restart the object's training if its yaw moved.
+
+        A yaw change within ``canonicalisation.max_yaw_deg`` (what the ICP
+        step may correct) keeps the state and the training done. A larger
+        one means the first sweep picked a wrong peak: the object gets the
+        new state and starts again from its prior, with all its keyframes
+        (its iterations so far are dropped, so it still gets its full budget).
+        """
+        start = time.perf_counter()
+        cfg = self.config
+        points = obj.track.points()
+        coarse, _ = coarse_state(points, [k.lines for k in obj.keyframes], self._state_config)
+        result = canonicalise(points, coarse, obj.prior, cfg.canonicalisation, self._state_config, self.device)
+        previous = obj.info["canonicalisation"]
+        change = float((result.yaw_deg - previous["yaw_deg"] + 180.0) % 360.0 - 180.0)
+        restart = abs(change) > cfg.canonicalisation.max_yaw_deg
+        event = dict(
+            step=self.step_count - 1,
+            viewpoint_range_deg=obj.track.viewpoint_range(self._state_config.up),
+            previous_yaw_deg=previous["yaw_deg"],
+            yaw_deg=result.yaw_deg,
+            change_deg=change,
+            restarted=restart,
+            discarded_iterations=obj.iterations if restart else 0,
+        )
+        checks = list(obj.info.get("yaw_rechecks", [])) + [event]
+        if restart:
+            obj.info["canonicalisation"] = dict(result.info(), viewpoint_range_deg=event["viewpoint_range_deg"])
+            self._start_training(obj, result.state)
+            obj.iterations, obj.train_seconds = 0, 0.0
+        else:
+            obj.info["canonicalisation"] = dict(previous, viewpoint_range_deg=event["viewpoint_range_deg"])
+        obj.info["yaw_rechecks"] = checks
         self.timings["initialisation"] += time.perf_counter() - start
 
     def trainer_config(self, object_id: int) -> TrainerConfig:
