@@ -516,8 +516,8 @@ def test_map_command_on_the_real_room(cube_diorama_room, tmp_path, capsys):
     from prenom_warp.cli import main
 
     out = tmp_path / "room"
-    # No priors: the annotations' X_WO axes are Blender's, not the canonical frames
-    # (the laptop's differ by 90 deg), so only box-symmetric yaw is comparable.
+    # No priors: the yaw comes from the box (line segments), defined modulo a
+    # quarter turn, so only box-symmetric yaw is comparable.
     argv = ["map", str(cube_diorama_room), "--format", "cube-diorama", "--out", str(out), "--device", "cpu", "--no-priors"]
     argv += ["--stride", "4", "--rays", "256", "--iterations", "30", "--frame-iterations", "2", "--mesh-resolution", "48"]
     assert main(argv) == 0
