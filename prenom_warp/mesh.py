@@ -166,6 +166,13 @@ def extract_mesh(
         )
     if fill_cavities:
         grid = fill_enclosed_cavities(grid, threshold)
+        if float(grid.min()) >= threshold:
+            # Every empty voxel was enclosed (a shell of density on the box's faces).
+            raise InputValueError(
+                f"extract_mesh: the density on the {resolution}^3 grid reaches the threshold {threshold:g} on the"
+                " box's faces all round, and filling the enclosed cavities fills the whole box: there is no surface"
+                " inside it (untrained field?)"
+            )
     spacing = 1.0 / (resolution - 1)
     # Density grows into the object: "ascent" is the winding whose normals point
     # outwards here (positive trimesh volume; checked in tests/test_mesh.py).

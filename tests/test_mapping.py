@@ -635,3 +635,17 @@ def test_shipped_mug_prior_finds_the_rooms_cup_handle_online(cube_diorama_room):
     assert abs(yaw) < 10.0, (yaw, cup.info)
     for event in cup.info.get("yaw_rechecks", []):
         assert event["restarted"] == (abs(event["change_deg"]) > config.canonicalisation.max_yaw_deg)
+
+
+def test_objects_without_a_prior_sample_uniformly_unless_told_otherwise():
+    from prenom_warp.mapping import Mapper, MapperConfig
+
+    mapper = Mapper(MapperConfig())  # trainer default: CDF sampling
+    assert mapper.config.trainer.sampling == "cdf"
+    assert mapper.trainer_config(3, with_prior=True).sampling == "cdf"
+    assert mapper.trainer_config(3, with_prior=False).sampling == "uniform"
+    assert mapper.trainer_config(3, with_prior=False).seed == mapper.trainer_config(3).seed  # only the sampling differs
+    keep = Mapper(MapperConfig(sampling_without_prior="trainer"))
+    assert keep.trainer_config(3, with_prior=False).sampling == "cdf"
+    with pytest.raises(InputValueError, match="sampling_without_prior"):
+        MapperConfig(sampling_without_prior="cdf")

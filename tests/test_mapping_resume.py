@@ -263,7 +263,7 @@ def test_map_command_resumes_an_interrupted_run(scene, tmp_path, monkeypatch, ca
     from prenom_warp.mapping import Mapper
 
     # The default architecture (no priors) at the smallest budgets: 2 iterations of 64 rays per object,
-    # and a marching-cubes level the barely trained density (about 1) crosses, so that there are meshes.
+    # and a marching-cubes level the barely trained density (about 1) crosses, so that there are meshes to compare.
     config = tmp_path / "config.json"
     config.write_text(json.dumps({"mesh_threshold": 1.0}))
     argv = ["map", str(scene), "--device", "cpu", "--no-priors", "--rays", "64", "--iterations", "2", "--config", str(config),
@@ -293,7 +293,9 @@ def test_map_command_resumes_an_interrupted_run(scene, tmp_path, monkeypatch, ca
     assert main(argv + ["--out", str(out), "--resume"]) == 0
     assert "resumed at frame 6 of 12" in capsys.readouterr().err
     records, meshes = _objects(out)
-    assert (records, meshes) == _objects(tmp_path / "whole") and len(records) == 2 and all(meshes)
+    # At 2 iterations a field may have no surface yet (uniform sampling without priors); the meshes
+    # there are must be byte-identical, and at least one must be there to compare.
+    assert (records, meshes) == _objects(tmp_path / "whole") and len(records) == 2 and any(meshes)
     run = json.loads((out / "run.json").read_text())
     assert run["resumed"]["step"] == 6 and not run["resumed"]["finishing"]
     assert json.loads((tmp_path / "whole" / "run.json").read_text())["resumed"] is None

@@ -109,6 +109,18 @@ def test_no_surface_is_a_clear_error():
         field_density_grid(fresh, 1)
 
 
+def test_density_on_every_box_face_is_no_surface_not_a_crash():
+    """Dense on all six faces, empty inside: the cavity fill fills the box, which is "no surface".
+
+    (skimage's marching cubes raised a bare ValueError here: the mapper's meshing crashed on such a field.)
+    """
+    field = ObjectField(ARCH, seed=0)
+    field.density = lambda p: 10.0 * ((p.min(dim=1).values < 0.1) | (p.max(dim=1).values > 0.9)).float()
+    with pytest.raises(InputValueError, match="fills the whole box"):
+        extract_mesh(field, resolution=16, threshold=2.0)
+    assert len(extract_mesh(field, resolution=16, threshold=2.0, fill_cavities=False).faces) > 0  # the faces' inner side
+
+
 def _shell_grid(resolution: int, open_top: bool) -> np.ndarray:
     """A hollow spherical shell (density 10 in the wall, 0 elsewhere), optionally cut open at the top."""
     x = np.linspace(0.0, 1.0, resolution)

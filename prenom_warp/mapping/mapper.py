@@ -99,6 +99,16 @@ class MapperConfig:
             checkpoint after every this many frames, and in :meth:`Mapper.finish`
             after each object's training (0: never; :mod:`.resume`). A
             checkpoint of the default architecture is about 25 MB per object.
+        sampling_without_prior: ray sampling of objects whose category has
+            no prior: "uniform" (stratified in the box, the default) or
+            "trainer" (``trainer.sampling`` as for the others; with "cdf" the
+            sampling grid starts from the random field's density, refreshed
+            every ``trainer.grid_refresh_every`` iterations). The paper's
+            probabilistic sampling steers rays with a prior; from a random
+            field the grid steers them to noise: on the H100, session 3's
+            bench-recon had the book (no prior) at 0.95 / 0.81 cm Chamfer with
+            CDF sampling against 0.49 / 0.42 cm with uniform (same default
+            architecture and initialisation, seeds 0 / 1).
         view_flush_every: an object's new keyframes join its trainer on
             every this many of its iterations (1: at once). Each join
             rebuilds the pixel pool and re-captures the CUDA-graph step
@@ -130,6 +140,7 @@ class MapperConfig:
     seed: int = 0
     checkpoint_every: int = 25  # acts only for a Mapper given a checkpoint path
     view_flush_every: int = 25
+    sampling_without_prior: str = "uniform"
 
     def __post_init__(self):
         if isinstance(self.checkpoint_every, bool) or not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
@@ -150,6 +161,8 @@ class MapperConfig:
             raise InputValueError("mapper.min_viewpoint_range_deg: expected degrees in [0, 360]")
         if not self.nerf_padding >= 0.0:
             raise InputValueError("mapper.nerf_padding: expected a fraction >= 0")
+        if self.sampling_without_prior not in ("uniform", "trainer"):
+            raise InputValueError(f"mapper.sampling_without_prior: expected 'uniform' or 'trainer', got {self.sampling_without_prior!r}")
 
     @property
     def iteration_budget(self) -> Optional[int]:
@@ -533,7 +546,7 @@ class Mapper:
         obj.track.box = (state.T_world_object, state.size)
         field = self._field(obj.prior, obj.id)
         grid = None if obj.prior is None else torch.as_tensor(np.asarray(obj.prior.density_grid), dtype=torch.float32)
-        obj.trainer = ObjectTrainer(field, [k.view for k in obj.keyframes], self.nerf_state(state), self.trainer_config(obj.id), density_grid=grid)
+        obj.trainer = ObjectTrainer(field, [k.view for k in obj.keyframes], self.nerf_state(state), self.trainer_config(obj.id, obj.prior is not None), density_grid=grid)
         obj._pending = []  # every keyframe is in the new trainer
 
     # ---- re-checking the canonical yaw ----------------------------------------------------
@@ -585,10 +598,14 @@ class Mapper:
         obj.info["yaw_rechecks"] = checks
         self.timings["initialisation"] += time.perf_counter() - start
 
-    def trainer_config(self, object_id: int) -> TrainerConfig:
-        """The TrainerConfig of one object: the mapper's, with a seed of its own."""
+    def trainer_config(self, object_id: int, with_prior: bool = True) -> TrainerConfig:
+        """The TrainerConfig of one object: the mapper's, with a seed of its own
+        (and uniform sampling without a prior, ``sampling_without_prior``)."""
         cfg = self.config
-        return dataclasses.replace(cfg.trainer, seed=cfg.trainer.seed + cfg.seed * 1000 + object_id)
+        config = dataclasses.replace(cfg.trainer, seed=cfg.trainer.seed + cfg.seed * 1000 + object_id)
+        if not with_prior and cfg.sampling_without_prior == "uniform":
+            config = dataclasses.replace(config, sampling="uniform")
+        return config
 
     def _initialisation(self, prior) -> str:
         """How the object's field starts, for objects.json (a random start says why)."""

@@ -292,7 +292,7 @@ def _restore_trainer(mapper, obj, doc: dict, key: str, arrays: dict) -> ObjectTr
             p.copy_(value)
     grid = torch.from_numpy(_array(arrays, f"{key}.density_grid")) if doc["has_grid"] else None
     views = [obj.keyframes[i].view for i in doc["views"]]
-    trainer = ObjectTrainer(field, views, mapper.nerf_state(obj.state), mapper.trainer_config(obj.id), density_grid=grid)
+    trainer = ObjectTrainer(field, views, mapper.nerf_state(obj.state), mapper.trainer_config(obj.id, obj.prior is not None), density_grid=grid)
     state = {}
     prefix = f"{key}.adam"
     for name in arrays:
