@@ -4,8 +4,9 @@ For every category with a prior: reconstruction tasks on the category's
 *test* instances (never seen by meta-learning), each reconstructed twice
 with the same architecture, views, ground-truth object state and ray draws:
 from the prior (its parameters and its density grid as the sampling grid)
-and from a random initialisation (the sampling grid computed from the random
-field, as for an object without a prior). At each budget (default 100, 250
+and from a random initialisation (uniform sampling, as the mapper treats an
+object without a prior; ``--random-sampling cdf``: a sampling grid computed
+from the random field, as before session 6). At each budget (default 100, 250
 and 500 iterations) the field is meshed by marching cubes and compared with
 the ground-truth mesh: Chamfer distance (mm) and completion ratio (< 0.4 cm,
 the paper's CR; < 1 cm as well). A run with no surface at a budget scores the
@@ -80,6 +81,8 @@ def _reconstruct(prior, prepared, init: str, trainer_config, device, args) -> li
         field, grid = prior.make_field(device), prior.density_grid_tensor(device)
     else:
         field, grid = ObjectField(prior.architecture, device=device, seed=trainer_config.seed), None
+        if args.random_sampling == "uniform":  # as the mapper treats an object without a prior
+            trainer_config = dataclasses.replace(trainer_config, sampling="uniform")
     trainer = ObjectTrainer(field, prepared.views, prepared.state, trainer_config, density_grid=grid)
     rows, done, seconds = [], 0, 0.0
     for budget in args.budgets:
@@ -129,7 +132,8 @@ def _markdown(results: list, summary: dict, env: dict, args) -> str:
         "# Prior vs random initialisation on held-out test shapes",
         "",
         f"Device: {env['device_name']}; commit {env['commit']}; preset `{args.preset}`;"
-        f" {args.n_test_tasks or 'all'} test tasks per category; mesh resolution {args.mesh_resolution}.",
+        f" {args.n_test_tasks or 'all'} test tasks per category; mesh resolution {args.mesh_resolution};"
+        f" random initialisation with {getattr(args, 'random_sampling', 'cdf')} sampling.",
         "CD: Chamfer distance (mm, lower is better); CR: completion ratio < 0.4 cm / < 1 cm (higher is better);"
         " reduction = (CD_random - CD_prior) / CD_random.",
         "",
@@ -187,9 +191,10 @@ def merge(folders: list, out: str) -> int:
     args = argparse.Namespace(**first["arguments"])
     args.out, args.merged_from = out, [str(f) for f in folders]
     for other in runs[1:]:
-        for key in ("preset", "budgets", "n_test_tasks", "mesh_resolution", "n_samples", "seed", "n_rays"):
-            if other["arguments"][key] != first["arguments"][key]:
-                raise SystemExit(f"--merge: the runs differ in {key}: {first['arguments'][key]!r} vs {other['arguments'][key]!r}")
+        for key in ("preset", "budgets", "n_test_tasks", "mesh_resolution", "n_samples", "seed", "n_rays", "random_sampling"):
+            # Runs from before --random-sampling existed sampled the random start with the CDF.
+            if other["arguments"].get(key, "cdf") != first["arguments"].get(key, "cdf"):
+                raise SystemExit(f"--merge: the runs differ in {key}: {first['arguments'].get(key, 'cdf')!r} vs {other['arguments'].get(key, 'cdf')!r}")
     results = [r for run in runs for r in run["results"]]
     missing = [c for run in runs for c in run["summary"]["missing"]]
     seconds = max(run["summary"]["seconds"] for run in runs)  # they ran side by side
@@ -209,6 +214,10 @@ def main(argv=None) -> int:
     parser.add_argument("--mesh-resolution", type=int, default=None, help="marching cubes grid (default: paper 128, cpu 64)")
     parser.add_argument("--n-samples", type=int, default=None, help="surface samples per mesh (default: paper 100k, cpu 20k)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--random-sampling", choices=["uniform", "cdf"], default="uniform",
+                        help="ray sampling of the random initialisation: uniform (as the mapper samples an object without"
+                             " a prior, since session 6) or cdf (a grid of the random field's density, refreshed as"
+                             " training goes: the evaluations before session 6)")
     parser.add_argument("--out", default="build/eval_priors")
     parser.add_argument("--merge", nargs="+", metavar="DIR", help="only merge the eval_priors.json of these runs into --out")
     args = parser.parse_args(argv)
