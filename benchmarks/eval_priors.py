@@ -79,6 +79,8 @@ def _reconstruct(prior, prepared, init: str, trainer_config, device, args) -> li
     """Train from ``init`` ("prior" or "random") and score at every budget."""
     if init == "prior":
         field, grid = prior.make_field(device), prior.density_grid_tensor(device)
+        if args.prior_sampling == "uniform":  # the meta-learned initialisation alone (paper Table IV, ML without PS)
+            trainer_config, grid = dataclasses.replace(trainer_config, sampling="uniform"), None
     else:
         field, grid = ObjectField(prior.architecture, device=device, seed=trainer_config.seed), None
         if args.random_sampling == "uniform":  # as the mapper treats an object without a prior
@@ -133,7 +135,8 @@ def _markdown(results: list, summary: dict, env: dict, args) -> str:
         "",
         f"Device: {env['device_name']}; commit {env['commit']}; preset `{args.preset}`;"
         f" {args.n_test_tasks or 'all'} test tasks per category; mesh resolution {args.mesh_resolution};"
-        f" random initialisation with {getattr(args, 'random_sampling', 'cdf')} sampling.",
+        f" prior with {getattr(args, 'prior_sampling', 'cdf')} sampling, random initialisation with"
+        f" {getattr(args, 'random_sampling', 'cdf')} sampling.",
         "CD: Chamfer distance (mm, lower is better); CR: completion ratio < 0.4 cm / < 1 cm (higher is better);"
         " reduction = (CD_random - CD_prior) / CD_random.",
         "",
@@ -191,7 +194,8 @@ def merge(folders: list, out: str) -> int:
     args = argparse.Namespace(**first["arguments"])
     args.out, args.merged_from = out, [str(f) for f in folders]
     for other in runs[1:]:
-        for key in ("preset", "budgets", "n_test_tasks", "mesh_resolution", "n_samples", "seed", "n_rays", "random_sampling"):
+        for key in ("preset", "budgets", "n_test_tasks", "mesh_resolution", "n_samples", "seed", "n_rays", "random_sampling",
+                    "prior_sampling"):
             # Runs from before --random-sampling existed sampled the random start with the CDF.
             if other["arguments"].get(key, "cdf") != first["arguments"].get(key, "cdf"):
                 raise SystemExit(f"--merge: the runs differ in {key}: {first['arguments'].get(key, 'cdf')!r} vs {other['arguments'].get(key, 'cdf')!r}")
@@ -218,6 +222,9 @@ def main(argv=None) -> int:
                         help="ray sampling of the random initialisation: uniform (as the mapper samples an object without"
                              " a prior, since session 6) or cdf (a grid of the random field's density, refreshed as"
                              " training goes: the evaluations before session 6)")
+    parser.add_argument("--prior-sampling", choices=["cdf", "uniform"], default="cdf",
+                        help="ray sampling of the prior's run: cdf from the prior's grid (PRENOM) or uniform (its"
+                             " initialisation alone)")
     parser.add_argument("--out", default="build/eval_priors")
     parser.add_argument("--merge", nargs="+", metavar="DIR", help="only merge the eval_priors.json of these runs into --out")
     args = parser.parse_args(argv)

@@ -123,6 +123,7 @@ def extract_mesh(
     world: bool = False,
     chunk: int = 1 << 18,
     fill_cavities: bool = True,
+    close_box_faces: bool = False,
 ):
     """Marching cubes on the field's density grid, vertex colours from the field.
 
@@ -138,6 +139,14 @@ def extract_mesh(
         fill_cavities: fill empty pockets that do not reach the box's faces
             first (:func:`fill_enclosed_cavities`), so the mesh is the outer,
             observable surface; False meshes the raw density.
+        close_box_faces: treat the density outside the box as zero (a layer
+            of empty vertices around the grid), so that where the object
+            fills the box up to a face the mesh is closed by that face. A
+            tight box touches the object on all six faces, and a bounded grid
+            has no surface there: a mouse meshed without it lacks its flat
+            bottom (28 % of its ground-truth surface more than 3 mm from the
+            mesh, from its prior). False (default): open there, as the
+            grid has it (a table-top object's bottom is never seen).
 
     Returns:
         trimesh.Trimesh with per-vertex RGBA colours (uint8), faces wound so
@@ -174,9 +183,15 @@ def extract_mesh(
                 " inside it (untrained field?)"
             )
     spacing = 1.0 / (resolution - 1)
+    if close_box_faces:
+        grid = np.pad(grid, 1, constant_values=0.0)  # empty outside the box (the density grid's convention)
     # Density grows into the object: "ascent" is the winding whose normals point
     # outwards here (positive trimesh volume; checked in tests/test_mesh.py).
     vertices, faces, _, _ = marching_cubes(grid, level=threshold, spacing=(spacing,) * 3, gradient_direction="ascent")
+    if close_box_faces:
+        # Back to the box's vertex coordinates; a face between the last grid vertex
+        # and the pad lies on the box face (the clip below puts it there).
+        vertices = vertices - spacing
     vertices = np.clip(vertices, 0.0, 1.0)  # float round-off at the grid's faces
     points = torch.as_tensor(vertices, dtype=torch.float32, device=field.device).contiguous()
     rgb = torch.cat(_evaluate_chunked(lambda p: field(p)[0], points, chunk)).cpu().numpy()

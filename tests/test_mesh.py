@@ -121,6 +121,22 @@ def test_density_on_every_box_face_is_no_surface_not_a_crash():
     assert len(extract_mesh(field, resolution=16, threshold=2.0, fill_cavities=False).faces) > 0  # the faces' inner side
 
 
+def test_close_box_faces_closes_an_object_that_fills_the_box_up_to_its_faces():
+    """Dense below z = 0.5 (an object filling its box's lower half): open, only the top plane; closed, a
+    watertight half box whose faces lie on the box's faces."""
+    field = ObjectField(ARCH, seed=0)
+    field.density = lambda p: 10.0 * (p[:, 2] < 0.5).float()
+    open_mesh = extract_mesh(field, resolution=17, threshold=2.0)
+    assert np.allclose(np.asarray(open_mesh.vertices)[:, 2], 0.5, atol=1.0 / 16)  # one plane: no box faces
+    assert not open_mesh.is_watertight
+    closed = extract_mesh(field, resolution=17, threshold=2.0, close_box_faces=True)
+    v = np.asarray(closed.vertices)
+    assert closed.is_watertight and closed.volume > 0  # outward normals
+    assert v.min() == 0.0 and v[:, :2].max() == 1.0  # on the box's faces, not beyond
+    # The top plane sits between the grid vertices at z = 0.5 - 1/32 and 0.5 + 1/32 (as in the open mesh).
+    assert closed.volume == pytest.approx(np.asarray(open_mesh.vertices)[:, 2].mean(), abs=1e-6)
+
+
 def _shell_grid(resolution: int, open_top: bool) -> np.ndarray:
     """A hollow spherical shell (density 10 in the wall, 0 elsewhere), optionally cut open at the top."""
     x = np.linspace(0.0, 1.0, resolution)
