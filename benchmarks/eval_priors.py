@@ -50,6 +50,8 @@ from prenom_warp.shapes import CATEGORY_NAMES  # noqa: E402
 from prenom_warp.trainer import ObjectTrainer  # noqa: E402
 
 CLAIM = 0.20  # mean relative CD reduction the prior must reach (issue 5)
+# What the runs did before these options existed.
+_BEFORE_SESSION_6 = {"random_sampling": "cdf", "prior_sampling": "cdf", "close_box_faces": False}
 
 
 def _run_config(prior, category: str, preset: str) -> PriorRunConfig:
@@ -67,7 +69,8 @@ def _score(field, prepared, args) -> dict:
     task = prepared.task
     gt = task.mesh.copy().apply_transform(task.T_world_object)
     try:
-        mesh = extract_mesh(field, resolution=args.mesh_resolution, state=prepared.state, world=True)
+        mesh = extract_mesh(field, resolution=args.mesh_resolution, state=prepared.state, world=True,
+                            close_box_faces=getattr(args, "close_box_faces", False))
         scores = reconstruction_metrics(mesh, gt, n_samples=args.n_samples, seed=0, thresholds_cm=(0.4, 1.0), n_emd=None)
     except InputValueError:  # no surface crosses the threshold yet
         return {"cd_mm": 1000.0 * float(np.linalg.norm(task.size)), "cr_04": 0.0, "cr_1": 0.0, "failed": True}
@@ -136,7 +139,8 @@ def _markdown(results: list, summary: dict, env: dict, args) -> str:
         f"Device: {env['device_name']}; commit {env['commit']}; preset `{args.preset}`;"
         f" {args.n_test_tasks or 'all'} test tasks per category; mesh resolution {args.mesh_resolution};"
         f" prior with {getattr(args, 'prior_sampling', 'cdf')} sampling, random initialisation with"
-        f" {getattr(args, 'random_sampling', 'cdf')} sampling.",
+        f" {getattr(args, 'random_sampling', 'cdf')} sampling; meshes"
+        f" {'closed' if getattr(args, 'close_box_faces', False) else 'open'} at the box's faces.",
         "CD: Chamfer distance (mm, lower is better); CR: completion ratio < 0.4 cm / < 1 cm (higher is better);"
         " reduction = (CD_random - CD_prior) / CD_random.",
         "",
@@ -195,10 +199,11 @@ def merge(folders: list, out: str) -> int:
     args.out, args.merged_from = out, [str(f) for f in folders]
     for other in runs[1:]:
         for key in ("preset", "budgets", "n_test_tasks", "mesh_resolution", "n_samples", "seed", "n_rays", "random_sampling",
-                    "prior_sampling"):
-            # Runs from before --random-sampling existed sampled the random start with the CDF.
-            if other["arguments"].get(key, "cdf") != first["arguments"].get(key, "cdf"):
-                raise SystemExit(f"--merge: the runs differ in {key}: {first['arguments'].get(key, 'cdf')!r} vs {other['arguments'].get(key, 'cdf')!r}")
+                    "prior_sampling", "close_box_faces"):
+            # Runs from before session 6 lack the newer keys: they sampled with the CDF and meshed open.
+            a, b = (run["arguments"].get(key, _BEFORE_SESSION_6.get(key)) for run in (first, other))
+            if a != b:
+                raise SystemExit(f"--merge: the runs differ in {key}: {a!r} vs {b!r}")
     results = [r for run in runs for r in run["results"]]
     missing = [c for run in runs for c in run["summary"]["missing"]]
     seconds = max(run["summary"]["seconds"] for run in runs)  # they ran side by side
@@ -225,6 +230,10 @@ def main(argv=None) -> int:
     parser.add_argument("--prior-sampling", choices=["cdf", "uniform"], default="cdf",
                         help="ray sampling of the prior's run: cdf from the prior's grid (PRENOM) or uniform (its"
                              " initialisation alone)")
+    parser.add_argument("--open-box-faces", dest="close_box_faces", action="store_false",
+                        help="mesh without closing the object at its box's faces (the evaluations before session 6);"
+                             " by default the mesh is closed there: the task's box is tight, so the object touches it"
+                             " on all six faces, and the ground-truth mesh is closed")
     parser.add_argument("--out", default="build/eval_priors")
     parser.add_argument("--merge", nargs="+", metavar="DIR", help="only merge the eval_priors.json of these runs into --out")
     args = parser.parse_args(argv)
