@@ -412,8 +412,8 @@ class Mapper:
             for obj in list(self.objects.values()):
                 if not obj.initialised and self._ready(obj):
                     self._initialise(obj, reason="ready")
-                elif obj.id in seen and self._wants_yaw_recheck(obj):
-                    self._recheck_yaw(obj)
+                elif obj.id in seen and (grown := self._yaw_recheck_range(obj)) is not None:
+                    self._recheck_yaw(obj, grown)
         n_steps = 0 if self.config.offline else self._train_slice()
         if self.config.checkpoint_every and self.step_count % self.config.checkpoint_every == 0:
             self._checkpoint()
@@ -551,18 +551,19 @@ class Mapper:
 
     # ---- re-checking the canonical yaw ----------------------------------------------------
 
-    def _wants_yaw_recheck(self, obj: MappedObject) -> bool:
-        """Whether an initialised object's viewpoint range grew enough to sweep its yaw again."""
+    def _yaw_recheck_range(self, obj: MappedObject) -> Optional[float]:
+        """The object's viewpoint range (degrees) if it grew enough to sweep its yaw again, else None."""
         cfg = self.config.canonicalisation
         canon = obj.info.get("canonicalisation")
         if not obj.initialised or cfg.recheck_every_deg <= 0 or not isinstance(canon, dict) or not canon.get("yaw_search"):
-            return False
+            return None
         last = canon.get("viewpoint_range_deg")  # absent in checkpoints of older runs: no re-check
         if last is None or last >= cfg.recheck_until_deg:
-            return False
-        return obj.track.viewpoint_range(self._state_config.up) >= last + cfg.recheck_every_deg
+            return None
+        grown = obj.track.viewpoint_range(self._state_config.up)
+        return grown if grown >= last + cfg.recheck_every_deg else None
 
-    def _recheck_yaw(self, obj: MappedObject) -> None:
+    def _recheck_yaw(self, obj: MappedObject, viewpoint_range_deg: float) -> None:
         """Canonicalise again from the grown cloud; restart the object's training if its yaw moved.
 
         A yaw change within ``canonicalisation.max_yaw_deg`` (what the ICP
@@ -581,7 +582,7 @@ class Mapper:
         restart = abs(change) > cfg.canonicalisation.max_yaw_deg
         event = dict(
             step=self.step_count - 1,
-            viewpoint_range_deg=obj.track.viewpoint_range(self._state_config.up),
+            viewpoint_range_deg=viewpoint_range_deg,
             previous_yaw_deg=previous["yaw_deg"],
             yaw_deg=result.yaw_deg,
             change_deg=change,
@@ -590,11 +591,11 @@ class Mapper:
         )
         checks = list(obj.info.get("yaw_rechecks", [])) + [event]
         if restart:
-            obj.info["canonicalisation"] = dict(result.info(), viewpoint_range_deg=event["viewpoint_range_deg"])
+            obj.info["canonicalisation"] = dict(result.info(), viewpoint_range_deg=viewpoint_range_deg)
             self._start_training(obj, result.state)
             obj.iterations, obj.train_seconds = 0, 0.0
         else:
-            obj.info["canonicalisation"] = dict(previous, viewpoint_range_deg=event["viewpoint_range_deg"])
+            obj.info["canonicalisation"] = dict(previous, viewpoint_range_deg=viewpoint_range_deg)
         obj.info["yaw_rechecks"] = checks
         self.timings["initialisation"] += time.perf_counter() - start
 
