@@ -145,7 +145,7 @@ def extract_mesh(
             tight box touches the object on all six faces, and a bounded grid
             has no surface there: a mouse meshed without it lacks its flat
             bottom (28 % of its ground-truth surface more than 3 mm from the
-            mesh, from its prior). False (default): open there, as the
+            mesh, from its prior, by an ad hoc count). False (default): open there, as the
             grid has it (a table-top object's bottom is never seen).
 
     Returns:
