@@ -331,6 +331,44 @@ def test_yaw_sweep_finds_the_handle_of_the_rooms_real_cup(cube_diorama_room):
         assert abs(np.degrees(yaw)) < 4.0  # twice the sweep step
 
 
+def test_clipped_sweep_scores_are_the_raw_scores_of_the_clipped_grid():
+    prior, mesh = _mesh_prior(resolution=32)
+    points = _seen_cloud(mesh, _yaw_pose(25.0, [0, 0, 0]), n=1500)
+    grid = prior.density_grid.copy()
+    grid[16, 16, 16] = 1.0e6  # one extreme voxel, as meta-learned grids have
+    _, clipped, _ = canon.canonical_yaw(points, grid, points.mean(axis=0), np.eye(3), 36, density_clip=2.0)
+    _, expected, _ = canon.canonical_yaw(points, np.minimum(grid, 2.0), points.mean(axis=0), np.eye(3), 36)
+    np.testing.assert_allclose(clipped, expected, rtol=1e-6)
+    with pytest.raises(InputValueError, match="density_clip"):
+        canon.canonical_yaw(points, grid, points.mean(axis=0), np.eye(3), 36, density_clip=0.0)
+    with pytest.raises(InputValueError, match="sweep_score"):
+        canon.CanonicalisationConfig(sweep_score="sum")
+    # The clip level is the prior mesh's iso level when the prior records one.
+    assert canon.sweep_density_clip(SimpleNamespace(training={"mesh_threshold": 3.5}), canon.CanonicalisationConfig()) == 3.5
+    assert canon.sweep_density_clip(prior, canon.CanonicalisationConfig()) == 2.0
+    assert canon.sweep_density_clip(prior, canon.CanonicalisationConfig(sweep_score="raw")) is None
+
+
+def test_clipped_sweep_finds_the_yaw_of_held_out_chairs_with_the_shipped_prior():
+    """Clouds of two held-out chairs (surface samples without the bottom), three yaws: with the shipped
+    chair prior the raw density sum ends 33-42 degrees off after ICP, the clipped sum within 2 (ad hoc
+    sweep of this setting; rendered clouds: benchmarks/eval_canonicalisation.py)."""
+    from prenom_warp.priors import find_prior
+    from prenom_warp.shapes import ProceduralShapes
+
+    prior = find_prior("chair")
+    assert prior is not None
+    source = ProceduralShapes("chair", n_instances=200, seed=0)
+    for instance, yaw in (("chair_0006", 40.0), ("chair_0159", -75.0), ("chair_0006", 160.0)):
+        mesh = source.mesh(instance)
+        mesh.apply_scale(source.spec.mean_diagonal / float(np.linalg.norm(mesh.extents)))
+        points = _seen_cloud(mesh, _yaw_pose(yaw, [0.2, 0.4, 0.45]), n=8000)
+        coarse = ostate.box_from_points(points, 0.0)
+        result = canon.canonicalise(points, coarse, prior, canon.CanonicalisationConfig())  # sweep + ICP, as the mapper
+        error = (result.yaw_deg - yaw + 180.0) % 360.0 - 180.0
+        assert abs(error) < 6.0, (instance, error)  # three 2-degree sweep steps
+
+
 def test_canonicalise_skips_the_sweep_for_symmetric_categories():
     prior, mesh = _mesh_prior(symmetric=True)
     points = _seen_cloud(mesh, _yaw_pose(50.0, [0, 0, 0]))
@@ -649,3 +687,23 @@ def test_objects_without_a_prior_sample_uniformly_unless_told_otherwise():
     assert keep.trainer_config(3, with_prior=False).sampling == "cdf"
     with pytest.raises(InputValueError, match="sampling_without_prior"):
         MapperConfig(sampling_without_prior="cdf")
+
+
+def test_eval_canonicalisation_script_runs_at_tiny_size(tmp_path):
+    # benchmarks/eval_canonicalisation.py backs the sweep_score default; keep it working (one shape, small renders).
+    import importlib
+
+    bench_dir = str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks")
+    sys.path.insert(0, bench_dir)
+    try:
+        evaluation = importlib.import_module("eval_canonicalisation")
+    finally:
+        sys.path.remove(bench_dir)
+    argv = ["--categories", "laptop", "ball", "--instances", "1", "--arcs", "360", "--views", "4", "--width", "48",
+            "--height", "36", "--out", str(tmp_path)]
+    assert evaluation.main(argv) == 0
+    doc = json.loads((tmp_path / "eval_canonicalisation.json").read_text())
+    (result,) = doc["results"]  # the ball is symmetric: skipped
+    assert result["category"] == "laptop" and {r["score"] for r in result["rows"]} == {"clipped", "raw"}
+    assert all(-180.0 <= r["error_deg"] <= 180.0 and r["n_points"] > 100 for r in result["rows"])
+    assert "| laptop | 360 |" in (tmp_path / "eval_canonicalisation.md").read_text()

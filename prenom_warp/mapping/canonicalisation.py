@@ -7,7 +7,9 @@ Two steps, for objects whose category has a prior:
    360 degrees (180 by default, the authors' 2-degree steps), normalised by
    its extents under that yaw into the unit cube, and scored by the summed
    trilinear density of the prior grid (``ops.density_grid.yaw_sweep_scores``,
-   the kernel layer). The best yaw puts the object in the prior's canonical
+   the kernel layer), the density clipped at the prior mesh's iso level
+   unless ``sweep_score="raw"`` (the paper's plain sum; see
+   ``CanonicalisationConfig``). The best yaw puts the object in the prior's canonical
    frame (e.g. +x into the laptop's screen, docs/shapes.md); the box is then
    refit to the cloud under that yaw. Rotationally symmetric categories
    (ball, plant) skip the sweep: their yaw is unobservable.
@@ -30,10 +32,12 @@ normalised object frame ``[0, 1]^3`` (docs/design.md).
 from __future__ import annotations
 
 import dataclasses
+from typing import Optional
 
 import numpy as np
 
 from ..errors import InputValueError
+from ..mesh import DEFAULT_MESH_THRESHOLD
 from ..rays import ObjectState, normalised_to_object, object_to_world
 from .object_state import StateConfig, box_from_points, gravity_rotation, yaw_rotation
 
@@ -41,6 +45,7 @@ __all__ = [
     "CanonicalisationConfig",
     "CanonicalisationResult",
     "canonical_yaw",
+    "sweep_density_clip",
     "state_yaw",
     "reference_points",
     "icp_yaw_translation",
@@ -49,6 +54,7 @@ __all__ = [
 ]
 
 _ICP_BACKENDS = ("auto", "open3d", "numpy")
+SWEEP_SCORES = ("clipped", "raw")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,6 +63,16 @@ class CanonicalisationConfig:
 
     Attributes:
         n_yaws: yaw samples over 360 degrees (authors: 180).
+        sweep_score: what each point adds to a yaw's score. "clipped" (the
+            default): the prior's density clipped at its mesh's iso level
+            (``training["mesh_threshold"]``, else 2.0), so a point counts as
+            "inside the prior shape" and no more; "raw": the density itself,
+            the paper's Eq. (canonical). Raw densities of a meta-learned grid
+            span six orders of magnitude (keyboard: up to 3e6 where the
+            median is 11), and a few extreme voxels decide the raw sum: on
+            complete clouds of 12 held-out shapes per category, raw sums put
+            9 of 12 chairs and 12 of 12 keyboards more than 30 degrees off,
+            clipped sums none (``benchmarks/eval_canonicalisation.py``).
         icp: run the ICP refinement.
         icp_backend: "open3d", "numpy" or "auto" (open3d if importable).
         icp_iterations: maximum ICP iterations.
@@ -80,6 +96,7 @@ class CanonicalisationConfig:
     """
 
     n_yaws: int = 180
+    sweep_score: str = "clipped"
     icp: bool = True
     icp_backend: str = "auto"
     icp_iterations: int = 50
@@ -94,6 +111,8 @@ class CanonicalisationConfig:
     def __post_init__(self):
         if isinstance(self.n_yaws, bool) or not isinstance(self.n_yaws, int) or self.n_yaws < 1:
             raise InputValueError(f"canonicalisation.n_yaws: expected an integer >= 1, got {self.n_yaws!r}")
+        if self.sweep_score not in SWEEP_SCORES:
+            raise InputValueError(f"canonicalisation.sweep_score: expected one of {SWEEP_SCORES}, got {self.sweep_score!r}")
         if self.icp_backend not in _ICP_BACKENDS:
             raise InputValueError(f"canonicalisation.icp_backend: expected one of {_ICP_BACKENDS}, got {self.icp_backend!r}")
         for name in ("icp_max_distance", "max_translation", "max_yaw_deg"):
@@ -118,6 +137,8 @@ class CanonicalisationResult:
         icp: "accepted", "rejected", "skipped" (disabled or too few points).
         icp_yaw_deg, icp_translation: the ICP correction (accepted or not).
         icp_fitness: fraction of cloud points with a correspondence at the end.
+        sweep_density_clip: the density each point could add to a sweep
+            score (None: the raw sum, or no sweep).
     """
 
     state: ObjectState
@@ -129,6 +150,7 @@ class CanonicalisationResult:
     icp_yaw_deg: float = 0.0
     icp_translation: float = 0.0
     icp_fitness: float = 0.0
+    sweep_density_clip: Optional[float] = None
 
     def info(self) -> dict:
         """JSON-safe summary (no arrays)."""
@@ -140,6 +162,7 @@ class CanonicalisationResult:
             icp_yaw_deg=self.icp_yaw_deg,
             icp_translation_m=self.icp_translation,
             icp_fitness=self.icp_fitness,
+            sweep_density_clip=self.sweep_density_clip,
         )
 
 
@@ -160,6 +183,7 @@ def canonical_yaw(
     R_world_gravity: np.ndarray,
     n_yaws: int = 180,
     device=None,
+    density_clip=None,
 ) -> tuple[float, np.ndarray, np.ndarray]:
     """The yaw that maximises the prior density of the normalised cloud (paper, Eq. canonical).
 
@@ -171,6 +195,8 @@ def canonical_yaw(
         R_world_gravity: (3, 3) gravity frame.
         n_yaws: samples over [0, 2 pi).
         device: torch device of the sweep (the grid's when it is a tensor).
+        density_clip: if given (> 0), each point adds at most this density
+            (``sweep_density_clip``); None sums the raw density (the paper).
 
     Returns:
         (yaw radians in [-pi, pi), scores (n_yaws,), sweep angles (n_yaws,)).
@@ -182,6 +208,12 @@ def canonical_yaw(
     grid = torch.as_tensor(density_grid, dtype=torch.float32)
     if device is not None:
         grid = grid.to(device)
+    if density_clip is not None:
+        if not float(density_clip) > 0:
+            raise InputValueError(f"canonical_yaw: density_clip must be a positive density, got {density_clip!r}")
+        # Clipping the grid clips every interpolated value too (a convex combination of clipped corners),
+        # up to the interpolation across the iso level, which is what marching cubes does as well.
+        grid = torch.clamp(grid, max=float(density_clip))
     grid = grid.contiguous()
     local = (np.asarray(points, dtype=np.float64) - centre) @ R_world_gravity
     p = torch.as_tensor(local, dtype=torch.float32, device=grid.device).contiguous()
@@ -190,6 +222,15 @@ def canonical_yaw(
     scores = scores.cpu().numpy().astype(np.float64)
     angles = angles.cpu().numpy().astype(np.float64)
     return _wrap(-angles[int(np.argmax(scores))]), scores, angles
+
+
+def sweep_density_clip(prior, config: CanonicalisationConfig):
+    """The density each point may add to the sweep score: the prior mesh's iso level ("clipped"), or None ("raw")."""
+    if config.sweep_score == "raw":
+        return None
+    training = getattr(prior, "training", None) or {}
+    threshold = training.get("mesh_threshold") if isinstance(training, dict) else None
+    return float(threshold) if threshold is not None and float(threshold) > 0 else DEFAULT_MESH_THRESHOLD
 
 
 def reference_points(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, state: ObjectState, n: int, seed: int = 0) -> np.ndarray:
@@ -345,16 +386,21 @@ def canonicalise(
             for symmetric categories).
         prior: anything with ``density_grid`` ((R, R, R) float32),
             ``mesh_vertices`` ((V, 3) in [0, 1]^3), ``mesh_faces`` and
-            ``symmetric`` (priors.CategoryPrior).
+            ``symmetric`` (priors.CategoryPrior); its ``training["mesh_threshold"]``
+            if any sets the sweep's density clip.
         device: torch device of the sweep.
     """
     R_wg = gravity_rotation(state_config.up)
+    clip = None
     if prior.symmetric:
         yaw, scores, searched = state_yaw(state, R_wg), np.zeros(0), False
     else:
-        yaw, scores, _ = canonical_yaw(points, prior.density_grid, state.T_world_object[:3, 3], R_wg, config.n_yaws, device)
+        clip = sweep_density_clip(prior, config)
+        yaw, scores, _ = canonical_yaw(points, prior.density_grid, state.T_world_object[:3, 3], R_wg, config.n_yaws, device,
+                                       density_clip=clip)
         state, searched = box_from_points(points, yaw, state_config), True
-    result = CanonicalisationResult(state, searched, float(np.degrees(yaw)), float(np.degrees(yaw)), scores)
+    result = CanonicalisationResult(state, searched, float(np.degrees(yaw)), float(np.degrees(yaw)), scores,
+                                    sweep_density_clip=clip)
     vertices = getattr(prior, "mesh_vertices", None)
     if config.icp and vertices is not None and len(vertices) and len(points) >= 10:
         result.state, info = refine_with_icp(points, state, vertices, prior.mesh_faces, config, state_config)

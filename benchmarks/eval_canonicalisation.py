@@ -1,0 +1,187 @@
+"""Canonical-yaw accuracy of the prior sweep (+ ICP) on held-out shapes.
+
+For every non-symmetric category with a prior: the category's *test*
+instances (never seen by meta-learning), each placed at a random yaw and
+observed by a ring of RGB-D views over an arc of azimuths (the full 360
+degrees, or a partial arc as an object just seen by a mapper). The views'
+depth is fused into the object's world cloud, a box is fit to it at yaw 0,
+and ``mapping.canonicalise`` (the mapper's canonicalisation) is run with
+each sweep score ("clipped": density clipped at the prior mesh's iso level,
+the default; "raw": the paper's plain density sum). The error is the
+difference between the estimated and the true yaw, in (-180, 180]; a
+result counts as wrong when it is more than 30 degrees off (beyond what the
+ICP step may correct).
+
+    python benchmarks/eval_canonicalisation.py                                  # shipped priors, 12 shapes
+    python benchmarks/eval_canonicalisation.py --categories mug --arcs 360 --instances 4
+
+Writes <out>/eval_canonicalisation.json and .md. The renders run on the CPU
+by default (``--device cuda`` for the GPU); the sweep runs on the same device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+os.environ.setdefault("WARP_CACHE_PATH", str(pathlib.Path(__file__).resolve().parents[1] / "build" / "warp-cache"))
+from _timing import environment, write_json  # noqa: E402
+
+from prenom_warp.datasets.fusion import backproject  # noqa: E402
+from prenom_warp.mapping.canonicalisation import SWEEP_SCORES, CanonicalisationConfig, canonicalise  # noqa: E402
+from prenom_warp.mapping.object_state import StateConfig, box_from_points, yaw_rotation  # noqa: E402
+from prenom_warp.priors import find_prior  # noqa: E402
+from prenom_warp.priors.training import make_source, run_config_for  # noqa: E402
+from prenom_warp.render import RaycastRenderer, RenderObject, intrinsics_from_fov, look_at  # noqa: E402
+from prenom_warp.shapes import CATEGORY_NAMES  # noqa: E402
+
+WRONG_DEG = 30.0  # beyond the ICP step's acceptance range (CanonicalisationConfig.max_yaw_deg)
+
+
+def _wrap_deg(angle: float) -> float:
+    return float((angle + 180.0) % 360.0 - 180.0)
+
+
+def observe(mesh, yaw: float, arc_deg: float, rng: np.random.Generator, n_views: int, width: int, height: int, device: str):
+    """(n_points, 3) world cloud of ``mesh`` at ``yaw`` (radians) seen by ``n_views`` cameras over ``arc_deg`` of azimuth."""
+    T = np.eye(4)
+    T[:3, :3] = yaw_rotation(yaw)
+    T[:3, 3] = (0.0, 0.0, float(mesh.extents[2]) / 2.0)  # standing on the ground plane z = 0
+    largest = float(mesh.extents.max())
+    start = rng.uniform(0.0, 2.0 * np.pi)
+    azimuths = start + np.radians(arc_deg) * (np.arange(n_views) / max(n_views - 1, 1) if arc_deg < 360.0 else np.arange(n_views) / n_views)
+    elevations = np.radians(rng.uniform(20.0, 45.0, n_views))
+    radii = rng.uniform(1.5, 2.2, n_views) * largest
+    centre = T[:3, 3]
+    poses = np.stack([
+        look_at(centre + r * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)]), centre)
+        for a, e, r in zip(azimuths, elevations, radii)
+    ])
+    intrinsics = intrinsics_from_fov(width, height, 50.0)
+    renderer = RaycastRenderer([RenderObject(mesh, T, 1, "object")], device=device)
+    result = renderer.render(intrinsics, poses, face_index=False)
+    clouds = [backproject(result.depth[i], intrinsics, poses[i], result.instance_mask[i] == 1) for i in range(n_views)]
+    return np.concatenate(clouds, axis=0)
+
+
+def evaluate_category(category: str, prior, args) -> dict:
+    config = run_config_for(category, "paper")
+    run = prior.training.get("run") or {}
+    split_seed = int(run.get("split_seed", config.split_seed))
+    config = dataclasses.replace(config, n_instances=int(run.get("n_instances", config.n_instances)), split_seed=split_seed)
+    source = make_source(config)
+    instances = source.split("test", seed=split_seed)[: args.instances]
+    rows = []
+    for k, instance in enumerate(instances):
+        mesh = source.mesh(instance)
+        mesh.apply_scale(source.spec.mean_diagonal / float(np.linalg.norm(mesh.extents)))
+        for arc in args.arcs:
+            rng = np.random.default_rng([args.seed, k, int(arc)])
+            yaw = rng.uniform(-np.pi, np.pi)
+            points = observe(mesh, yaw, arc, rng, args.views, args.width, args.height, args.device)
+            if len(points) > args.max_points:  # the mapper's clouds are voxel-thinned; a random subset keeps the density
+                points = points[rng.choice(len(points), args.max_points, replace=False)]
+            coarse = box_from_points(points, 0.0, StateConfig())
+            for score in args.scores:
+                cfg = CanonicalisationConfig(sweep_score=score, icp=not args.no_icp)
+                result = canonicalise(points, coarse, prior, cfg, device=args.sweep_device)
+                rows.append({
+                    "instance": instance, "arc_deg": float(arc), "score": score, "n_points": int(len(points)),
+                    "true_yaw_deg": float(np.degrees(yaw)),
+                    "sweep_error_deg": _wrap_deg(result.sweep_yaw_deg - np.degrees(yaw)),
+                    "error_deg": _wrap_deg(result.yaw_deg - np.degrees(yaw)),
+                    "icp": result.icp,
+                })
+        print(f"  {category} {instance}: " + ", ".join(
+            f"{r['score']}@{r['arc_deg']:.0f} {r['error_deg']:+.0f}" for r in rows if r["instance"] == instance), flush=True)
+    table = []
+    for arc in args.arcs:
+        for score in args.scores:
+            errors = np.abs([r["error_deg"] for r in rows if r["arc_deg"] == float(arc) and r["score"] == score])
+            table.append({"category": category, "arc_deg": float(arc), "score": score, "n": int(len(errors)),
+                          "median_error_deg": float(np.median(errors)), "wrong": int((errors > WRONG_DEG).sum())})
+    return {"category": category, "table": table, "rows": rows, "prior_provenance": prior.provenance}
+
+
+def _markdown(results: list, env: dict, args) -> str:
+    counts = ", ".join(f"{r['category']} {len({row['instance'] for row in r['rows']})}" for r in results)
+    lines = [
+        "# Canonical-yaw accuracy of the prior sweep",
+        "",
+        f"Device: {env['device_name']}; commit {env['commit']}; held-out shapes per category (up to {args.instances}):"
+        f" {counts};"
+        f" {args.views} views {args.width}x{args.height} over each arc; ICP {'off' if args.no_icp else 'on'}.",
+        f"Error: |estimated - true yaw| after canonicalisation; wrong: more than {WRONG_DEG:.0f} degrees off.",
+        "",
+        "| category | arc (deg) | " + " | ".join(f"{s}: median error (deg) | {s}: wrong" for s in args.scores) + " |",
+        "| --- | ---: | " + " | ".join("---: | ---:" for _ in args.scores) + " |",
+    ]
+    for result in results:
+        for arc in args.arcs:
+            cells = []
+            for score in args.scores:
+                (r,) = [t for t in result["table"] if t["arc_deg"] == float(arc) and t["score"] == score]
+                cells.append(f"{r['median_error_deg']:.1f} | {r['wrong']}/{r['n']}")
+            lines.append(f"| {result['category']} | {arc:.0f} | " + " | ".join(cells) + " |")
+    lines += ["", "| arc (deg) | " + " | ".join(f"{s}: wrong (all categories)" for s in args.scores) + " |",
+              "| ---: | " + " | ".join("---:" for _ in args.scores) + " |"]
+    for arc in args.arcs:
+        cells = []
+        for score in args.scores:
+            picked = [t for res in results for t in res["table"] if t["arc_deg"] == float(arc) and t["score"] == score]
+            cells.append(f"{sum(t['wrong'] for t in picked)}/{sum(t['n'] for t in picked)}")
+        lines.append(f"| {arc:.0f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--priors", nargs="*", default=None, help="prior folders searched first (then the usual search)")
+    parser.add_argument("--categories", nargs="+", default=list(CATEGORY_NAMES))
+    parser.add_argument("--instances", type=int, default=12, help="held-out shapes per category")
+    parser.add_argument("--arcs", type=float, nargs="+", default=[360.0, 180.0, 90.0], help="azimuth arcs of the views (deg)")
+    parser.add_argument("--scores", nargs="+", choices=SWEEP_SCORES, default=list(SWEEP_SCORES))
+    parser.add_argument("--views", type=int, default=12)
+    parser.add_argument("--width", type=int, default=160)
+    parser.add_argument("--height", type=int, default=120)
+    parser.add_argument("--max-points", type=int, default=20000)
+    parser.add_argument("--no-icp", action="store_true", help="the sweep alone")
+    parser.add_argument("--device", default="cpu", help="Warp device of the renders (cpu, cuda)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="build/eval_canonicalisation")
+    args = parser.parse_args(argv)
+    args.sweep_device = "cpu" if args.device == "cpu" else "cuda"
+    env = environment(__import__("torch").device(args.sweep_device))
+    start = time.perf_counter()
+    results = []
+    for category in args.categories:
+        prior = find_prior(category, args.priors)
+        if prior is None:
+            print(f"{category}: no prior found, skipped")
+            continue
+        if prior.symmetric:
+            print(f"{category}: rotationally symmetric, no yaw to find; skipped")
+            continue
+        results.append(evaluate_category(category, prior, args))
+    if not results:
+        print("no prior to evaluate")
+        return 1
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    seconds = time.perf_counter() - start
+    write_json(str(out / "eval_canonicalisation.json"), {"environment": env, "arguments": vars(args), "seconds": seconds, "results": results})
+    (out / "eval_canonicalisation.md").write_text(_markdown(results, env, args))
+    print((out / "eval_canonicalisation.md").read_text())
+    print(f"wrote {out}/eval_canonicalisation.json, eval_canonicalisation.md ({seconds:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
