@@ -7,7 +7,9 @@ degrees, or a partial arc as an object just seen by a mapper). The views'
 depth is fused into the object's world cloud, a box is fit to it at yaw 0,
 and ``mapping.canonicalise`` (the mapper's canonicalisation) is run with
 each sweep score ("clipped": density clipped at the prior mesh's iso level,
-the default; "raw": the paper's plain density sum). The error is the
+the default; "raw": the paper's plain density sum) and number of yaw
+hypotheses (1: the sweep's maximum, the paper; 4, the default: the best
+four maxima, each ICP-refined, the one closest to the prior mesh kept). The error is the
 difference between the estimated and the true yaw, in (-180, 180]; a
 result counts as wrong when it is more than 30 degrees off (beyond what the
 ICP step may correct).
@@ -89,28 +91,39 @@ def evaluate_category(category: str, prior, args) -> dict:
             if len(points) > args.max_points:  # the mapper's clouds are voxel-thinned; a random subset keeps the density
                 points = points[rng.choice(len(points), args.max_points, replace=False)]
             coarse = box_from_points(points, 0.0, StateConfig())
-            for score in args.scores:
-                cfg = CanonicalisationConfig(sweep_score=score, icp=not args.no_icp)
+            for score, n_hypotheses in _methods(args):
+                cfg = CanonicalisationConfig(sweep_score=score, n_hypotheses=n_hypotheses, icp=not args.no_icp)
                 result = canonicalise(points, coarse, prior, cfg, device=args.sweep_device)
                 rows.append({
-                    "instance": instance, "arc_deg": float(arc), "score": score, "n_points": int(len(points)),
+                    "instance": instance, "arc_deg": float(arc), "method": _label(score, n_hypotheses), "score": score,
+                    "n_hypotheses": n_hypotheses, "n_points": int(len(points)),
                     "true_yaw_deg": float(np.degrees(yaw)),
                     "sweep_error_deg": _wrap_deg(result.sweep_yaw_deg - np.degrees(yaw)),
                     "error_deg": _wrap_deg(result.yaw_deg - np.degrees(yaw)),
                     "icp": result.icp,
                 })
         print(f"  {category} {instance}: " + ", ".join(
-            f"{r['score']}@{r['arc_deg']:.0f} {r['error_deg']:+.0f}" for r in rows if r["instance"] == instance), flush=True)
+            f"{r['method']}@{r['arc_deg']:.0f} {r['error_deg']:+.0f}" for r in rows if r["instance"] == instance), flush=True)
     table = []
     for arc in args.arcs:
-        for score in args.scores:
-            errors = np.abs([r["error_deg"] for r in rows if r["arc_deg"] == float(arc) and r["score"] == score])
-            table.append({"category": category, "arc_deg": float(arc), "score": score, "n": int(len(errors)),
+        for method in map(lambda m: _label(*m), _methods(args)):
+            errors = np.abs([r["error_deg"] for r in rows if r["arc_deg"] == float(arc) and r["method"] == method])
+            table.append({"category": category, "arc_deg": float(arc), "method": method, "n": int(len(errors)),
                           "median_error_deg": float(np.median(errors)), "wrong": int((errors > WRONG_DEG).sum())})
     return {"category": category, "table": table, "rows": rows, "prior_provenance": prior.provenance}
 
 
+def _methods(args) -> list:
+    """(sweep_score, n_hypotheses) pairs evaluated."""
+    return [(score, n) for n in args.hypotheses for score in args.scores]
+
+
+def _label(score: str, n_hypotheses: int) -> str:
+    return score if n_hypotheses == 1 else f"{score}, {n_hypotheses} hypotheses"
+
+
 def _markdown(results: list, env: dict, args) -> str:
+    methods = [_label(*m) for m in _methods(args)]
     counts = ", ".join(f"{r['category']} {len({row['instance'] for row in r['rows']})}" for r in results)
     lines = [
         "# Canonical-yaw accuracy of the prior sweep",
@@ -120,22 +133,22 @@ def _markdown(results: list, env: dict, args) -> str:
         f" {args.views} views {args.width}x{args.height} over each arc; ICP {'off' if args.no_icp else 'on'}.",
         f"Error: |estimated - true yaw| after canonicalisation; wrong: more than {WRONG_DEG:.0f} degrees off.",
         "",
-        "| category | arc (deg) | " + " | ".join(f"{s}: median error (deg) | {s}: wrong" for s in args.scores) + " |",
-        "| --- | ---: | " + " | ".join("---: | ---:" for _ in args.scores) + " |",
+        "| category | arc (deg) | " + " | ".join(f"{m}: median error (deg) | {m}: wrong" for m in methods) + " |",
+        "| --- | ---: | " + " | ".join("---: | ---:" for _ in methods) + " |",
     ]
     for result in results:
         for arc in args.arcs:
             cells = []
-            for score in args.scores:
-                (r,) = [t for t in result["table"] if t["arc_deg"] == float(arc) and t["score"] == score]
+            for method in methods:
+                (r,) = [t for t in result["table"] if t["arc_deg"] == float(arc) and t["method"] == method]
                 cells.append(f"{r['median_error_deg']:.1f} | {r['wrong']}/{r['n']}")
             lines.append(f"| {result['category']} | {arc:.0f} | " + " | ".join(cells) + " |")
-    lines += ["", "| arc (deg) | " + " | ".join(f"{s}: wrong (all categories)" for s in args.scores) + " |",
-              "| ---: | " + " | ".join("---:" for _ in args.scores) + " |"]
+    lines += ["", "| arc (deg) | " + " | ".join(f"{m}: wrong (all categories)" for m in methods) + " |",
+              "| ---: | " + " | ".join("---:" for _ in methods) + " |"]
     for arc in args.arcs:
         cells = []
-        for score in args.scores:
-            picked = [t for res in results for t in res["table"] if t["arc_deg"] == float(arc) and t["score"] == score]
+        for method in methods:
+            picked = [t for res in results for t in res["table"] if t["arc_deg"] == float(arc) and t["method"] == method]
             cells.append(f"{sum(t['wrong'] for t in picked)}/{sum(t['n'] for t in picked)}")
         lines.append(f"| {arc:.0f} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -148,6 +161,8 @@ def main(argv=None) -> int:
     parser.add_argument("--instances", type=int, default=12, help="held-out shapes per category")
     parser.add_argument("--arcs", type=float, nargs="+", default=[360.0, 180.0, 90.0], help="azimuth arcs of the views (deg)")
     parser.add_argument("--scores", nargs="+", choices=SWEEP_SCORES, default=list(SWEEP_SCORES))
+    parser.add_argument("--hypotheses", type=int, nargs="+", default=[1, 4],
+                        help="canonicalisation.n_hypotheses values (1: the sweep's maximum alone)")
     parser.add_argument("--views", type=int, default=12)
     parser.add_argument("--width", type=int, default=160)
     parser.add_argument("--height", type=int, default=120)

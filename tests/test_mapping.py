@@ -349,6 +349,41 @@ def test_clipped_sweep_scores_are_the_raw_scores_of_the_clipped_grid():
     assert canon.sweep_density_clip(prior, canon.CanonicalisationConfig(sweep_score="raw")) is None
 
 
+def test_sweep_peaks_are_separated_local_maxima_best_first():
+    angles = np.arange(36) * (2.0 * np.pi / 36)  # 10-degree steps
+    scores = np.zeros(36)
+    scores[[3, 4, 20, 35, 0]] = [5.0, 6.0, 4.0, 3.0, 2.5]  # 4 and 35 are maxima; 3 is not; 0 sits next to 35
+    yaws = canon.sweep_peaks(scores, angles, 4, 30.0)
+    # canonical_yaw's convention: yaw = -angle, wrapped into [-pi, pi)
+    np.testing.assert_allclose(np.degrees(yaws), [-40.0, 160.0, 10.0], atol=1e-9)  # angles 40, 200, 350
+    assert canon.sweep_peaks(scores, angles, 1, 30.0) == [yaws[0]]
+    np.testing.assert_allclose(np.degrees(canon.sweep_peaks(scores, angles, 4, 150.0)), [-40.0, 160.0])  # 350 is 50 from 40
+    assert canon.sweep_peaks(np.ones(36), angles, 4, 30.0) == []  # a constant sweep has no maximum
+    with pytest.raises(InputValueError, match="n_hypotheses"):
+        canon.CanonicalisationConfig(n_hypotheses=0)
+    with pytest.raises(InputValueError, match="hypothesis_separation_deg"):
+        canon.CanonicalisationConfig(hypothesis_separation_deg=0.0)
+
+
+def test_hypotheses_pick_the_yaw_whose_cloud_fits_the_prior_mesh():
+    """A grid that scores a wrong yaw highest (its density turned by 90 degrees, plus the true one fainter):
+    the sweep's maximum is wrong, the hypothesis closest to the prior mesh is right."""
+    prior, mesh = _mesh_prior(resolution=48)
+    turned = np.rot90(prior.density_grid, k=1, axes=(0, 1))  # a second, stronger "mug" a quarter turn off
+    decoy = SimpleNamespace(**{**vars(prior), "density_grid": np.ascontiguousarray(np.maximum(turned, 0.6 * prior.density_grid))})
+    points = _seen_cloud(mesh, _yaw_pose(30.0, [0.1, 0.2, 0.3]))
+    coarse = ostate.box_from_points(points, 0.0)
+    single = canon.canonicalise(points, coarse, decoy, canon.CanonicalisationConfig(sweep_score="raw", n_hypotheses=1, icp=False))
+    several = canon.canonicalise(points, coarse, decoy, canon.CanonicalisationConfig(sweep_score="raw", n_hypotheses=4, icp=False))
+    wrap = lambda a: (a - 30.0 + 180.0) % 360.0 - 180.0  # noqa: E731
+    assert abs(wrap(single.yaw_deg)) > 60.0  # the decoy wins the sweep
+    assert abs(wrap(several.yaw_deg)) < 4.0 and len(several.hypotheses) >= 2
+    assert several.hypotheses[0]["yaw_deg"] == several.yaw_deg
+    distances = [h["mesh_distance_m"] for h in several.hypotheses]
+    assert distances == sorted(distances) and several.info()["hypotheses"] == several.hypotheses
+    assert single.hypotheses == []
+
+
 def test_clipped_sweep_finds_the_yaw_of_held_out_chairs_with_the_shipped_prior():
     """Clouds of two held-out chairs (surface samples without the bottom), three yaws: with the shipped
     chair prior the raw density sum ends 33-42 degrees off after ICP, the clipped sum within 2 (ad hoc
@@ -705,5 +740,6 @@ def test_eval_canonicalisation_script_runs_at_tiny_size(tmp_path):
     doc = json.loads((tmp_path / "eval_canonicalisation.json").read_text())
     (result,) = doc["results"]  # the ball is symmetric: skipped
     assert result["category"] == "laptop" and {r["score"] for r in result["rows"]} == {"clipped", "raw"}
+    assert {r["n_hypotheses"] for r in result["rows"]} == {1, 4}
     assert all(-180.0 <= r["error_deg"] <= 180.0 and r["n_points"] > 100 for r in result["rows"])
     assert "| laptop | 360 |" in (tmp_path / "eval_canonicalisation.md").read_text()

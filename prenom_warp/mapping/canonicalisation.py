@@ -20,6 +20,11 @@ Two steps, for objects whose category has a prior:
    ground-parallel). It is accepted only if small (authors' code: translation
    below 15 % of the box diagonal, yaw below 30 degrees); the box is then
    refit to the cloud under the corrected yaw, which tightens it.
+3. **Hypotheses** (ours): with ``n_hypotheses > 1`` (default 4), steps 1-2
+   run from each of the sweep's best separated maxima, and the result whose
+   cloud lies closest to the prior mesh placed at it wins: where a small
+   part decides the yaw (a display's front, a mug's handle) the sweep's
+   runner-up is often the right one.
 
 The sweep's rotation convention: ``yaw_sweep_scores`` rotates the *points* by
 ``Rz(g)``; points of an object with yaw psi are ``Rz(psi) P_object``, so the
@@ -46,6 +51,8 @@ __all__ = [
     "CanonicalisationResult",
     "canonical_yaw",
     "sweep_density_clip",
+    "sweep_peaks",
+    "mesh_distance",
     "state_yaw",
     "reference_points",
     "icp_yaw_translation",
@@ -73,6 +80,17 @@ class CanonicalisationConfig:
             complete clouds of 12 held-out shapes per category, raw sums put
             9 of 12 chairs and 12 of 12 keyboards more than 30 degrees off,
             clipped sums none (``benchmarks/eval_canonicalisation.py``).
+        n_hypotheses: the sweep's best local maxima, at least
+            ``hypothesis_separation_deg`` apart, that are each refit and
+            ICP-refined; the one whose cloud lies closest to the prior mesh
+            (mean distance of the cloud's points to the mesh placed at it)
+            wins. 1: the sweep's maximum alone (the paper). A sweep's
+            runner-up is often the right yaw where a small part decides it
+            (a display's front vs back, a mug's handle): with 4, 21 instead
+            of 41 of 90 held-out displays, mugs and mice ended more than 30
+            degrees off (``benchmarks/eval_canonicalisation.py``).
+        hypothesis_separation_deg: minimum yaw between two hypotheses (the
+            ICP step corrects up to ``max_yaw_deg`` anyway).
         icp: run the ICP refinement.
         icp_backend: "open3d", "numpy" or "auto" (open3d if importable).
         icp_iterations: maximum ICP iterations.
@@ -97,6 +115,8 @@ class CanonicalisationConfig:
 
     n_yaws: int = 180
     sweep_score: str = "clipped"
+    n_hypotheses: int = 4
+    hypothesis_separation_deg: float = 30.0
     icp: bool = True
     icp_backend: str = "auto"
     icp_iterations: int = 50
@@ -113,6 +133,11 @@ class CanonicalisationConfig:
             raise InputValueError(f"canonicalisation.n_yaws: expected an integer >= 1, got {self.n_yaws!r}")
         if self.sweep_score not in SWEEP_SCORES:
             raise InputValueError(f"canonicalisation.sweep_score: expected one of {SWEEP_SCORES}, got {self.sweep_score!r}")
+        if isinstance(self.n_hypotheses, bool) or not isinstance(self.n_hypotheses, int) or self.n_hypotheses < 1:
+            raise InputValueError(f"canonicalisation.n_hypotheses: expected an integer >= 1, got {self.n_hypotheses!r}")
+        sep = self.hypothesis_separation_deg
+        if isinstance(sep, bool) or not isinstance(sep, (int, float)) or not 0.0 < sep <= 180.0:
+            raise InputValueError(f"canonicalisation.hypothesis_separation_deg: expected degrees in (0, 180], got {sep!r}")
         if self.icp_backend not in _ICP_BACKENDS:
             raise InputValueError(f"canonicalisation.icp_backend: expected one of {_ICP_BACKENDS}, got {self.icp_backend!r}")
         for name in ("icp_max_distance", "max_translation", "max_yaw_deg"):
@@ -139,6 +164,9 @@ class CanonicalisationResult:
         icp_fitness: fraction of cloud points with a correspondence at the end.
         sweep_density_clip: the density each point could add to a sweep
             score (None: the raw sum, or no sweep).
+        hypotheses: one dict per yaw hypothesis tried (``sweep_yaw_deg``,
+            ``yaw_deg``, ``icp``, ``mesh_distance_m``), the chosen one first;
+            empty when only one was tried.
     """
 
     state: ObjectState
@@ -151,6 +179,7 @@ class CanonicalisationResult:
     icp_translation: float = 0.0
     icp_fitness: float = 0.0
     sweep_density_clip: Optional[float] = None
+    hypotheses: list = dataclasses.field(default_factory=list)
 
     def info(self) -> dict:
         """JSON-safe summary (no arrays)."""
@@ -163,6 +192,7 @@ class CanonicalisationResult:
             icp_translation_m=self.icp_translation,
             icp_fitness=self.icp_fitness,
             sweep_density_clip=self.sweep_density_clip,
+            hypotheses=[dict(h) for h in self.hypotheses],
         )
 
 
@@ -222,6 +252,44 @@ def canonical_yaw(
     scores = scores.cpu().numpy().astype(np.float64)
     angles = angles.cpu().numpy().astype(np.float64)
     return _wrap(-angles[int(np.argmax(scores))]), scores, angles
+
+
+def sweep_peaks(scores: np.ndarray, angles: np.ndarray, n: int, separation_deg: float) -> list:
+    """Yaws (radians, as ``canonical_yaw`` returns them) of the ``n`` best local maxima of a circular sweep.
+
+    Maxima are taken best first, each at least ``separation_deg`` from those
+    already taken; the first is the sweep's maximum. Fewer when the sweep has
+    fewer such maxima (none when it is constant).
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    k = len(scores)
+    if k == 0:
+        return []
+    left, right = np.roll(scores, 1), np.roll(scores, -1)
+    maxima = np.flatnonzero((scores > left) & (scores >= right))  # a plateau counts once, at its first sample
+    order = maxima[np.argsort(-scores[maxima], kind="stable")]
+    step_deg = 360.0 / k
+    taken = []
+    for i in order:
+        if all(min(abs(i - j), k - abs(i - j)) * step_deg >= separation_deg - 1e-9 for j in taken):
+            taken.append(int(i))
+        if len(taken) == n:
+            break
+    return [_wrap(-float(angles[i])) for i in taken]
+
+
+def mesh_distance(points: np.ndarray, state: ObjectState, mesh_vertices: np.ndarray, mesh_faces: np.ndarray,
+                  n_reference: int = 5000, seed: int = 0) -> float:
+    """Mean distance (metres) of the cloud's points to the prior mesh scaled to ``state``'s box and placed at its pose.
+
+    One-sided (cloud to mesh): a partial cloud is not charged for the sides
+    it has not seen.
+    """
+    from scipy.spatial import cKDTree
+
+    reference = reference_points(mesh_vertices, mesh_faces, state, n_reference, seed)
+    distance, _ = cKDTree(reference).query(np.asarray(points, dtype=np.float64))
+    return float(np.mean(distance))
 
 
 def sweep_density_clip(prior, config: CanonicalisationConfig):
@@ -380,6 +448,10 @@ def canonicalise(
 ) -> CanonicalisationResult:
     """Canonicalise a coarse state with a prior (yaw sweep unless symmetric, then ICP).
 
+    With ``config.n_hypotheses > 1`` the sweep's best separated maxima are
+    each refit and refined, and the one closest to the prior mesh is
+    returned (its ``hypotheses`` list what was tried).
+
     Args:
         points: (n_points, 3) the object's fused world cloud.
         state: the coarse state (its centre seeds the sweep; its yaw is kept
@@ -391,21 +463,38 @@ def canonicalise(
         device: torch device of the sweep.
     """
     R_wg = gravity_rotation(state_config.up)
+    vertices = getattr(prior, "mesh_vertices", None)
+    has_mesh = vertices is not None and len(vertices) > 0 and len(points) >= 10
     clip = None
     if prior.symmetric:
-        yaw, scores, searched = state_yaw(state, R_wg), np.zeros(0), False
+        yaws, scores, searched = [state_yaw(state, R_wg)], np.zeros(0), False
     else:
         clip = sweep_density_clip(prior, config)
-        yaw, scores, _ = canonical_yaw(points, prior.density_grid, state.T_world_object[:3, 3], R_wg, config.n_yaws, device,
-                                       density_clip=clip)
-        state, searched = box_from_points(points, yaw, state_config), True
-    result = CanonicalisationResult(state, searched, float(np.degrees(yaw)), float(np.degrees(yaw)), scores,
-                                    sweep_density_clip=clip)
-    vertices = getattr(prior, "mesh_vertices", None)
-    if config.icp and vertices is not None and len(vertices) and len(points) >= 10:
-        result.state, info = refine_with_icp(points, state, vertices, prior.mesh_faces, config, state_config)
-        result.icp = info["icp"]
-        result.icp_yaw_deg, result.icp_translation, result.icp_fitness = info["icp_yaw_deg"], info["icp_translation"], info["icp_fitness"]
-        if result.icp == "accepted":
-            result.yaw_deg = float(np.degrees(state_yaw(result.state, R_wg)))
-    return result
+        yaw, scores, angles = canonical_yaw(points, prior.density_grid, state.T_world_object[:3, 3], R_wg, config.n_yaws, device,
+                                            density_clip=clip)
+        yaws, searched = [yaw], True
+        if config.n_hypotheses > 1 and has_mesh:  # choosing between hypotheses needs the prior mesh
+            yaws = sweep_peaks(scores, angles, config.n_hypotheses, config.hypothesis_separation_deg) or [yaw]
+    candidates = []
+    for yaw in yaws:
+        start = box_from_points(points, yaw, state_config) if searched else state
+        result = CanonicalisationResult(start, searched, float(np.degrees(yaw)), float(np.degrees(yaw)), scores,
+                                        sweep_density_clip=clip)
+        if config.icp and has_mesh:
+            result.state, info = refine_with_icp(points, start, vertices, prior.mesh_faces, config, state_config)
+            result.icp = info["icp"]
+            result.icp_yaw_deg, result.icp_translation, result.icp_fitness = info["icp_yaw_deg"], info["icp_translation"], info["icp_fitness"]
+            if result.icp == "accepted":
+                result.yaw_deg = float(np.degrees(state_yaw(result.state, R_wg)))
+        candidates.append(result)
+    if len(candidates) == 1:
+        return candidates[0]
+    distances = [mesh_distance(points, c.state, vertices, prior.mesh_faces, config.n_reference_points, config.seed) for c in candidates]
+    order = np.argsort(distances, kind="stable")  # ties keep the sweep's order
+    best = candidates[int(order[0])]
+    best.hypotheses = [
+        dict(sweep_yaw_deg=candidates[i].sweep_yaw_deg, yaw_deg=candidates[i].yaw_deg, icp=candidates[i].icp,
+             mesh_distance_m=distances[i])
+        for i in order
+    ]
+    return best
