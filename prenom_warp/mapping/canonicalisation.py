@@ -88,7 +88,8 @@ class CanonicalisationConfig:
             runner-up is often the right yaw where a small part decides it
             (a display's front vs back, a mug's handle): with 4, 21 instead
             of 41 of 90 held-out displays, mugs and mice ended more than 30
-            degrees off (``benchmarks/eval_canonicalisation.py``).
+            degrees off (``benchmarks/eval_canonicalisation.py``; 23 instead
+            of 43 of 180 over all six categories).
         hypothesis_separation_deg: minimum yaw between two hypotheses (the
             ICP step corrects up to ``max_yaw_deg`` anyway).
         icp: run the ICP refinement.
