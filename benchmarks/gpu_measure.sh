@@ -9,8 +9,8 @@
 # What runs, in order: the single-object step (issues 3, 10), the hash
 # backward (10), batched K objects (10), the CUDA tests of the step, the
 # batched path, sampling and rendering (correctness, never run on CUDA since
-# session 3's tree), the per-op kernels (2), host overhead, and the capture
-# diagnosis of the batched step.
+# session 3's tree), the per-op kernels (2), host overhead, the capture
+# diagnosis of the batched step and a profile of the batched step at K = 2.
 set -uo pipefail
 out=/tmp/gpu-measure
 pack="${OUT:-build}/gpu-measure.tar.gz"
@@ -33,3 +33,6 @@ step tests 90 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw te
 step kernels 90 python3 benchmarks/bench_kernels.py --device cuda --out "$out"
 step host_overhead 30 python3 benchmarks/bench_host_overhead.py --device cuda --out "$out/host_overhead_cuda.json"
 TAIL=30 step diagnose_capture 60 python3 benchmarks/diagnose_capture.py --objects 1 2 8
+# Session 7: the batched step captures for K = 1, 2, 8 and still takes 10.2 ms at K = 2 (0.87 at K = 1):
+# where does a K >= 2 step's time go?
+TAIL=32 step profile_batched 60 python3 benchmarks/profile_train_step.py --device cuda --batched 2 --out "$out/profile_batched_2.json"

@@ -7,13 +7,18 @@ kernels ranked by GPU time (Warp kernels appear by their generated names,
 e.g. ``hash_grid_forward_..._cuda_kernel_forward``). The gap between the wall
 time and the GPU time is host overhead, which the CUDA-graph step removes.
 Writes JSON and a text table; the figures go to docs/performance_notes.md.
+``--batched K`` profiles a BatchedTrainer of K objects instead (the
+objects of benchmarks/bench_batched.py), to see where a batched step's time
+goes.
 
     python benchmarks/profile_train_step.py --device cuda --out build/bench/profile_train_step.json
+    python benchmarks/profile_train_step.py --device cuda --batched 2 --out build/bench/profile_batched_2.json
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -30,7 +35,17 @@ from prenom_warp.rays import ObjectState  # noqa: E402
 from prenom_warp.trainer import ObjectTrainer, TrainerConfig  # noqa: E402
 
 
-def _trainer(device, args, cuda_graph: bool) -> ObjectTrainer:
+def _trainer(device, args, cuda_graph: bool):
+    if args.batched:
+        from bench_batched import make_trainers
+
+        from prenom_warp.batched import BatchedTrainer
+
+        sizes = argparse.Namespace(n_rays=args.n_rays, n_samples=32, log2_hashmap_size=16, width=160, height=120)
+        trainers = make_trainers(args.batched, sizes, device)
+        for trainer in trainers:
+            trainer.config = dataclasses.replace(trainer.config, cuda_graph=cuda_graph)
+        return BatchedTrainer(trainers)
     field = ObjectField(NeRFArchitecture(), device=device, seed=0)
     config = TrainerConfig(n_rays=args.n_rays, n_samples=32, sampling="cdf", grid_refresh_every=0, cuda_graph=cuda_graph)
     return ObjectTrainer(field, sphere_views(), ObjectState(np.eye(4), np.full(3, 0.24)), config)
@@ -62,6 +77,7 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default="cuda")
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--n-rays", type=int, default=4096)
+    parser.add_argument("--batched", type=int, default=0, metavar="K", help="profile a BatchedTrainer of K objects (0: one ObjectTrainer)")
     parser.add_argument("--out", default="build/bench/profile_train_step.json")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
@@ -96,14 +112,15 @@ def main(argv=None) -> int:
     kernels = [r for r in rows if r["kernel"]]
     gpu_us = sum(r["gpu_us_per_step"] for r in kernels)
     launches = sum(r["calls_per_step"] for r in kernels)
-    print(f"== {environment(device)['device_name']}: {args.n_rays}x32 step, {args.steps} profiled steps ==")
+    what = f"batched K={args.batched}" if args.batched else "single-object"
+    print(f"== {environment(device)['device_name']}: {what} {args.n_rays}x32 step, {args.steps} profiled steps ==")
     print(f"eager step wall {eager_ms:.3f} ms (unprofiled), graph step wall "
           f"{'n/a' if graph_ms is None else f'{graph_ms:.3f} ms'}; GPU kernels {gpu_us / 1e3:.3f} ms, {launches:.0f} launches")
     print(f"{'kernel':90s} {'GPU us':>9s} {'calls':>6s}")
     for r in kernels[:25]:
         print(f"{r['name'][:90]:90s} {r['gpu_us_per_step']:9.1f} {r['calls_per_step']:6.1f}")
     write_json(args.out, {"benchmark": "profile_train_step", "environment": environment(device), "n_rays": args.n_rays,
-                          "eager_wall_ms": eager_ms, "graph_wall_ms": graph_ms, "gpu_kernel_ms": gpu_us / 1e3,
+                          "batched": args.batched, "eager_wall_ms": eager_ms, "graph_wall_ms": graph_ms, "gpu_kernel_ms": gpu_us / 1e3,
                           "launches_per_step": launches, "kernels": kernels, "all_rows": rows[:60]})  # fmt: skip
     print(f"wrote {args.out}")
     return 0

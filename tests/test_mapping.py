@@ -363,6 +363,8 @@ def test_sweep_peaks_are_separated_local_maxima_best_first():
         canon.CanonicalisationConfig(n_hypotheses=0)
     with pytest.raises(InputValueError, match="hypothesis_separation_deg"):
         canon.CanonicalisationConfig(hypothesis_separation_deg=0.0)
+    with pytest.raises(InputValueError, match="icp_max_points"):
+        canon.CanonicalisationConfig(icp_max_points=-1)
 
 
 def test_hypotheses_pick_the_yaw_whose_cloud_fits_the_prior_mesh():

@@ -95,6 +95,12 @@ class CanonicalisationConfig:
         icp: run the ICP refinement.
         icp_backend: "open3d", "numpy" or "auto" (open3d if importable).
         icp_iterations: maximum ICP iterations.
+        icp_max_points: ICP fits a seeded random subset of at most this many
+            cloud points (0: all). With 4 hypotheses and the re-checks, the
+            numpy ICP on the full clouds cost the room's mapping about 7 s on
+            the GPU machine (13.5 s of initialisation against session 3's
+            6.7 s); the room's 8788-point laptop cloud takes 2.2 s -> 0.8 s
+            per canonicalisation on this CPU with 2000.
         icp_max_distance: correspondences farther than this fraction of the
             box diagonal are ignored (cloud parts the prior lacks).
         max_translation: accept the correction only if the box centre moves
@@ -121,6 +127,7 @@ class CanonicalisationConfig:
     icp: bool = True
     icp_backend: str = "auto"
     icp_iterations: int = 50
+    icp_max_points: int = 2000
     icp_max_distance: float = 0.1
     max_translation: float = 0.15
     max_yaw_deg: float = 30.0
@@ -139,6 +146,8 @@ class CanonicalisationConfig:
         sep = self.hypothesis_separation_deg
         if isinstance(sep, bool) or not isinstance(sep, (int, float)) or not 0.0 < sep <= 180.0:
             raise InputValueError(f"canonicalisation.hypothesis_separation_deg: expected degrees in (0, 180], got {sep!r}")
+        if isinstance(self.icp_max_points, bool) or not isinstance(self.icp_max_points, int) or self.icp_max_points < 0:
+            raise InputValueError(f"canonicalisation.icp_max_points: expected an integer >= 0, got {self.icp_max_points!r}")
         if self.icp_backend not in _ICP_BACKENDS:
             raise InputValueError(f"canonicalisation.icp_backend: expected one of {_ICP_BACKENDS}, got {self.icp_backend!r}")
         for name in ("icp_max_distance", "max_translation", "max_yaw_deg"):
@@ -387,8 +396,14 @@ def icp_yaw_translation(
     max_distance: float,
     iterations: int = 50,
     backend: str = "auto",
+    max_points: int = 0,
+    seed: int = 0,
 ) -> tuple[np.ndarray, float]:
     """Rigid yaw-about-up + translation aligning ``source`` to ``target`` (world points).
+
+    ``max_points`` > 0: fit on a seeded random subset of at most that many
+    source points (three unknowns need far fewer than a fused cloud's
+    thousands; the numpy backend's time grows with them).
 
     Returns:
         (T (4, 4) world transform with ``T @ source ~ target``, fitness: the
@@ -399,6 +414,8 @@ def icp_yaw_translation(
     if backend not in ("open3d", "numpy"):
         raise InputValueError(f"icp backend: expected 'open3d', 'numpy' or 'auto', got {backend!r}")
     fit = _icp_open3d if backend == "open3d" else _icp_numpy
+    if max_points and len(source) > max_points:
+        source = source[np.random.default_rng(seed).choice(len(source), int(max_points), replace=False)]
     # Work in the gravity frame (the yaw axis is +z there).
     s, t = source @ R_world_gravity, target @ R_world_gravity
     T_g, fitness = fit(s, t, max_distance, iterations)
@@ -426,7 +443,8 @@ def refine_with_icp(
     diagonal = float(np.linalg.norm(state.size))
     reference = reference_points(mesh_vertices, mesh_faces, state, config.n_reference_points, config.seed)
     T, fitness = icp_yaw_translation(
-        np.asarray(points, dtype=np.float64), reference, R_wg, config.icp_max_distance * diagonal, config.icp_iterations, config.icp_backend
+        np.asarray(points, dtype=np.float64), reference, R_wg, config.icp_max_distance * diagonal, config.icp_iterations, config.icp_backend,
+        config.icp_max_points, config.seed,
     )
     # The cloud moved by T fits the reference, so the object sits at T^-1 of the box.
     T_new = np.linalg.inv(T) @ state.T_world_object
