@@ -24,7 +24,6 @@ by default (``--device cuda`` for the GPU); the sweep runs on the same device.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import pathlib
 import sys
@@ -35,12 +34,13 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 os.environ.setdefault("WARP_CACHE_PATH", str(pathlib.Path(__file__).resolve().parents[1] / "build" / "warp-cache"))
 from _timing import environment, write_json  # noqa: E402
+from eval_priors import _run_config  # noqa: E402
 
 from prenom_warp.datasets.fusion import backproject  # noqa: E402
 from prenom_warp.mapping.canonicalisation import SWEEP_SCORES, CanonicalisationConfig, canonicalise  # noqa: E402
 from prenom_warp.mapping.object_state import StateConfig, box_from_points, yaw_rotation  # noqa: E402
 from prenom_warp.priors import find_prior  # noqa: E402
-from prenom_warp.priors.training import make_source, run_config_for  # noqa: E402
+from prenom_warp.priors.training import make_source  # noqa: E402
 from prenom_warp.render import RaycastRenderer, RenderObject, intrinsics_from_fov, look_at  # noqa: E402
 from prenom_warp.shapes import CATEGORY_NAMES  # noqa: E402
 
@@ -74,12 +74,9 @@ def observe(mesh, yaw: float, arc_deg: float, rng: np.random.Generator, n_views:
 
 
 def evaluate_category(category: str, prior, args) -> dict:
-    config = run_config_for(category, "paper")
-    run = prior.training.get("run") or {}
-    split_seed = int(run.get("split_seed", config.split_seed))
-    config = dataclasses.replace(config, n_instances=int(run.get("n_instances", config.n_instances)), split_seed=split_seed)
+    config = _run_config(prior, category, "paper")  # the shape source and split the prior was trained on
     source = make_source(config)
-    instances = source.split("test", seed=split_seed)[: args.instances]
+    instances = source.split("test", seed=config.split_seed)[: args.instances]
     rows = []
     for k, instance in enumerate(instances):
         mesh = source.mesh(instance)

@@ -77,9 +77,10 @@ class CanonicalisationConfig:
             the paper's Eq. (canonical). Raw densities of a meta-learned grid
             span six orders of magnitude (keyboard: up to 3e6 where the
             median is 11), and a few extreme voxels decide the raw sum: on
-            complete clouds of 12 held-out shapes per category, raw sums put
-            9 of 12 chairs and 12 of 12 keyboards more than 30 degrees off,
-            clipped sums none (``benchmarks/eval_canonicalisation.py``).
+            rendered 360-degree clouds of 10 held-out shapes per category,
+            the raw sum's maximum left 6 of 10 chairs and 10 of 10 keyboards
+            more than 30 degrees off after ICP, the clipped sum's none
+            (``benchmarks/eval_canonicalisation.py``).
         n_hypotheses: the sweep's best local maxima, at least
             ``hypothesis_separation_deg`` apart, that are each refit and
             ICP-refined; the one whose cloud lies closest to the prior mesh
