@@ -9,7 +9,10 @@ levels x 2 features, table 2^16, 1 x 64 neurons), CDF sampling, 4096 rays x
 run one after the other, and their ratio. The density-grid refresh is off
 (it is timed by bench_train_step.py). Medians after warm-up (which includes
 the CUDA graph capture of both paths), the device synchronised around every
-repeat. Prints a table and writes JSON.
+repeat. With ``--weight-grad`` the batched step is timed once per weight-
+gradient variant of its MLP (prenom_warp.batched.WEIGHT_GRAD_VARIANTS); the
+table's "batched ms" column is the default variant's. Prints a table and
+writes JSON.
 
     python benchmarks/bench_batched.py --device cuda --out build/bench/batched_cuda.json
     python benchmarks/bench_batched.py --device cpu --quick          # a quick CPU check
@@ -30,7 +33,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import environment, select_devices, time_median_ms, write_json  # noqa: E402
 from bench_train_step import sphere_views  # noqa: E402
 
-from prenom_warp.batched import BatchedTrainer  # noqa: E402
+from prenom_warp import batched as batched_module  # noqa: E402
+from prenom_warp.batched import WEIGHT_GRAD_VARIANTS, BatchedTrainer, set_weight_grad_variant  # noqa: E402
 from prenom_warp.field import NeRFArchitecture, ObjectField  # noqa: E402
 from prenom_warp.rays import ObjectState  # noqa: E402
 from prenom_warp.trainer import ObjectTrainer, TrainerConfig  # noqa: E402
@@ -58,14 +62,26 @@ def bench_device(device: torch.device, args) -> dict:
     print(f"== {environment(device)['device_name']} ({device}), median of {repeats} after {warmup} warm-up ==", flush=True)
     print(f"{'K':>3s} {'batched ms':>11s} {'separate ms':>12s} {'speed-up':>9s} {'vs K=1':>7s} {'M samples/s':>12s}", flush=True)
     rows, single_ms = [], None
+    default_variant = batched_module._weight_grad_variant
+    variants = args.weight_grad or [default_variant]
+    if len(variants) > 1:
+        print(f"    batched step per weight-gradient variant: {', '.join(variants)} (default {default_variant})", flush=True)
     for n_objects in counts:
-        batch = BatchedTrainer(make_trainers(n_objects, args, device))
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            batched_ms = time_median_ms(batch.step, device, warmup, repeats)
-        # A failed capture only warns and steps eagerly: keep why, next to the time.
-        graph_failed, graph_warnings = batch._graph_failed, sorted({str(w.message) for w in caught if "capture" in str(w.message)})
-        batch = None  # free the batch (and its captured graph) before the separate trainers
+        by_variant, graph_failed, graph_warnings = {}, {}, {}
+        for variant in variants:
+            previous = set_weight_grad_variant(variant)
+            try:
+                batch = BatchedTrainer(make_trainers(n_objects, args, device))
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always")
+                    by_variant[variant] = time_median_ms(batch.step, device, warmup, repeats)
+            finally:
+                set_weight_grad_variant(previous)
+            # A failed capture only warns and steps eagerly: keep why, next to the time.
+            graph_failed[variant] = batch._graph_failed
+            graph_warnings[variant] = sorted({str(w.message) for w in caught if "capture" in str(w.message)})
+            batch = None  # free the batch (and its captured graph) before the next
+        batched_ms = by_variant.get(default_variant, by_variant[variants[0]])
         separate = make_trainers(n_objects, args, device)
         separate_ms = time_median_ms(lambda: [t.step() for t in separate], device, warmup, repeats)
         separate = None
@@ -76,7 +92,9 @@ def bench_device(device: torch.device, args) -> dict:
             "n_objects": n_objects,
             "rays_per_object": args.n_rays,
             "samples_per_ray": args.n_samples,
+            "weight_grad_variant": default_variant if default_variant in by_variant else variants[0],
             "batched_ms": batched_ms,
+            "batched_ms_by_weight_grad": by_variant,
             "separate_ms": separate_ms,
             "speedup_vs_separate": separate_ms / batched_ms,
             "batched_vs_one_object": batched_ms / single_ms,
@@ -90,8 +108,11 @@ def bench_device(device: torch.device, args) -> dict:
             f" {row['batched_vs_one_object']:6.2f}x {row['batched_samples_per_s'] / 1e6:12.1f}",
             flush=True,
         )
-        for message in graph_warnings:
-            print(f"    K={n_objects}: {message}", flush=True)
+        if len(variants) > 1:
+            print("      " + "  ".join(f"{v} {ms:.3f} ms" for v, ms in by_variant.items()), flush=True)
+        for variant, messages in graph_warnings.items():
+            for message in messages:
+                print(f"    K={n_objects} ({variant}): {message}", flush=True)
         if cuda:
             torch.cuda.empty_cache()
     return {"environment": environment(device), "warmup": warmup, "repeats": repeats, "rows": rows}
@@ -108,6 +129,8 @@ def main(argv=None) -> int:
     parser.add_argument("--log2-hashmap-size", type=int, default=16, help="table size of the architecture (default 2^16)")
     parser.add_argument("--width", type=int, default=160, help="view width in pixels")
     parser.add_argument("--height", type=int, default=120, help="view height in pixels")
+    parser.add_argument("--weight-grad", nargs="+", choices=WEIGHT_GRAD_VARIANTS, default=None,
+                        help="time the batched step with each of these weight-gradient variants (default: the default one)")
     parser.add_argument("--out", default="build/bench/batched.json", help="output JSON file")
     args = parser.parse_args(argv)
     args.n_rays = args.n_rays or (256 if args.quick else 4096)

@@ -28,6 +28,7 @@ batched matmuls.
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Optional, Sequence
 
 import torch
@@ -38,7 +39,10 @@ from .ops.hash_encoding import HashGridConfig
 from .rays import ObjectState
 from .trainer import ObjectTrainer, TrainerConfig, TrainingView, _CapturedStep, graph_step, graphs_usable, training_ops
 
-__all__ = ["StackedFields", "BatchedTrainer", "batch_by_architecture"]
+__all__ = [
+    "StackedFields", "BatchedTrainer", "batch_by_architecture", "batched_linear",
+    "WEIGHT_GRAD_VARIANTS", "set_weight_grad_variant",
+]  # fmt: skip
 
 # TrainerConfig fields that must agree inside a batch: they fix the shapes of
 # the batched tensors or the Adam hyper-parameters of the stacked optimizer.
@@ -93,8 +97,8 @@ class StackedFields(torch.nn.Module):
         """(K, n_points, 3) float32 -> (K, n_points, 4) MLP outputs before activation."""
         h = self._encode(points)
         for weight in self.weights[:-1]:
-            h = torch.relu(torch.bmm(h, weight.transpose(1, 2)))
-        return torch.bmm(h, self.weights[-1].transpose(1, 2))
+            h = torch.relu(batched_linear(h, weight))
+        return batched_linear(h, self.weights[-1])
 
     def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(K, n_points, 3) -> rgb (K, n_points, 3) in (0, 1), sigma (K, n_points) > 0
@@ -111,6 +115,88 @@ class StackedFields(torch.nn.Module):
         """Copy object k's parameters into ``field`` (same architecture)."""
         for target, source in zip(field.parameters(), self.parameters()):
             target.copy_(source[k].view_as(target))
+
+
+# How batched_linear computes the weight gradients, each a sum over all
+# n_points = n_rays x n_samples rows (131072 at 4096 x 32) into a small
+# (n_out, n_in) matrix:
+#   "per_object": one torch.mm per object, the very GEMM of a single object's
+#       nn.Linear backward (same cuBLAS heuristics, which split the long
+#       reduction over many thread blocks);
+#   "split": one torch.bmm over K x (n_points / REDUCTION_CHUNK) row chunks,
+#       then a sum over the chunks (one launch for every object, but another
+#       summation order than a single object's step);
+#   "bmm": torch.bmm's own backward. cuBLAS's strided-batched GEMM gives
+#       such a product one thread block per output tile and object, so one
+#       block reduces all 131072 rows: on an H100 (session 7,
+#       results/gpu/34b70be) a K >= 2 batched step took 10-20 ms against
+#       0.87 ms at K = 1, where torch turns a batch of one into a plain GEMM.
+WEIGHT_GRAD_VARIANTS = ("per_object", "split", "bmm")
+REDUCTION_CHUNK = 2048
+_weight_grad_variant = os.environ.get("PRENOM_BATCHED_WEIGHT_GRAD", "per_object")
+if _weight_grad_variant not in WEIGHT_GRAD_VARIANTS:
+    raise InputValueError(
+        f"PRENOM_BATCHED_WEIGHT_GRAD: expected one of {WEIGHT_GRAD_VARIANTS}, got {_weight_grad_variant!r}"
+    )
+
+
+def set_weight_grad_variant(name: str) -> str:
+    """Select batched_linear's weight gradient (one of WEIGHT_GRAD_VARIANTS,
+    default "per_object", or the environment variable
+    PRENOM_BATCHED_WEIGHT_GRAD); returns the previous one. A captured
+    BatchedTrainer step keeps the variant it was captured with."""
+    global _weight_grad_variant
+    if name not in WEIGHT_GRAD_VARIANTS:
+        raise InputValueError(f"weight gradient variant: expected one of {WEIGHT_GRAD_VARIANTS}, got {name!r}")
+    previous, _weight_grad_variant = _weight_grad_variant, name
+    return previous
+
+
+class _BatchedLinear(torch.autograd.Function):
+    """inputs (K, n, n_in) @ weight (K, n_out, n_in)^T, weight gradient by ``variant``."""
+
+    @staticmethod
+    def forward(ctx, inputs, weight, variant):
+        ctx.save_for_backward(inputs, weight)
+        ctx.variant = variant
+        return torch.bmm(inputs, weight.transpose(1, 2))
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        inputs, weight = ctx.saved_tensors
+        grad_inputs = torch.bmm(grad_out, weight) if ctx.needs_input_grad[0] else None
+        grad_weight = _weight_gradient(grad_out, inputs, ctx.variant) if ctx.needs_input_grad[1] else None
+        return grad_inputs, grad_weight, None
+
+
+def _weight_gradient(grad_out: torch.Tensor, inputs: torch.Tensor, variant: str) -> torch.Tensor:
+    """(K, n, n_out), (K, n, n_in) -> (K, n_out, n_in): sum over the n rows of grad_out^T inputs."""
+    if variant == "per_object":
+        return torch.stack([torch.mm(g.t(), x) for g, x in zip(grad_out.unbind(0), inputs.unbind(0))])
+    K, n, n_out = grad_out.shape
+    n_chunks = n // REDUCTION_CHUNK
+    if variant == "bmm" or n_chunks < 2:
+        return torch.bmm(grad_out.transpose(1, 2), inputs)
+    split = n_chunks * REDUCTION_CHUNK
+    # (K * n_chunks, chunk, .) row blocks (a copy where the rows are not contiguous:
+    # the encoding's feature-major output), one GEMM each, summed per object.
+    g = grad_out[:, :split].reshape(K * n_chunks, REDUCTION_CHUNK, n_out)
+    x = inputs[:, :split].reshape(K * n_chunks, REDUCTION_CHUNK, inputs.shape[2])
+    grad = torch.bmm(g.transpose(1, 2), x).view(K, n_chunks, n_out, -1).sum(1)
+    if split < n:
+        grad = grad + torch.bmm(grad_out[:, split:].transpose(1, 2), inputs[:, split:])
+    return grad
+
+
+def batched_linear(inputs: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Each object's bias-free linear layer: (K, n, n_in), (K, n_out, n_in) -> (K, n, n_out).
+
+    ``torch.bmm(inputs, weight.transpose(1, 2))`` with the weight gradient of
+    the selected variant (set_weight_grad_variant); the input gradient is
+    the plain batched product.
+    """
+    return _BatchedLinear.apply(inputs, weight, _weight_grad_variant)
 
 
 def _density(raw: torch.Tensor) -> torch.Tensor:

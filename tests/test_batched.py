@@ -8,7 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from prenom_warp.batched import BatchedTrainer, StackedFields, batch_by_architecture
+from prenom_warp import batched
+from prenom_warp.batched import (
+    WEIGHT_GRAD_VARIANTS, BatchedTrainer, StackedFields, batch_by_architecture, batched_linear,
+    set_weight_grad_variant,
+)  # fmt: skip
 from prenom_warp.errors import InputValueError
 from prenom_warp.field import NeRFArchitecture, ObjectField
 from prenom_warp.frames import CameraIntrinsics
@@ -81,9 +85,13 @@ def _run_separate(trainers, n_steps: int) -> list:
     return history
 
 
+@pytest.mark.parametrize("variant", WEIGHT_GRAD_VARIANTS)
 @pytest.mark.parametrize("sampling", ["uniform", "cdf"])
-def test_batched_step_equals_separate_trainers(device, sampling):
+def test_batched_step_equals_separate_trainers(device, sampling, variant, monkeypatch):
     config = dataclasses.replace(CONFIG, sampling=sampling)
+    # 96 x 8 = 768 rows per object: with 100-row chunks "split" takes 7 chunks and a remainder.
+    monkeypatch.setattr(batched, "REDUCTION_CHUNK", 100)
+    monkeypatch.setattr(batched, "_weight_grad_variant", variant)
     expected = _run_separate(_trainers(config, device=device), 4)
     batch = BatchedTrainer(_trainers(config, device=device))
     for step, want in enumerate(expected):
@@ -94,6 +102,41 @@ def test_batched_step_equals_separate_trainers(device, sampling):
             torch.testing.assert_close(got[key], want[key], **LOSS_TOL, msg=f"step {step} {key}")
     # The last step refreshed the CDF grids (grid_refresh_every = 2) like the trainers did.
     assert batch.iteration == 4
+
+
+@pytest.mark.parametrize("variant", WEIGHT_GRAD_VARIANTS)
+@pytest.mark.parametrize("n_rows", [5, 3 * 64, 3 * 64 + 17])  # under 2 chunks, whole chunks, a remainder
+@pytest.mark.parametrize("feature_major", [False, True])
+def test_batched_linear_matches_bmm(variant, n_rows, feature_major, monkeypatch):
+    monkeypatch.setattr(batched, "REDUCTION_CHUNK", 64)
+    gen = torch.Generator().manual_seed(n_rows)
+    K, n_in, n_out = 3, 8, 5
+    if feature_major:  # the encoding's output: a transposed view of (K, n_in, n_rows)
+        inputs = torch.randn(K, n_in, n_rows, generator=gen).transpose(1, 2).requires_grad_()
+    else:
+        inputs = torch.randn(K, n_rows, n_in, generator=gen).requires_grad_()
+    weight = torch.randn(K, n_out, n_in, generator=gen, requires_grad=True)
+    cotangent = torch.randn(K, n_rows, n_out, generator=gen)
+    previous = set_weight_grad_variant(variant)
+    try:
+        out = batched_linear(inputs, weight)
+        grads = torch.autograd.grad(out, (inputs, weight), cotangent)
+    finally:
+        set_weight_grad_variant(previous)
+    want = torch.bmm(inputs, weight.transpose(1, 2))
+    want_grads = torch.autograd.grad(want, (inputs, weight), cotangent)
+    torch.testing.assert_close(out, want, rtol=0, atol=0)  # the same bmm forward
+    torch.testing.assert_close(grads[0], want_grads[0], rtol=0, atol=0)  # the same bmm input gradient
+    # Weight gradients: another summation order over up to 209 rows (float32 rounding).
+    torch.testing.assert_close(grads[1], want_grads[1], rtol=1e-5, atol=1e-5)
+    # Object k's weight gradient is its own rows' only.
+    k_grad = cotangent[1].t() @ inputs[1].detach()
+    torch.testing.assert_close(grads[1][1], k_grad, rtol=1e-5, atol=1e-5)
+
+
+def test_weight_grad_variant_is_validated():
+    with pytest.raises(InputValueError, match="per_object"):
+        set_weight_grad_variant("fast")
 
 
 def test_sync_hands_parameters_and_adam_state_back():
