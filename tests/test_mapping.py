@@ -17,6 +17,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch
 
 from prenom_warp.datasets.fusion import voxel_downsample
 from prenom_warp.errors import InputValueError
@@ -414,7 +415,7 @@ def test_canonicalise_skips_the_sweep_for_symmetric_categories():
     assert not result.yaw_search and result.scores.size == 0 and result.yaw_deg == pytest.approx(5.0)
 
 
-@pytest.mark.parametrize("backend", ["numpy", "open3d"])
+@pytest.mark.parametrize("backend", ["numpy", "torch", "open3d"])
 def test_icp_refinement_improves_a_perturbed_pose(backend):
     if backend == "open3d":
         pytest.importorskip("open3d")
@@ -432,6 +433,31 @@ def test_icp_refinement_improves_a_perturbed_pose(backend):
     assert after["rotation_error_deg"] < 1.5 < before["rotation_error_deg"]
     # The seen cloud lacks the bottom 3 mm of the 8 cm mug: 1.2 % of the mean size error.
     assert after["size_error_pct"] < before["size_error_pct"] and after["size_error_pct"] < 2.0
+
+
+@pytest.mark.parametrize("max_points", [0, 300])
+def test_torch_icp_computes_the_numpy_fit(device, max_points):
+    prior, mesh = _mesh_prior()
+    truth = _yaw_pose(37.0, [0.3, -0.1, 0.5])
+    points = _seen_cloud(mesh, truth)
+    start = ostate.box_from_points(points, np.radians(37.0 + 8.0))
+    reference = canon.reference_points(prior.mesh_vertices, prior.mesh_faces, start, 2000, 0)
+    R_wg = ostate.gravity_rotation(ostate.StateConfig().up)
+    args = (points, reference, R_wg, 0.01, 50)
+    T_np, fit_np = canon.icp_yaw_translation(*args, backend="numpy", max_points=max_points)
+    T_torch, fit_torch = canon.icp_yaw_translation(*args, backend="torch", max_points=max_points, device=device)
+    assert not np.allclose(T_np, np.eye(4), atol=1e-3)  # the fit moved the cloud
+    # The same correspondences and closed-form fit: float64 summation order only.
+    np.testing.assert_allclose(T_torch, T_np, atol=1e-9)
+    assert fit_torch == pytest.approx(fit_np, abs=1e-12)
+
+
+def test_icp_backend_auto_follows_the_device():
+    assert canon._resolve_backend("auto", torch.device("cuda")) == "torch"
+    assert canon._resolve_backend("auto", "cpu") in ("open3d", "numpy")
+    assert canon._resolve_backend("numpy", "cuda") == "numpy"
+    with pytest.raises(InputValueError, match="icp_backend"):
+        canon.CanonicalisationConfig(icp_backend="gpu")
 
 
 def test_icp_correction_larger_than_allowed_is_rejected():

@@ -40,6 +40,7 @@ import dataclasses
 from typing import Optional
 
 import numpy as np
+import torch
 
 from ..errors import InputValueError
 from ..mesh import DEFAULT_MESH_THRESHOLD
@@ -60,7 +61,7 @@ __all__ = [
     "canonicalise",
 ]
 
-_ICP_BACKENDS = ("auto", "open3d", "numpy")
+_ICP_BACKENDS = ("auto", "torch", "open3d", "numpy")
 SWEEP_SCORES = ("clipped", "raw")
 
 
@@ -94,7 +95,13 @@ class CanonicalisationConfig:
         hypothesis_separation_deg: minimum yaw between two hypotheses (the
             ICP step corrects up to ``max_yaw_deg`` anyway).
         icp: run the ICP refinement.
-        icp_backend: "open3d", "numpy" or "auto" (open3d if importable).
+        icp_backend: "torch", "open3d", "numpy" or "auto": torch on the
+            mapper's device when that is CUDA, else open3d if importable,
+            else numpy. The torch and numpy backends compute the same 4-DoF
+            fit (numpy with a KD tree, torch with all pairwise distances on
+            the device: a 2000 x 5000 cloud-to-mesh iteration that costs
+            numpy's KD tree about 1.3 ms on this CPU is a few kernels on a
+            GPU); open3d fits 6-DoF and projects to a yaw.
         icp_iterations: maximum ICP iterations.
         icp_max_points: ICP fits a seeded random subset of at most this many
             cloud points (0: all). With 4 hypotheses and the re-checks, the
@@ -242,7 +249,6 @@ def canonical_yaw(
     Returns:
         (yaw radians in [-pi, pi), scores (n_yaws,), sweep angles (n_yaws,)).
     """
-    import torch
 
     from ..ops.density_grid import yaw_sweep_scores
 
@@ -359,6 +365,48 @@ def _icp_numpy(source: np.ndarray, target: np.ndarray, max_distance: float, iter
     return T, fitness
 
 
+def _icp_torch(
+    source: np.ndarray, target: np.ndarray, max_distance: float, iterations: int, device=None
+) -> tuple[np.ndarray, float]:
+    """_icp_numpy's fit with exact nearest neighbours from all pairwise distances, on ``device``.
+
+    float64 throughout, like the numpy backend. The points are centred on the
+    target's mean first (world coordinates of metres would otherwise cost
+    the distances' precision nothing in float64, but keep them small anyway).
+    """
+    device = torch.device(device) if device is not None else torch.device("cpu")
+    centre = target.mean(axis=0)
+    src = torch.as_tensor(source - centre, dtype=torch.float64, device=device)
+    tgt = torch.as_tensor(target - centre, dtype=torch.float64, device=device)
+    R = torch.eye(3, dtype=torch.float64, device=device)
+    t = torch.zeros(3, dtype=torch.float64, device=device)
+    fitness = 0.0
+    for _ in range(iterations):
+        moved = src @ R.T + t
+        distance, index = torch.cdist(moved, tgt, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1)
+        matched = distance <= max_distance
+        n_matched = int(matched.sum())  # one host sync per iteration (the loop's exit tests need it)
+        fitness = n_matched / len(source)
+        if n_matched < 3:
+            break
+        a_src, b_tgt = src[matched], tgt[index[matched]]
+        ms, mt = a_src.mean(dim=0), b_tgt.mean(dim=0)
+        a, b = a_src - ms, b_tgt - mt
+        yaw = torch.atan2(torch.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), torch.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
+        c, s_ = torch.cos(yaw), torch.sin(yaw)
+        R_new = torch.stack([torch.stack([c, -s_, c * 0]), torch.stack([s_, c, c * 0]), torch.stack([c * 0, c * 0, c * 0 + 1])])
+        t_new = mt - R_new @ ms
+        converged = bool(torch.maximum((R_new - R).abs().max(), (t_new - t).abs().max()) < 1e-7)
+        R, t = R_new, t_new
+        if converged:
+            break
+    T = np.eye(4)
+    T[:3, :3] = R.cpu().numpy()
+    # Undo the centring: x -> R (x - c) + t + c.
+    T[:3, 3] = t.cpu().numpy() + centre - T[:3, :3] @ centre
+    return T, fitness
+
+
 def _icp_open3d(source: np.ndarray, target: np.ndarray, max_distance: float, iterations: int) -> tuple[np.ndarray, float]:
     """open3d's point-to-point ICP (6-DoF), projected to yaw + translation about the source centroid."""
     import open3d as o3d
@@ -380,9 +428,11 @@ def _icp_open3d(source: np.ndarray, target: np.ndarray, max_distance: float, ite
     return T, float(result.fitness)
 
 
-def _resolve_backend(backend: str) -> str:
+def _resolve_backend(backend: str, device=None) -> str:
     if backend != "auto":
         return backend
+    if device is not None and torch.device(device).type == "cuda":
+        return "torch"
     try:
         import open3d  # noqa: F401
     except ImportError:
@@ -399,8 +449,12 @@ def icp_yaw_translation(
     backend: str = "auto",
     max_points: int = 0,
     seed: int = 0,
+    device=None,
 ) -> tuple[np.ndarray, float]:
     """Rigid yaw-about-up + translation aligning ``source`` to ``target`` (world points).
+
+    ``backend``: see CanonicalisationConfig.icp_backend; ``device`` is the
+    torch backend's (and decides "auto").
 
     ``max_points`` > 0: fit on a seeded random subset of at most that many
     source points (three unknowns need far fewer than a fused cloud's
@@ -411,10 +465,10 @@ def icp_yaw_translation(
         fraction of source points with a correspondence within
         ``max_distance`` at the end).
     """
-    backend = _resolve_backend(backend)
-    if backend not in ("open3d", "numpy"):
-        raise InputValueError(f"icp backend: expected 'open3d', 'numpy' or 'auto', got {backend!r}")
-    fit = _icp_open3d if backend == "open3d" else _icp_numpy
+    backend = _resolve_backend(backend, device)
+    if backend not in _ICP_BACKENDS[1:]:
+        raise InputValueError(f"icp backend: expected one of {_ICP_BACKENDS}, got {backend!r}")
+    fit = {"open3d": _icp_open3d, "numpy": _icp_numpy}.get(backend) or (lambda *args: _icp_torch(*args, device=device))
     if max_points and len(source) > max_points:
         source = source[np.random.default_rng(seed).choice(len(source), int(max_points), replace=False)]
     # Work in the gravity frame (the yaw axis is +z there).
@@ -432,8 +486,11 @@ def refine_with_icp(
     mesh_faces: np.ndarray,
     config: CanonicalisationConfig = CanonicalisationConfig(),
     state_config: StateConfig = StateConfig(),
+    device=None,
 ) -> tuple[ObjectState, dict]:
     """Align the cloud to the prior mesh placed at ``state``; apply the correction if small.
+
+    ``device``: where the torch ICP backend runs (and what "auto" picks by).
 
     Returns:
         (state, info) with info ``icp`` ("accepted" / "rejected"),
@@ -445,7 +502,7 @@ def refine_with_icp(
     reference = reference_points(mesh_vertices, mesh_faces, state, config.n_reference_points, config.seed)
     T, fitness = icp_yaw_translation(
         np.asarray(points, dtype=np.float64), reference, R_wg, config.icp_max_distance * diagonal, config.icp_iterations, config.icp_backend,
-        config.icp_max_points, config.seed,
+        config.icp_max_points, config.seed, device,
     )
     # The cloud moved by T fits the reference, so the object sits at T^-1 of the box.
     T_new = np.linalg.inv(T) @ state.T_world_object
@@ -480,7 +537,7 @@ def canonicalise(
             ``mesh_vertices`` ((V, 3) in [0, 1]^3), ``mesh_faces`` and
             ``symmetric`` (priors.CategoryPrior); its ``training["mesh_threshold"]``
             if any sets the sweep's density clip.
-        device: torch device of the sweep.
+        device: torch device of the sweep (and of the torch ICP backend).
     """
     R_wg = gravity_rotation(state_config.up)
     vertices = getattr(prior, "mesh_vertices", None)
@@ -501,7 +558,7 @@ def canonicalise(
         result = CanonicalisationResult(start, searched, float(np.degrees(yaw)), float(np.degrees(yaw)), scores,
                                         sweep_density_clip=clip)
         if config.icp and has_mesh:
-            result.state, info = refine_with_icp(points, start, vertices, prior.mesh_faces, config, state_config)
+            result.state, info = refine_with_icp(points, start, vertices, prior.mesh_faces, config, state_config, device)
             result.icp = info["icp"]
             result.icp_yaw_deg, result.icp_translation, result.icp_fitness = info["icp_yaw_deg"], info["icp_translation"], info["icp_fitness"]
             if result.icp == "accepted":
