@@ -452,6 +452,24 @@ def test_torch_icp_computes_the_numpy_fit(device, max_points):
     assert fit_torch == pytest.approx(fit_np, abs=1e-12)
 
 
+def test_reference_points_are_sampled_once_per_mesh_and_placed_per_state():
+    prior, _ = _mesh_prior()
+    a_state = ObjectState(_yaw_pose(20.0, [0.1, 0.0, 0.4]), np.array([0.1, 0.12, 0.08]))
+    b_state = ObjectState(_yaw_pose(80.0, [1.0, 2.0, 0.0]), np.array([0.2, 0.1, 0.3]))
+    a = canon.reference_points(prior.mesh_vertices, prior.mesh_faces, a_state, 500, 0)
+    again = canon.reference_points(prior.mesh_vertices, prior.mesh_faces, a_state, 500, 0)
+    b = canon.reference_points(prior.mesh_vertices, prior.mesh_faces, b_state, 500, 0)
+    other_seed = canon.reference_points(prior.mesh_vertices, prior.mesh_faces, a_state, 500, 1)
+    np.testing.assert_array_equal(a, again)
+    # The same normalised samples, placed in another box.
+    to_a = np.linalg.inv(a_state.T_world_object)
+    to_b = np.linalg.inv(b_state.T_world_object)
+    local_a = (a @ to_a[:3, :3].T + to_a[:3, 3]) / a_state.size
+    local_b = (b @ to_b[:3, :3].T + to_b[:3, 3]) / b_state.size
+    np.testing.assert_allclose(local_a, local_b, atol=1e-9)
+    assert not np.allclose(a, other_seed)
+
+
 def test_icp_backend_auto_follows_the_device():
     assert canon._resolve_backend("auto", torch.device("cuda")) == "torch"
     assert canon._resolve_backend("auto", "cpu") in ("open3d", "numpy")

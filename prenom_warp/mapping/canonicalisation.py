@@ -320,13 +320,32 @@ def sweep_density_clip(prior, config: CanonicalisationConfig):
 
 def reference_points(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, state: ObjectState, n: int, seed: int = 0) -> np.ndarray:
     """(n, 3) world points on the prior mesh (normalised frame) scaled to the box and placed at its pose."""
+    normalised = _normalised_reference(np.asarray(mesh_vertices, dtype=np.float64), np.asarray(mesh_faces), int(n), seed)
+    return object_to_world(normalised_to_object(normalised, state.size), state.T_world_object)
+
+
+# Samples of the prior meshes in their normalised frame, by mesh content, n and
+# seed: a canonicalisation places the same samples at every hypothesis (ICP and
+# mesh distance), about 60 times per room sequence (10 ms each on this CPU).
+_REFERENCE_CACHE: dict = {}
+_REFERENCE_CACHE_SIZE = 32
+
+
+def _normalised_reference(vertices: np.ndarray, faces: np.ndarray, n: int, seed) -> np.ndarray:
     from types import SimpleNamespace
 
     from ..metrics import sample_surface
 
-    mesh = SimpleNamespace(vertices=np.asarray(mesh_vertices, dtype=np.float64), faces=np.asarray(mesh_faces))
-    normalised = sample_surface(mesh, n, seed)
-    return object_to_world(normalised_to_object(normalised, state.size), state.T_world_object)
+    if not isinstance(seed, (int, np.integer)):  # a Generator: its state decides, never cache
+        return sample_surface(SimpleNamespace(vertices=vertices, faces=faces), n, seed)
+    key = (vertices.shape, faces.shape, vertices.tobytes(), np.ascontiguousarray(faces).tobytes(), n, int(seed))
+    cached = _REFERENCE_CACHE.get(key)
+    if cached is None:
+        if len(_REFERENCE_CACHE) >= _REFERENCE_CACHE_SIZE:
+            _REFERENCE_CACHE.pop(next(iter(_REFERENCE_CACHE)))  # the oldest entry
+        cached = _REFERENCE_CACHE[key] = sample_surface(SimpleNamespace(vertices=vertices, faces=faces), n, seed)
+        cached.flags.writeable = False  # shared between callers
+    return cached
 
 
 # --------------------------------------------------------------------------- ICP
