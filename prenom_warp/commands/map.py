@@ -165,6 +165,8 @@ def _print_summary(objects, records, evaluation, out=None) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from concurrent.futures import ThreadPoolExecutor
+
     from tqdm import tqdm
 
     from ..datasets import open_sequence
@@ -178,6 +180,12 @@ def run(args: argparse.Namespace) -> int:
     fmt = _FORMATS[args.format] if args.format else None
     sequence = open_sequence(args.scene, fmt, stride=args.stride, label_map=_label_map(args.label_map))
     n_frames = len(sequence) if args.max_frames is None else min(len(sequence), args.max_frames)
+    # The ground truth for the summary (if the scene has any) is read beside the
+    # mapping: fusing the room's instances from its frames took 2 s after the
+    # mapping (session 7, H100); file decoding and NumPy release the GIL.
+    ground_truth = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ground-truth")
+    annotations_future = ground_truth.submit(lambda: sequence.annotations)
+    ground_truth.shutdown(wait=False)  # the thread ends with its one task
     mapper, resumed = _mapper(args, config, sequence, n_frames)
     try:
         bar = tqdm(total=n_frames, initial=mapper.step_count, desc="frames", unit="frame", file=sys.stderr)
@@ -198,7 +206,7 @@ def run(args: argparse.Namespace) -> int:
         record = obj.record()
         record["source_label"] = _source_label(sequence, obj.category)
         records.append(record)
-    annotations = sequence.annotations
+    annotations = annotations_future.result()
     evaluation = evaluate(objects, annotations) if annotations else []
     wall = time.perf_counter() - start
     run_info = dict(
