@@ -126,11 +126,12 @@ class StackedFields(torch.nn.Module):
 #   "split": one torch.bmm over K x (n_points / REDUCTION_CHUNK) row chunks,
 #       then a sum over the chunks (one launch for every object, but another
 #       summation order than a single object's step);
-#   "bmm": torch.bmm's own backward. cuBLAS's strided-batched GEMM gives
-#       such a product one thread block per output tile and object, so one
-#       block reduces all 131072 rows: on an H100 (session 7,
+#   "bmm": torch.bmm's own backward. On an H100 (session 7,
 #       results/gpu/34b70be) a K >= 2 batched step took 10-20 ms against
-#       0.87 ms at K = 1, where torch turns a batch of one into a plain GEMM.
+#       0.87 ms at K = 1, where torch turns a batch of one into a plain GEMM;
+#       the suspected reason: cuBLAS's strided-batched GEMM may give such a
+#       product one thread block per output tile and object, so that one
+#       block reduces all 131072 rows (bench_batched.py --weight-grad).
 WEIGHT_GRAD_VARIANTS = ("per_object", "split", "bmm")
 REDUCTION_CHUNK = 2048
 _weight_grad_variant = os.environ.get("PRENOM_BATCHED_WEIGHT_GRAD", "per_object")
