@@ -31,7 +31,7 @@ TAIL=16 step batched 150 python3 benchmarks/bench_batched.py --device cuda --wei
 step train_step 60 python3 benchmarks/bench_train_step.py --device cuda --out "$out/train_step_cuda.json"
 step hash_backward 45 python3 benchmarks/bench_hash_backward.py --device cuda --out "$out/hash_backward_cuda.json"
 step tests 90 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw tests/test_trainer_cuda.py \
-  tests/test_batched.py tests/test_sampling.py tests/test_volume_rendering.py
+  tests/test_batched.py tests/test_sampling.py tests/test_volume_rendering.py tests/test_mapping.py
 # Per-op kernels, host overhead and the capture diagnosis (session 7's figures,
 # results/gpu/34b70be; their code has not changed since): FULL=1 to re-run them.
 if [ "${FULL:-0}" = 1 ]; then

@@ -274,7 +274,7 @@ def test_benchmarks_run_at_tiny_size(tmp_path):
 
 
 @pytest.mark.parametrize("sampling", ["uniform", "cdf"])
-def test_steps_make_no_host_sync_a_cuda_graph_capture_would_refuse(sampling, monkeypatch):
+def test_steps_make_no_host_sync_a_graph_capture_would_refuse(sampling, monkeypatch):
     # A CUDA graph capture fails on any device-to-host read. On the CPU, make every
     # host-synchronising tensor read raise and run the single-object and the batched
     # step (sampling, encoding, MLP, loss, backward). Adam is left out: on the CPU it is
