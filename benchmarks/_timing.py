@@ -65,13 +65,17 @@ def device_name(device: torch.device) -> str:
 
 
 def environment(device: torch.device) -> dict:
-    import warp
+    try:
+        import warp
 
+        warp_version = warp.__version__
+    except ImportError:  # a torch-only benchmark on a machine without Warp (bench_batched_linear.py)
+        warp_version = None
     return {
         "device": str(device),
         "device_name": device_name(device),
         "torch": torch.__version__,
-        "warp": warp.__version__,
+        "warp": warp_version,
         "commit": git_commit(),
         "python": platform.python_version(),
     }

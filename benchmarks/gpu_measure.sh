@@ -28,6 +28,7 @@ step() {  # step NAME SECONDS CMD...: run with a limit, keep its log, show its t
 # Session 8: the batched MLP's weight gradients per variant (session 7's K >= 2 steps: bmm's, 10-20 ms).
 TAIL=16 step batched 150 python3 benchmarks/bench_batched.py --device cuda --weight-grad per_object split bmm \
   --out "$out/batched_cuda.json"
+TAIL=14 step batched_linear 60 python3 benchmarks/bench_batched_linear.py --device cuda --out "$out/batched_linear_cuda.json"
 step train_step 60 python3 benchmarks/bench_train_step.py --device cuda --out "$out/train_step_cuda.json"
 step hash_backward 45 python3 benchmarks/bench_hash_backward.py --device cuda --out "$out/hash_backward_cuda.json"
 step tests 90 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw tests/test_trainer_cuda.py \

@@ -259,6 +259,7 @@ def test_benchmarks_run_at_tiny_size(tmp_path):
     sys.path.insert(0, bench_dir)
     try:
         import bench_batched
+        import bench_batched_linear
         import bench_hash_backward
     finally:
         sys.path.remove(bench_dir)
@@ -267,6 +268,16 @@ def test_benchmarks_run_at_tiny_size(tmp_path):
     assert bench_batched.main([*argv, "--repeats", "1", "--warmup", "0", "--log2-hashmap-size", "10", "--out", str(out)]) == 0
     rows = json.loads(out.read_text())["results"]["cpu"]["rows"]
     assert [r["n_objects"] for r in rows] == [1, 2, 4] and all(r["batched_ms"] > 0 for r in rows)
+    out = tmp_path / "batched_weight_grad.json"
+    assert bench_batched.main([*argv, "--repeats", "1", "--warmup", "0", "--log2-hashmap-size", "10", "--quick",
+                               "--weight-grad", "per_object", "split", "--out", str(out)]) == 0  # fmt: skip
+    rows = json.loads(out.read_text())["results"]["cpu"]["rows"]
+    assert all(set(r["batched_ms_by_weight_grad"]) == {"per_object", "split"} for r in rows)
+    out = tmp_path / "linear.json"
+    assert bench_batched_linear.main(["--device", "cpu", "--rows", "300", "--counts", "1", "2", "--repeats", "1",
+                                      "--warmup", "0", "--out", str(out)]) == 0  # fmt: skip
+    rows = json.loads(out.read_text())["rows"]
+    assert len(rows) == 4 and all(set(r["ms"]) == {*WEIGHT_GRAD_VARIANTS, "separate_linear"} for r in rows)
     out = tmp_path / "hash.json"
     assert bench_hash_backward.main(["--device", "cpu", "--quick", "--repeats", "1", "--log2-table", "10", "--out", str(out)]) == 0
     rows = json.loads(out.read_text())["results"]["cpu"]["rows"]
