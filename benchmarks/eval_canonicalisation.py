@@ -89,7 +89,8 @@ def evaluate_category(category: str, prior, args) -> dict:
                 points = points[rng.choice(len(points), args.max_points, replace=False)]
             coarse = box_from_points(points, 0.0, StateConfig())
             for score, n_hypotheses in _methods(args):
-                cfg = CanonicalisationConfig(sweep_score=score, n_hypotheses=n_hypotheses, icp=not args.no_icp)
+                cfg = CanonicalisationConfig(sweep_score=score, n_hypotheses=n_hypotheses, icp=not args.no_icp,
+                                             icp_backend=args.icp_backend)
                 result = canonicalise(points, coarse, prior, cfg, device=args.sweep_device)
                 rows.append({
                     "instance": instance, "arc_deg": float(arc), "method": _label(score, n_hypotheses), "score": score,
@@ -127,7 +128,7 @@ def _markdown(results: list, env: dict, args) -> str:
         "",
         f"Device: {env['device_name']}; commit {env['commit']}; held-out shapes per category (up to {args.instances}):"
         f" {counts};"
-        f" {args.views} views {args.width}x{args.height} over each arc; ICP {'off' if args.no_icp else 'on'}.",
+        f" {args.views} views {args.width}x{args.height} over each arc; ICP {'off' if args.no_icp else 'on (' + args.icp_backend + ')'}.",
         f"Error: |estimated - true yaw| after canonicalisation; wrong: more than {WRONG_DEG:.0f} degrees off.",
         "",
         "| category | arc (deg) | " + " | ".join(f"{m}: median error (deg) | {m}: wrong" for m in methods) + " |",
@@ -165,6 +166,8 @@ def main(argv=None) -> int:
     parser.add_argument("--height", type=int, default=120)
     parser.add_argument("--max-points", type=int, default=20000)
     parser.add_argument("--no-icp", action="store_true", help="the sweep alone")
+    parser.add_argument("--icp-backend", choices=("auto", "torch", "open3d", "numpy"), default="auto",
+                        help="canonicalisation's ICP (auto: torch on a CUDA sweep device, else open3d if importable)")
     parser.add_argument("--device", default="cpu", help="Warp device of the renders (cpu, cuda)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="build/eval_canonicalisation")
