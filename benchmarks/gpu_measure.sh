@@ -19,6 +19,7 @@ export PYTHONPATH="/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 echo "commit ${PRENOM_COMMIT:-unknown}; $(nvidia-smi --query-gpu=name,driver_version --format=csv,noheader 2>/dev/null)" | tee "$out/measure.log"
 step() {  # step NAME SECONDS CMD...: run with a limit, keep its log, show its tail
   local name="$1" limit="$2"; shift 2
+  if [ -n "${STEPS:-}" ] && [[ " $STEPS " != *" $name "* ]]; then return 0; fi  # STEPS="a b": only those steps
   local t0=$SECONDS
   timeout "$limit" "$@" > "$out/$name.log" 2>&1
   echo "== $name: exit $? in $((SECONDS - t0)) s" | tee -a "$out/measure.log"
