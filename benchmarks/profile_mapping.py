@@ -75,7 +75,7 @@ def main(argv=None) -> int:
     parser.add_argument("--checkpoints", choices=("none", "background", "foreground"), default="none",
                         help="checkpoint every --checkpoint-every frames, written in the background (the mapper's way) or not")
     parser.add_argument("--checkpoint-every", type=int, default=25)
-    parser.add_argument("--icp-backend", choices=("auto", "open3d", "numpy"), default="auto",
+    parser.add_argument("--icp-backend", choices=("auto", "torch", "open3d", "numpy"), default="auto",
                         help="canonicalisation's ICP (numpy: as on a machine without open3d)")
     parser.add_argument("--one", choices=("on", "off"), default=None, help=argparse.SUPPRESS)  # a child run
     args = parser.parse_args(argv)

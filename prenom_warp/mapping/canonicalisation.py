@@ -360,16 +360,19 @@ def _yaw_translation_fit(source: np.ndarray, target: np.ndarray) -> tuple[float,
     return float(yaw), mt - R @ ms
 
 
-def _icp_numpy(source: np.ndarray, target: np.ndarray, max_distance: float, iterations: int) -> tuple[np.ndarray, float]:
-    """Yaw + translation ICP in the gravity frame (point-to-point, trimmed by ``max_distance``)."""
-    from scipy.spatial import cKDTree
+def _icp_yaw_translation_loop(source: np.ndarray, target: np.ndarray, iterations: int, nearest) -> tuple[np.ndarray, float]:
+    """Yaw + translation ICP in the gravity frame (point-to-point, trimmed).
 
-    tree = cKDTree(target)
+    ``nearest(moved)`` -> (distance, index) of each moved source point's
+    nearest point of ``target``, distance inf where none is closer than the
+    trimming distance (cKDTree.query's ``distance_upper_bound`` convention).
+    The numpy and torch backends differ only in ``nearest``.
+    """
     T = np.eye(4)
     fitness = 0.0
     for _ in range(iterations):
         moved = source @ T[:3, :3].T + T[:3, 3]
-        distance, index = tree.query(moved, distance_upper_bound=max_distance)
+        distance, index = nearest(moved)
         matched = np.isfinite(distance)
         fitness = float(matched.mean())
         if matched.sum() < 3:
@@ -384,46 +387,43 @@ def _icp_numpy(source: np.ndarray, target: np.ndarray, max_distance: float, iter
     return T, fitness
 
 
+class _KDTreeNearest:
+    """Nearest target points from a SciPy KD tree (the numpy backend)."""
+
+    def __init__(self, target: np.ndarray, max_distance: float):
+        from scipy.spatial import cKDTree
+
+        self.max_distance, self._tree = max_distance, cKDTree(target)
+
+    def __call__(self, moved: np.ndarray):
+        return self._tree.query(moved, distance_upper_bound=self.max_distance)
+
+
+class _AllPairsNearest:
+    """Nearest target points from all source-to-target distances on a torch device (the torch backend):
+    a few kernels on a GPU where a KD-tree query of 2000 points costs about 1.3 ms on this CPU."""
+
+    def __init__(self, target: np.ndarray, max_distance: float, device=None):
+        self.max_distance = max_distance
+        self._device = torch.device(device) if device is not None else torch.device("cpu")
+        self._target = torch.as_tensor(target, dtype=torch.float64, device=self._device)
+
+    def __call__(self, moved: np.ndarray):
+        points = torch.as_tensor(moved, dtype=torch.float64, device=self._device)
+        distance, index = torch.cdist(points, self._target, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1)
+        distance = torch.where(distance < self.max_distance, distance, torch.inf)
+        return distance.cpu().numpy(), index.cpu().numpy()
+
+
+def _icp_numpy(source: np.ndarray, target: np.ndarray, max_distance: float, iterations: int) -> tuple[np.ndarray, float]:
+    return _icp_yaw_translation_loop(source, target, iterations, _KDTreeNearest(target, max_distance))
+
+
 def _icp_torch(
     source: np.ndarray, target: np.ndarray, max_distance: float, iterations: int, device=None
 ) -> tuple[np.ndarray, float]:
-    """_icp_numpy's fit with exact nearest neighbours from all pairwise distances, on ``device``.
-
-    float64 throughout, like the numpy backend. The points are centred on the
-    target's mean first (world coordinates of metres would otherwise cost
-    the distances' precision nothing in float64, but keep them small anyway).
-    """
-    device = torch.device(device) if device is not None else torch.device("cpu")
-    centre = target.mean(axis=0)
-    src = torch.as_tensor(source - centre, dtype=torch.float64, device=device)
-    tgt = torch.as_tensor(target - centre, dtype=torch.float64, device=device)
-    R = torch.eye(3, dtype=torch.float64, device=device)
-    t = torch.zeros(3, dtype=torch.float64, device=device)
-    fitness = 0.0
-    for _ in range(iterations):
-        moved = src @ R.T + t
-        distance, index = torch.cdist(moved, tgt, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1)
-        matched = distance <= max_distance
-        n_matched = int(matched.sum())  # one host sync per iteration (the loop's exit tests need it)
-        fitness = n_matched / len(source)
-        if n_matched < 3:
-            break
-        a_src, b_tgt = src[matched], tgt[index[matched]]
-        ms, mt = a_src.mean(dim=0), b_tgt.mean(dim=0)
-        a, b = a_src - ms, b_tgt - mt
-        yaw = torch.atan2(torch.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), torch.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
-        c, s_ = torch.cos(yaw), torch.sin(yaw)
-        R_new = torch.stack([torch.stack([c, -s_, c * 0]), torch.stack([s_, c, c * 0]), torch.stack([c * 0, c * 0, c * 0 + 1])])
-        t_new = mt - R_new @ ms
-        converged = bool(torch.maximum((R_new - R).abs().max(), (t_new - t).abs().max()) < 1e-7)
-        R, t = R_new, t_new
-        if converged:
-            break
-    T = np.eye(4)
-    T[:3, :3] = R.cpu().numpy()
-    # Undo the centring: x -> R (x - c) + t + c.
-    T[:3, 3] = t.cpu().numpy() + centre - T[:3, :3] @ centre
-    return T, fitness
+    """_icp_numpy's fit with exact nearest neighbours computed on ``device``."""
+    return _icp_yaw_translation_loop(source, target, iterations, _AllPairsNearest(target, max_distance, device))
 
 
 def _icp_open3d(source: np.ndarray, target: np.ndarray, max_distance: float, iterations: int) -> tuple[np.ndarray, float]:
@@ -487,7 +487,10 @@ def icp_yaw_translation(
     backend = _resolve_backend(backend, device)
     if backend not in _ICP_BACKENDS[1:]:
         raise InputValueError(f"icp backend: expected one of {_ICP_BACKENDS}, got {backend!r}")
-    fit = {"open3d": _icp_open3d, "numpy": _icp_numpy}.get(backend) or (lambda *args: _icp_torch(*args, device=device))
+    if backend == "torch":
+        fit = lambda *args: _icp_torch(*args, device=device)  # noqa: E731
+    else:
+        fit = _icp_open3d if backend == "open3d" else _icp_numpy
     if max_points and len(source) > max_points:
         source = source[np.random.default_rng(seed).choice(len(source), int(max_points), replace=False)]
     # Work in the gravity frame (the yaw axis is +z there).
