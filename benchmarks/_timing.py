@@ -78,7 +78,15 @@ def environment(device: torch.device) -> dict:
         "warp": warp_version,
         "commit": git_commit(),
         "python": platform.python_version(),
+        # CUDA block size of the per-ray kernels (prenom_warp.ops.set_ray_block_dim).
+        "ray_block_dim": _ray_block_dim(),
     }
+
+
+def _ray_block_dim():
+    from prenom_warp.ops._common import ray_block_dim
+
+    return ray_block_dim()
 
 
 def write_json(path: str, payload: dict) -> None:

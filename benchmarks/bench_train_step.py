@@ -35,6 +35,7 @@ from _timing import select_devices, environment, time_median_ms, write_json  # n
 from prenom_warp.field import NeRFArchitecture, ObjectField  # noqa: E402
 from prenom_warp.frames import CameraIntrinsics  # noqa: E402
 from prenom_warp.mesh import field_density_grid  # noqa: E402
+from prenom_warp.ops import ray_block_dim, set_ray_block_dim  # noqa: E402
 from prenom_warp.rays import ObjectState  # noqa: E402
 from prenom_warp.render import look_at  # noqa: E402
 from prenom_warp.trainer import ObjectTrainer, TrainerConfig, TrainingView  # noqa: E402
@@ -95,18 +96,32 @@ def bench_device(device: torch.device, args) -> dict:
     rows = []
     print(f"== {environment(device)['device_name']} ({device}), median of {repeats} after {warmup} warm-up ==", flush=True)
     print(f"{'what':34s} {'warp ms':>10s} {'twin ms':>10s} {'speed-up':>9s} {'warp M items/s':>16s}", flush=True)
-    for sampling in ("cdf", "uniform"):
-        medians, loops = {}, {}
-        for impl in _impls(device, args.impls):
-            trainer = _trainer(impl, views, state, args, sampling, device)
-            medians[impl] = time_median_ms(trainer.step, device, warmup, repeats)
-            loop_repeats = max(3, repeats // _LOOP)
-            loops[impl] = time_median_ms(lambda: [trainer.step() for _ in range(_LOOP)], device, 1, loop_repeats) / _LOOP
-            if impl == "warp_graph" and trainer._graph is None:
-                print("  (warp_graph: capture failed, the figures are eager steps)", flush=True)
-                medians["graph_failed"] = True
-        rows.append(_row(f"train_step sampling={sampling}", f"{args.n_rays}x{args.n_samples}", n_items, "samples",
-                         medians, loops))  # fmt: skip
+    # The per-ray kernels' CUDA block size (ops._common.set_ray_block_dim):
+    # each size is a row of its own; the twin (no Warp) is timed once.
+    block_dims = args.ray_block_dims if device.type == "cuda" else [ray_block_dim()]
+    twin_ms = {}
+    for block in block_dims:
+        previous = set_ray_block_dim(block)
+        for sampling in ("cdf", "uniform"):
+            medians, loops = {}, {}
+            for impl in _impls(device, args.impls):
+                if impl == "twin" and sampling in twin_ms:
+                    medians["twin"] = twin_ms[sampling]
+                    continue
+                trainer = _trainer(impl, views, state, args, sampling, device)
+                medians[impl] = time_median_ms(trainer.step, device, warmup, repeats)
+                loop_repeats = max(3, repeats // _LOOP)
+                loops[impl] = time_median_ms(lambda: [trainer.step() for _ in range(_LOOP)], device, 1, loop_repeats) / _LOOP
+                if impl == "warp_graph" and trainer._graph is None:
+                    print("  (warp_graph: capture failed, the figures are eager steps)", flush=True)
+                    medians["graph_failed"] = True
+            if "twin" in medians:
+                twin_ms[sampling] = medians["twin"]
+            label = f"train_step sampling={sampling}" + (f" ray_block={block}" if len(block_dims) > 1 else "")
+            row = _row(label, f"{args.n_rays}x{args.n_samples}", n_items, "samples", medians, loops)
+            row["ray_block_dim"] = block
+            rows.append(row)
+        set_ray_block_dim(previous)
     if args.impls is not None:
         return {"environment": environment(device), "warmup": warmup, "repeats": repeats, "rows": rows}
     medians = {}
@@ -155,8 +170,12 @@ def main(argv=None) -> int:
     parser.add_argument("--n-samples", type=int, default=32, help="samples per ray, N_c = N_r (paper: 32)")
     parser.add_argument("--impls", type=lambda v: v.split(","), default=None,
                         help="comma-separated subset of warp_graph,warp_eager,twin (default: all; then no grid row)")
+    parser.add_argument("--ray-block-dims", type=lambda v: [int(x) for x in v.split(",")], default=None,
+                        help="comma-separated CUDA block sizes of the per-ray kernels to time, one row each"
+                        " (default: the current one, PRENOM_RAY_BLOCK_DIM or 32)")
     parser.add_argument("--out", default="build/bench/train_step.json", help="output JSON file")
     args = parser.parse_args(argv)
+    args.ray_block_dims = args.ray_block_dims or [ray_block_dim()]
 
     devices = select_devices(args.device)
     results = {name: bench_device(torch.device(name), args) for name in devices}

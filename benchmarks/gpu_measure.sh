@@ -6,11 +6,12 @@
 # after every step into $OUT/gpu-measure.tar.gz (one file: a call returns at
 # most 8; $OUT is the device's return folder, build/ here by default).
 #   PRENOM_COMMIT=<hash> bash benchmarks/gpu_measure.sh
-# What runs, in order: batched K objects per weight-gradient variant (10), the single-object step (issues 3, 10), the hash
-# backward (10), batched K objects (10), the CUDA tests of the step, the
-# batched path, sampling and rendering (correctness, never run on CUDA since
-# session 3's tree), the per-op kernels (2), host overhead, the capture
-# diagnosis of the batched step and a profile of the batched step at K = 2.
+# What runs, in order: the single-object step at three per-ray block sizes
+# (issues 3, 10), batched K objects per weight-gradient variant (10), the
+# CUDA tests (step, batched path, sampling, rendering, mapping, block sizes),
+# the per-op kernels at two block sizes (2), the hash backward (10), profiles
+# of the single and the batched (K = 2) step; FULL=1 adds host overhead and
+# the capture diagnosis.
 set -uo pipefail
 out=/tmp/gpu-measure
 pack="${OUT:-build}/gpu-measure.tar.gz"
@@ -26,21 +27,28 @@ step() {  # step NAME SECONDS CMD...: run with a limit, keep its log, show its t
   tail -n "${TAIL:-8}" "$out/$name.log"
   tar czf "$pack.tmp" -C "$(dirname "$out")" "$(basename "$out")" && mv "$pack.tmp" "$pack"
 }
+# Session 9: the per-ray kernels' CUDA block size (PRENOM_RAY_BLOCK_DIM; 256 until session 8, 32 now).
+step train_step 120 python3 benchmarks/bench_train_step.py --device cuda --ray-block-dims 32,64,256 \
+  --out "$out/train_step_cuda.json"
 # Session 8: the batched MLP's weight gradients per variant (session 7's K >= 2 steps: bmm's, 10-20 ms).
 TAIL=16 step batched 150 python3 benchmarks/bench_batched.py --device cuda --weight-grad per_object split bmm \
   --out "$out/batched_cuda.json"
 TAIL=14 step batched_linear 60 python3 benchmarks/bench_batched_linear.py --device cuda --out "$out/batched_linear_cuda.json"
-step train_step 60 python3 benchmarks/bench_train_step.py --device cuda --out "$out/train_step_cuda.json"
+step tests 120 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw tests/test_trainer_cuda.py \
+  tests/test_batched.py tests/test_sampling.py tests/test_volume_rendering.py tests/test_mapping.py \
+  tests/test_launch_config.py
+# Per-op kernels at both block sizes (the rendering, sampler and ray/box rows change with it).
+TAIL=30 step kernels 90 env PRENOM_RAY_BLOCK_DIM=32 python3 benchmarks/bench_kernels.py --device cuda --out "$out/kernels_block32"
+TAIL=30 step kernels_block256 90 env PRENOM_RAY_BLOCK_DIM=256 python3 benchmarks/bench_kernels.py --device cuda \
+  --out "$out/kernels_block256"
 step hash_backward 45 python3 benchmarks/bench_hash_backward.py --device cuda --out "$out/hash_backward_cuda.json"
-step tests 90 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw tests/test_trainer_cuda.py \
-  tests/test_batched.py tests/test_sampling.py tests/test_volume_rendering.py tests/test_mapping.py
-# Per-op kernels, host overhead and the capture diagnosis (session 7's figures,
-# results/gpu/34b70be; their code has not changed since): FULL=1 to re-run them.
-if [ "${FULL:-0}" = 1 ]; then
-  step kernels 90 python3 benchmarks/bench_kernels.py --device cuda --out "$out"
-  step host_overhead 30 python3 benchmarks/bench_host_overhead.py --device cuda --out "$out/host_overhead_cuda.json"
-  TAIL=30 step diagnose_capture 60 python3 benchmarks/diagnose_capture.py --objects 1 2 8
-fi
+# Where the single-object step's time goes now (session 3's profile: per-ray kernels 70-120 us each).
+TAIL=32 step profile_step 60 python3 benchmarks/profile_train_step.py --device cuda --out "$out/profile_train_step.json"
 # Session 7: the batched step captures for K = 1, 2, 8 and still takes 10.2 ms at K = 2 (0.87 at K = 1):
 # where does a K >= 2 step's time go?
 TAIL=32 step profile_batched 60 python3 benchmarks/profile_train_step.py --device cuda --batched 2 --out "$out/profile_batched_2.json"
+# Host overhead and the capture diagnosis (session 7's figures, results/gpu/34b70be): FULL=1 to re-run them.
+if [ "${FULL:-0}" = 1 ]; then
+  step host_overhead 30 python3 benchmarks/bench_host_overhead.py --device cuda --out "$out/host_overhead_cuda.json"
+  TAIL=30 step diagnose_capture 60 python3 benchmarks/diagnose_capture.py --objects 1 2 8
+fi

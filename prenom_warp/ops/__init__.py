@@ -4,6 +4,7 @@ Each op has a pure-torch twin of the same name and signature in
 :mod:`prenom_warp.reference`. Importing this package compiles no kernel.
 """
 
+from ._common import ray_block_dim, set_ray_block_dim
 from .density_grid import density_grid_points, query_density_grid, yaw_sweep_scores
 from .hash_encoding import (
     BACKWARD_VARIANTS,
@@ -21,6 +22,8 @@ from .training_batch import TrainingRays, render_loss, sample_training_rays
 from .volume_rendering import render_rays
 
 __all__ = [
+    "ray_block_dim",
+    "set_ray_block_dim",
     "HashGridConfig",
     "HashGridEncoding",
     "hash_grid_encode",

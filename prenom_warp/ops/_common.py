@@ -10,6 +10,7 @@ surrounding torch work.
 
 from __future__ import annotations
 
+import os
 from typing import Optional, Sequence, Union
 
 import torch
@@ -126,8 +127,51 @@ def warp_ctype(tensor: torch.Tensor, dtype=None):
     return warp_array(tensor, dtype, ctype=True)
 
 
-def launch(kernel, dim, inputs: list, device: torch.device) -> None:
-    """Launch ``kernel`` over ``dim`` threads on ``device`` (torch's current stream on CUDA)."""
+# Threads per CUDA block for the kernels that run one thread per ray
+# (rendering, samplers, ray/box, the fused training kernels). Warp's default of
+# 256 puts a 4096-ray batch (the training step's) on only 16 blocks, i.e. 16
+# of an H100's 132 SMs, each thread walking its ray's samples alone; smaller
+# blocks spread the same rays over every SM. Per-point kernels (hash
+# encoding, grid queries) have 32x more threads and keep 256. Warp compiles a
+# module once per block size, so one value serves every per-ray launch.
+RAY_BLOCK_DIM_ENV = "PRENOM_RAY_BLOCK_DIM"
+DEFAULT_RAY_BLOCK_DIM = 32
+
+
+def _parse_ray_block_dim(value) -> int:
+    try:
+        n = int(value)
+    except (TypeError, ValueError):
+        raise InputValueError(f"{RAY_BLOCK_DIM_ENV}: expected an integer thread count, got {value!r}") from None
+    if n < 32 or n > 1024 or n % 32:
+        raise InputValueError(f"{RAY_BLOCK_DIM_ENV}: expected a multiple of 32 in [32, 1024], got {n}")
+    return n
+
+
+_ray_block_dim = _parse_ray_block_dim(os.environ.get(RAY_BLOCK_DIM_ENV, DEFAULT_RAY_BLOCK_DIM))
+
+
+def ray_block_dim() -> int:
+    """Threads per CUDA block of the per-ray kernels (see :func:`set_ray_block_dim`)."""
+    return _ray_block_dim
+
+
+def set_ray_block_dim(threads: int) -> int:
+    """Set the per-ray kernels' CUDA block size (a multiple of 32, at most 1024);
+    returns the previous value. The environment variable ``PRENOM_RAY_BLOCK_DIM``
+    sets the initial value. CUDA graphs captured before keep their block size.
+    The CPU ignores it (Warp runs CPU kernels one thread per block)."""
+    global _ray_block_dim
+    previous, _ray_block_dim = _ray_block_dim, _parse_ray_block_dim(threads)
+    return previous
+
+
+def launch(kernel, dim, inputs: list, device: torch.device, *, per_ray: bool = False) -> None:
+    """Launch ``kernel`` over ``dim`` threads on ``device`` (torch's current stream on CUDA).
+
+    ``per_ray=True`` marks a kernel with one thread per ray: on CUDA it runs in
+    blocks of :func:`ray_block_dim` threads instead of Warp's 256.
+    """
     wp = warp()
     if (isinstance(dim, int) and dim == 0) or (not isinstance(dim, int) and 0 in tuple(dim)):
         return  # empty batch: nothing to do, and no kernel launch on an empty grid
@@ -138,4 +182,7 @@ def launch(kernel, dim, inputs: list, device: torch.device) -> None:
     stream = None
     if device.type == "cuda":
         stream = wp.stream_from_torch(torch.cuda.current_stream(device))
-    wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device, stream=stream)
+    if per_ray and device.type == "cuda":
+        wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device, stream=stream, block_dim=_ray_block_dim)
+    else:
+        wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device, stream=stream)

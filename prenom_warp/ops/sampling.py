@@ -178,7 +178,9 @@ def ray_box_intersect(
     t_far = torch.empty_like(t_near)
     hit = torch.empty(n_rays, dtype=torch.bool, device=device)
     inputs = [warp_ctype(rays_o, wp.vec3), warp_ctype(rays_d, wp.vec3), t_min]
-    launch(k.ray_box_kernel, n_rays, [*inputs, warp_ctype(t_near), warp_ctype(t_far), warp_ctype(hit)], device)
+    launch(
+        k.ray_box_kernel, n_rays, [*inputs, warp_ctype(t_near), warp_ctype(t_far), warp_ctype(hit)], device, per_ray=True
+    )
     if check_values:
         _check_rays_values(rays_o, rays_d, t_near, t_far)
     return t_near, t_far, hit
@@ -239,6 +241,7 @@ def stratified_samples(
         rays_o.shape[0],
         [*inputs, 1.0 / n_samples, wp.uint32(seed), warp_ctype(t), warp_ctype(delta)],
         device,
+        per_ray=True,
     )
     return t, delta
 
@@ -308,5 +311,6 @@ def cdf_samples(
         rays_o.shape[0],
         [*rays, *interval, warp_ctype(density_grid), *counts, warp_ctype(t), warp_ctype(delta)],
         device,
+        per_ray=True,
     )
     return t, delta

@@ -193,7 +193,7 @@ def sample_training_rays(
         c(out.t), c(out.delta), c(out.points, wp.vec3), c(out.hit), c(out.rgb, wp.vec3),
         c(out.depth), c(out.is_object), c(out.background, wp.vec3), c(out.pixel), c(out.n_hit),
     ]  # fmt: skip
-    launch(k.training_rays_kernel, n_rays, inputs, device)
+    launch(k.training_rays_kernel, n_rays, inputs, device, per_ray=True)
     return out
 
 
@@ -286,7 +286,7 @@ class _RenderLoss(torch.autograd.Function):
         inputs = (t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit)
         outputs = (colour, depth, opacity, weights, transmittance_after)
         args = [*_views(inputs, _INPUT_IS_VEC3), l_d, l_s, *_views(outputs, (True, False, False, False, False))]
-        launch(k.render_loss_forward, n_rays, [*args, warp_ctype(losses)], device)
+        launch(k.render_loss_forward, n_rays, [*args, warp_ctype(losses)], device, per_ray=True)
         ctx.save_for_backward(*inputs, *outputs)
         ctx.lambdas = (l_d, l_s)
         return losses
@@ -307,5 +307,5 @@ class _RenderLoss(torch.autograd.Function):
             *_views(outputs, (True, False, False, False, False)),
             *_views((grad_losses.contiguous(), grad_sigma, grad_rgb), (False, False, True)),
         ]
-        launch(k.render_loss_backward, sigma.shape[0], args, sigma.device)
+        launch(k.render_loss_backward, sigma.shape[0], args, sigma.device, per_ray=True)
         return None, None, grad_sigma, grad_rgb, None, None, None, None, None, None, None, None

@@ -114,7 +114,7 @@ def _forward(t, delta, sigma, rgb, background, *, store_transmittance: bool):
         warp_ctype(weights),
         warp_ctype(transmittance_after),
     ]
-    launch(_kernels().render_rays_forward, n_rays, inputs, sigma.device)
+    launch(_kernels().render_rays_forward, n_rays, inputs, sigma.device, per_ray=True)
     return colour, depth, opacity, weights, transmittance_after
 
 
@@ -190,5 +190,5 @@ def _backward(saved, cotangents):
         warp_ctype(grad_rgb, dtype=wp.vec3),
         warp_ctype(grad_background, dtype=wp.vec3),
     ]
-    launch(_kernels().render_rays_backward, n_rays, inputs, weights.device)
+    launch(_kernels().render_rays_backward, n_rays, inputs, weights.device, per_ray=True)
     return grad_sigma, grad_rgb, grad_background
