@@ -37,3 +37,13 @@ def cube_diorama_room() -> pathlib.Path:
     if not (CUBE_DIORAMA_ROOM / "transforms.json").exists():
         pytest.skip("../shared/datasets/cube_diorama/room is not present")
     return CUBE_DIORAMA_ROOM
+
+
+@pytest.fixture(params=["loop", "tiled"])
+def render_kernels(request) -> str:
+    """Runs a test with each family of compositing kernels (ops.set_render_kernels)."""
+    from prenom_warp.ops import _common
+
+    previous = _common.set_render_kernels(request.param)
+    yield request.param
+    _common.set_render_kernels(previous)

@@ -131,7 +131,7 @@ def _losses(module, rays, sigma, rgb, lambdas=(0.7, 0.05)):
                               rays.is_object, rays.hit, rays.n_hit, *lambdas)  # fmt: skip
 
 
-def test_render_loss_matches_twin(device):
+def test_render_loss_matches_twin(device, render_kernels):
     rays, sigma, rgb = _loss_inputs(device)
     got, want = _losses(op, rays, sigma, rgb), _losses(twin, rays, sigma, rgb)
     torch.testing.assert_close(got, want, **LOSS_TOL)
@@ -139,7 +139,7 @@ def test_render_loss_matches_twin(device):
     torch.testing.assert_close(got[0], got[1] + 0.7 * got[2] + 0.05 * got[3], **LOSS_TOL)
 
 
-def test_render_loss_gradients_match_twin_with_random_cotangents(device):
+def test_render_loss_gradients_match_twin_with_random_cotangents(device, render_kernels):
     rays, sigma, rgb = _loss_inputs(device, seed=1)
     cotangent = torch.randn(4, generator=torch.Generator().manual_seed(5)).to(device)
     got = torch.autograd.grad(_losses(op, rays, sigma, rgb), (sigma, rgb), cotangent)
@@ -152,7 +152,7 @@ def test_render_loss_gradients_match_twin_with_random_cotangents(device):
         assert float(got[0][missed].abs().max()) == 0.0
 
 
-def test_render_loss_gradient_of_total_matches_finite_differences(device):
+def test_render_loss_gradient_of_total_matches_finite_differences(device, render_kernels):
     """Central differences of the twin in float64 against the kernel's analytic gradient."""
     rays, sigma, rgb = _loss_inputs(device, n_rays=6, n_samples=5, seed=2)
     analytic = torch.autograd.grad(_losses(op, rays, sigma, rgb)[0], sigma)[0]

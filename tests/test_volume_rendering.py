@@ -1,6 +1,8 @@
 """render_rays: the Warp op against its torch twin, forward and backward.
 
-Every test runs on the Warp CPU device and on CUDA where present.
+Every test runs on the Warp CPU device and on CUDA where present, with each
+family of compositing kernels (one thread per ray, "loop"; one block per ray,
+"tiled", whose rays of more than 32 samples span several chunks here).
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ import torch
 from prenom_warp.errors import InputTypeError, InputValueError
 from prenom_warp.ops.volume_rendering import render_rays
 from prenom_warp.reference import volume_rendering as twin
+
+pytestmark = pytest.mark.usefixtures("render_kernels")
 
 # float32 sums of up to ~50 terms of size <= 1 in a different order (the twin's
 # cumsum is a scan on CUDA) differ by a few ulps of 1: 1e-6 absolute covers that

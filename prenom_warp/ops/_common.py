@@ -166,11 +166,50 @@ def set_ray_block_dim(threads: int) -> int:
     return previous
 
 
-def launch(kernel, dim, inputs: list, device: torch.device, *, per_ray: bool = False) -> None:
+# Which kernels composite rays: "loop" (one thread per ray walking its
+# samples) or "tiled" (one block per ray, its samples a tile:
+# kernels/tiled_rendering.py). Used by render_rays and the fused render_loss.
+RENDER_KERNELS = ("loop", "tiled")
+RENDER_KERNELS_ENV = "PRENOM_RENDER_KERNELS"
+# Threads per block of the tiled kernels on CUDA: one per sample of a chunk.
+TILE_LANES = 32
+
+
+def _parse_render_kernels(value) -> str:
+    if value not in RENDER_KERNELS:
+        raise InputValueError(f"{RENDER_KERNELS_ENV}: expected one of {RENDER_KERNELS}, got {value!r}")
+    return value
+
+
+_render_kernels = _parse_render_kernels(os.environ.get(RENDER_KERNELS_ENV, "loop"))
+
+
+def render_kernels() -> str:
+    """The compositing kernels in use, "loop" or "tiled" (see :func:`set_render_kernels`)."""
+    return _render_kernels
+
+
+def set_render_kernels(name: str) -> str:
+    """Choose the compositing kernels of render_rays and render_loss, "loop"
+    or "tiled"; returns the previous choice. Both compute the same values (to
+    float32 rounding); they differ in how CUDA threads share a ray. The
+    environment variable ``PRENOM_RENDER_KERNELS`` sets the initial choice.
+    CUDA graphs captured before keep the kernels they captured."""
+    global _render_kernels
+    previous, _render_kernels = _render_kernels, _parse_render_kernels(name)
+    return previous
+
+
+def launch(
+    kernel, dim, inputs: list, device: torch.device, *, per_ray: bool = False, tiled_rays: bool = False
+) -> None:
     """Launch ``kernel`` over ``dim`` threads on ``device`` (torch's current stream on CUDA).
 
     ``per_ray=True`` marks a kernel with one thread per ray: on CUDA it runs in
     blocks of :func:`ray_block_dim` threads instead of Warp's 256.
+    ``tiled_rays=True`` marks a kernel with one block per ray (``dim`` is the
+    ray count): it runs ``TILE_LANES`` threads per ray on CUDA and one on the
+    CPU, where Warp runs each block as a single thread.
     """
     wp = warp()
     if (isinstance(dim, int) and dim == 0) or (not isinstance(dim, int) and 0 in tuple(dim)):
@@ -182,7 +221,10 @@ def launch(kernel, dim, inputs: list, device: torch.device, *, per_ray: bool = F
     stream = None
     if device.type == "cuda":
         stream = wp.stream_from_torch(torch.cuda.current_stream(device))
-    if per_ray and device.type == "cuda":
+    if tiled_rays:
+        lanes = TILE_LANES if device.type == "cuda" else 1
+        wp.launch(kernel, dim=(dim, lanes), inputs=inputs, device=wp_device, stream=stream, block_dim=lanes)
+    elif per_ray and device.type == "cuda":
         wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device, stream=stream, block_dim=_ray_block_dim)
     else:
         wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device, stream=stream)

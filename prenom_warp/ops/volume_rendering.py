@@ -11,7 +11,7 @@ from typing import Optional
 
 import torch
 
-from ._common import check_tensor, launch, warp, warp_ctype
+from ._common import check_tensor, launch, render_kernels, warp, warp_ctype
 
 __all__ = ["render_rays"]
 
@@ -86,6 +86,16 @@ def _kernels():
     return volume_rendering
 
 
+def _launch_render(name: str, n_rays: int, inputs: list, device: torch.device) -> None:
+    """Launch ``render_rays_<name>`` from the kernels chosen by set_render_kernels."""
+    if render_kernels() == "tiled":
+        from ..kernels import tiled_rendering
+
+        launch(getattr(tiled_rendering, f"render_rays_{name}_tiled"), n_rays, inputs, device, tiled_rays=True)
+    else:
+        launch(getattr(_kernels(), f"render_rays_{name}"), n_rays, inputs, device, per_ray=True)
+
+
 def _forward(t, delta, sigma, rgb, background, *, store_transmittance: bool):
     """Launch the forward kernel; returns the four outputs and T_{i+1}
     (n_rays, n_samples), or an empty placeholder when not stored."""
@@ -114,7 +124,7 @@ def _forward(t, delta, sigma, rgb, background, *, store_transmittance: bool):
         warp_ctype(weights),
         warp_ctype(transmittance_after),
     ]
-    launch(_kernels().render_rays_forward, n_rays, inputs, sigma.device, per_ray=True)
+    _launch_render("forward", n_rays, inputs, sigma.device)
     return colour, depth, opacity, weights, transmittance_after
 
 
@@ -190,5 +200,5 @@ def _backward(saved, cotangents):
         warp_ctype(grad_rgb, dtype=wp.vec3),
         warp_ctype(grad_background, dtype=wp.vec3),
     ]
-    launch(_kernels().render_rays_backward, n_rays, inputs, weights.device, per_ray=True)
+    _launch_render("backward", n_rays, inputs, weights.device)
     return grad_sigma, grad_rgb, grad_background

@@ -1,0 +1,316 @@
+"""Volume rendering with one CUDA block per ray: the samples of a ray are a tile.
+
+The same equations as kernels/volume_rendering.py (plain rendering) and
+kernels/training_batch.py (rendering fused with the training losses), and the
+same arguments, but the loop over a ray's samples becomes tile operations:
+the block's threads load ``TILE`` consecutive samples of the ray at once
+(coalesced reads of the row-major ``(n_rays, n_samples)`` arrays, where the
+one-thread-per-ray kernels have each thread stride through its own row), the
+optical depths come from a prefix scan, and the sums from tile reductions.
+Rays longer than ``TILE`` samples are walked in chunks of ``TILE``, carrying
+the optical depth forwards and the suffix sum of the backward backwards; the
+last chunk is padded (loads past the end read 0: zero thickness and weight,
+so the padding adds nothing; stores past the end are dropped).
+
+Launch: ``dim=(n_rays, lanes)`` with ``block_dim=lanes`` (``lanes`` = TILE on
+CUDA; 1 on the CPU, where Warp runs a block as one thread and the tile
+operations as loops); ``r, lane = wp.tid()``, and only lane 0 writes the
+per-ray outputs and adds the loss terms.
+
+Numerics against the loop kernels: the prefix sums associate differently, and
+the backward's suffix sum is ``chunk total - inclusive prefix`` (plus the later
+chunks' total) instead of a reverse running sum, so results agree to float32
+rounding, not bit for bit. Notation and the derivation of the backward: the
+docstring of kernels/volume_rendering.py.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .training_batch import colour_target, loss_scale, signum
+
+__all__ = [
+    "TILE",
+    "render_rays_forward_tiled",
+    "render_rays_backward_tiled",
+    "render_loss_forward_tiled",
+    "render_loss_backward_tiled",
+]
+
+# Samples per tile: one warp of threads, and the paper's N_r = 32 in one chunk.
+TILE = wp.constant(32)
+
+
+@wp.func
+def weight_after(before: float, thickness: float) -> float:
+    """w_i = exp(-S_i) (1 - exp(-s_i)) from S_i = sum_{j<i} s_j and s_i."""
+    return wp.exp(-before) * (1.0 - wp.exp(-thickness))
+
+
+@wp.func
+def transmittance_past(before: float, thickness: float) -> float:
+    """T_{i+1} = exp(-(S_i + s_i))."""
+    return wp.exp(-(before + thickness))
+
+
+@wp.func
+def scaled_colour(w: float, c: wp.vec3) -> wp.vec3:
+    return w * c
+
+
+@wp.func
+def colour_dot(c: wp.vec3, g: wp.vec3) -> float:
+    return wp.dot(c, g)
+
+
+@wp.func
+def suffix_from_prefix(inclusive: float, total: float) -> float:
+    """sum_{k>i} x_k = total - sum_{k<=i} x_k."""
+    return total - inclusive
+
+
+@wp.func
+def sigma_gradient(delta: float, after: float, v: float, suffix: float) -> float:
+    return delta * (after * v - suffix)
+
+
+@wp.func
+def abs_value(x: float) -> float:
+    return wp.abs(x)
+
+
+@wp.func
+def signum_times(x: float, scale: float) -> float:
+    return scale * signum(x)
+
+
+@wp.kernel
+def render_rays_forward_tiled(
+    t: wp.array2d(dtype=wp.float32),
+    delta: wp.array2d(dtype=wp.float32),
+    sigma: wp.array2d(dtype=wp.float32),
+    rgb: wp.array2d(dtype=wp.vec3),
+    background: wp.array(dtype=wp.vec3),
+    store_transmittance: wp.int32,
+    colour: wp.array(dtype=wp.vec3),
+    depth: wp.array(dtype=wp.float32),
+    opacity: wp.array(dtype=wp.float32),
+    weights: wp.array2d(dtype=wp.float32),
+    transmittance_after: wp.array2d(dtype=wp.float32),
+):
+    """render_rays_forward (kernels/volume_rendering.py), one block per ray."""
+    r, lane = wp.tid()
+    optical_depth = float(0.0)  # S at the start of the chunk
+    acc_colour = wp.vec3(0.0)
+    acc_depth = float(0.0)
+    acc_opacity = float(0.0)
+    for start in range(0, sigma.shape[1], TILE):
+        thickness = wp.tile_map(
+            wp.mul,
+            wp.tile_load(sigma, shape=(1, TILE), offset=(r, start)),
+            wp.tile_load(delta, shape=(1, TILE), offset=(r, start)),
+        )
+        before = wp.tile_map(wp.add, wp.tile_scan_exclusive(thickness), optical_depth)
+        w = wp.tile_map(weight_after, before, thickness)
+        wp.tile_store(weights, w, offset=(r, start))
+        if store_transmittance != 0:
+            wp.tile_store(transmittance_after, wp.tile_map(transmittance_past, before, thickness), offset=(r, start))
+        ts = wp.tile_load(t, shape=(1, TILE), offset=(r, start))
+        cs = wp.tile_load(rgb, shape=(1, TILE), offset=(r, start))
+        acc_opacity += wp.tile_extract(wp.tile_sum(w), 0)
+        acc_depth += wp.tile_extract(wp.tile_sum(wp.tile_map(wp.mul, w, ts)), 0)
+        acc_colour += wp.tile_extract(wp.tile_sum(wp.tile_map(scaled_colour, w, cs)), 0)
+        optical_depth += wp.tile_extract(wp.tile_sum(thickness), 0)
+    if lane == 0:
+        colour[r] = acc_colour + (1.0 - acc_opacity) * background[r]
+        depth[r] = acc_depth
+        opacity[r] = acc_opacity
+
+
+@wp.kernel
+def render_rays_backward_tiled(
+    t: wp.array2d(dtype=wp.float32),
+    delta: wp.array2d(dtype=wp.float32),
+    rgb: wp.array2d(dtype=wp.vec3),
+    background: wp.array(dtype=wp.vec3),
+    weights: wp.array2d(dtype=wp.float32),
+    transmittance_after: wp.array2d(dtype=wp.float32),
+    opacity: wp.array(dtype=wp.float32),
+    grad_colour: wp.array(dtype=wp.vec3),
+    grad_depth: wp.array(dtype=wp.float32),
+    grad_opacity: wp.array(dtype=wp.float32),
+    grad_weights: wp.array2d(dtype=wp.float32),
+    has_grad_colour: wp.int32,
+    has_grad_depth: wp.int32,
+    has_grad_opacity: wp.int32,
+    has_grad_weights: wp.int32,
+    grad_sigma: wp.array2d(dtype=wp.float32),
+    grad_rgb: wp.array2d(dtype=wp.vec3),
+    grad_background: wp.array(dtype=wp.vec3),
+):
+    """render_rays_backward (kernels/volume_rendering.py), one block per ray.
+
+    An absent ``grad_weights`` (``has_grad_weights`` 0) is a zero-row
+    placeholder whose tile loads read 0, its cotangent, so it is added either
+    way (a tile reassigned under a branch is avoided).
+    """
+    r, lane = wp.tid()
+    g_colour = wp.vec3(0.0)
+    if has_grad_colour != 0:
+        g_colour = grad_colour[r]
+    g_depth = float(0.0)
+    if has_grad_depth != 0:
+        g_depth = grad_depth[r]
+    g_opacity = float(0.0)
+    if has_grad_opacity != 0:
+        g_opacity = grad_opacity[r]
+    base = g_opacity - wp.dot(g_colour, background[r])
+    later = float(0.0)  # sum of w_k v_k over the chunks after this one
+    n = weights.shape[1]
+    for chunk in range((n + TILE - 1) // TILE - 1, -1, -1):
+        start = chunk * TILE
+        cs = wp.tile_load(rgb, shape=(1, TILE), offset=(r, start))
+        ts = wp.tile_load(t, shape=(1, TILE), offset=(r, start))
+        v = wp.tile_map(wp.add, wp.tile_map(colour_dot, cs, g_colour), wp.tile_map(wp.mul, ts, g_depth))
+        v = wp.tile_map(wp.add, v, base)
+        v = wp.tile_map(wp.add, v, wp.tile_load(grad_weights, shape=(1, TILE), offset=(r, start)))
+        w = wp.tile_load(weights, shape=(1, TILE), offset=(r, start))
+        wv = wp.tile_map(wp.mul, w, v)
+        inclusive = wp.tile_scan_inclusive(wv)
+        chunk_total = wp.tile_extract(inclusive, 0, TILE - 1)
+        suffix = wp.tile_map(suffix_from_prefix, inclusive, chunk_total + later)
+        after = wp.tile_load(transmittance_after, shape=(1, TILE), offset=(r, start))
+        dl = wp.tile_load(delta, shape=(1, TILE), offset=(r, start))
+        gs = wp.tile_map(wp.mul, dl, wp.tile_map(wp.sub, wp.tile_map(wp.mul, after, v), suffix))
+        wp.tile_store(grad_sigma, gs, offset=(r, start))
+        wp.tile_store(grad_rgb, wp.tile_map(scaled_colour, w, g_colour), offset=(r, start))
+        later += chunk_total
+    if lane == 0:
+        grad_background[r] = (1.0 - opacity[r]) * g_colour
+
+
+@wp.kernel
+def render_loss_forward_tiled(
+    t: wp.array2d(dtype=float),
+    delta: wp.array2d(dtype=float),
+    sigma: wp.array2d(dtype=float),
+    rgb: wp.array2d(dtype=wp.vec3),
+    background: wp.array(dtype=wp.vec3),
+    target_rgb: wp.array(dtype=wp.vec3),
+    target_depth: wp.array(dtype=float),
+    is_object: wp.array(dtype=float),
+    hit: wp.array(dtype=wp.bool),
+    n_hit: wp.array(dtype=float),
+    lambda_depth: float,
+    lambda_density: float,
+    colour: wp.array(dtype=wp.vec3),
+    depth: wp.array(dtype=float),
+    opacity: wp.array(dtype=float),
+    weights: wp.array2d(dtype=float),
+    transmittance_after: wp.array2d(dtype=float),
+    losses: wp.array(dtype=float),
+):
+    """render_loss_forward (kernels/training_batch.py), one block per ray."""
+    r, lane = wp.tid()
+    optical_depth = float(0.0)
+    acc_colour = wp.vec3(0.0)
+    acc_depth = float(0.0)
+    acc_opacity = float(0.0)
+    sigma_sum = float(0.0)
+    for start in range(0, sigma.shape[1], TILE):
+        sg = wp.tile_load(sigma, shape=(1, TILE), offset=(r, start))
+        thickness = wp.tile_map(wp.mul, sg, wp.tile_load(delta, shape=(1, TILE), offset=(r, start)))
+        before = wp.tile_map(wp.add, wp.tile_scan_exclusive(thickness), optical_depth)
+        w = wp.tile_map(weight_after, before, thickness)
+        wp.tile_store(weights, w, offset=(r, start))
+        wp.tile_store(transmittance_after, wp.tile_map(transmittance_past, before, thickness), offset=(r, start))
+        ts = wp.tile_load(t, shape=(1, TILE), offset=(r, start))
+        cs = wp.tile_load(rgb, shape=(1, TILE), offset=(r, start))
+        acc_opacity += wp.tile_extract(wp.tile_sum(w), 0)
+        acc_depth += wp.tile_extract(wp.tile_sum(wp.tile_map(wp.mul, w, ts)), 0)
+        acc_colour += wp.tile_extract(wp.tile_sum(wp.tile_map(scaled_colour, w, cs)), 0)
+        sigma_sum += wp.tile_extract(wp.tile_sum(wp.tile_map(abs_value, sg)), 0)
+        optical_depth += wp.tile_extract(wp.tile_sum(thickness), 0)
+    if lane != 0:
+        return
+    c = acc_colour + (1.0 - acc_opacity) * background[r]
+    colour[r] = c
+    depth[r] = acc_depth
+    opacity[r] = acc_opacity
+    scale = loss_scale(hit[r], n_hit[0])
+    if scale == 0.0:
+        return
+    err = c - colour_target(is_object[r], target_rgb[r], background[r])
+    colour_term = wp.dot(err, err) / 3.0 * scale
+    depth_term = float(0.0)
+    if is_object[r] > 0.0 and target_depth[r] > 0.0:
+        depth_term = wp.abs(acc_depth - target_depth[r]) * scale
+    density_term = (1.0 - is_object[r]) * sigma_sum * scale
+    wp.atomic_add(losses, 0, colour_term + lambda_depth * depth_term + lambda_density * density_term)
+    wp.atomic_add(losses, 1, colour_term)
+    wp.atomic_add(losses, 2, depth_term)
+    wp.atomic_add(losses, 3, density_term)
+
+
+@wp.kernel
+def render_loss_backward_tiled(
+    t: wp.array2d(dtype=float),
+    delta: wp.array2d(dtype=float),
+    sigma: wp.array2d(dtype=float),
+    rgb: wp.array2d(dtype=wp.vec3),
+    background: wp.array(dtype=wp.vec3),
+    target_rgb: wp.array(dtype=wp.vec3),
+    target_depth: wp.array(dtype=float),
+    is_object: wp.array(dtype=float),
+    hit: wp.array(dtype=wp.bool),
+    n_hit: wp.array(dtype=float),
+    lambda_depth: float,
+    lambda_density: float,
+    colour: wp.array(dtype=wp.vec3),
+    depth: wp.array(dtype=float),
+    opacity: wp.array(dtype=float),
+    weights: wp.array2d(dtype=float),
+    transmittance_after: wp.array2d(dtype=float),
+    grad_losses: wp.array(dtype=float),
+    grad_sigma: wp.array2d(dtype=float),
+    grad_rgb: wp.array2d(dtype=wp.vec3),
+):
+    """render_loss_backward (kernels/training_batch.py), one block per ray.
+
+    A ray outside the loss (scale 0) runs the same tile code with zero
+    cotangents, which writes its zero gradients: every thread of the block
+    must reach every tile operation, so no early return before them.
+    """
+    r, lane = wp.tid()
+    scale = loss_scale(hit[r], n_hit[0])
+    g_c = (grad_losses[0] + grad_losses[1]) * scale
+    g_d = (grad_losses[0] * lambda_depth + grad_losses[2]) * scale
+    g_s = (grad_losses[0] * lambda_density + grad_losses[3]) * scale * (1.0 - is_object[r])
+    bg = background[r]
+    g_colour = (2.0 / 3.0) * g_c * (colour[r] - colour_target(is_object[r], target_rgb[r], bg))
+    g_depth = float(0.0)
+    if is_object[r] > 0.0 and target_depth[r] > 0.0:
+        g_depth = g_d * signum(depth[r] - target_depth[r])
+    base = -wp.dot(g_colour, bg)
+    later = float(0.0)
+    n = sigma.shape[1]
+    for chunk in range((n + TILE - 1) // TILE - 1, -1, -1):
+        start = chunk * TILE
+        cs = wp.tile_load(rgb, shape=(1, TILE), offset=(r, start))
+        ts = wp.tile_load(t, shape=(1, TILE), offset=(r, start))
+        v = wp.tile_map(wp.add, wp.tile_map(colour_dot, cs, g_colour), wp.tile_map(wp.mul, ts, g_depth))
+        v = wp.tile_map(wp.add, v, base)
+        w = wp.tile_load(weights, shape=(1, TILE), offset=(r, start))
+        wv = wp.tile_map(wp.mul, w, v)
+        inclusive = wp.tile_scan_inclusive(wv)
+        chunk_total = wp.tile_extract(inclusive, 0, TILE - 1)
+        suffix = wp.tile_map(suffix_from_prefix, inclusive, chunk_total + later)
+        after = wp.tile_load(transmittance_after, shape=(1, TILE), offset=(r, start))
+        dl = wp.tile_load(delta, shape=(1, TILE), offset=(r, start))
+        gs = wp.tile_map(wp.mul, dl, wp.tile_map(wp.sub, wp.tile_map(wp.mul, after, v), suffix))
+        sg = wp.tile_load(sigma, shape=(1, TILE), offset=(r, start))
+        gs = wp.tile_map(wp.add, gs, wp.tile_map(signum_times, sg, g_s))
+        wp.tile_store(grad_sigma, gs, offset=(r, start))
+        wp.tile_store(grad_rgb, wp.tile_map(scaled_colour, w, g_colour), offset=(r, start))
+        later += chunk_total
