@@ -79,14 +79,16 @@ def environment(device: torch.device) -> dict:
         "commit": git_commit(),
         "python": platform.python_version(),
         # CUDA block size of the per-ray kernels (prenom_warp.ops.set_ray_block_dim).
-        "ray_block_dim": _ray_block_dim(),
+        "ray_block_dim": _kernel_setting("ray_block_dim"),
+        # Compositing kernels, "loop" or "tiled" (prenom_warp.ops.set_render_kernels).
+        "render_kernels": _kernel_setting("render_kernels"),
     }
 
 
-def _ray_block_dim():
-    from prenom_warp.ops._common import ray_block_dim
+def _kernel_setting(name: str):
+    from prenom_warp.ops import _common
 
-    return ray_block_dim()
+    return getattr(_common, name)()
 
 
 def write_json(path: str, payload: dict) -> None:

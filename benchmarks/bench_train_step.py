@@ -35,7 +35,7 @@ from _timing import select_devices, environment, time_median_ms, write_json  # n
 from prenom_warp.field import NeRFArchitecture, ObjectField  # noqa: E402
 from prenom_warp.frames import CameraIntrinsics  # noqa: E402
 from prenom_warp.mesh import field_density_grid  # noqa: E402
-from prenom_warp.ops import ray_block_dim, set_ray_block_dim  # noqa: E402
+from prenom_warp.ops import RENDER_KERNELS, ray_block_dim, render_kernels, set_ray_block_dim, set_render_kernels  # noqa: E402,E501
 from prenom_warp.rays import ObjectState  # noqa: E402
 from prenom_warp.render import look_at  # noqa: E402
 from prenom_warp.trainer import ObjectTrainer, TrainerConfig, TrainingView  # noqa: E402
@@ -81,6 +81,14 @@ def _trainer(impl: str, views, state, args, sampling: str, device: torch.device)
     return ObjectTrainer(field, views, state, config)
 
 
+def _parse_variant(variant: str) -> tuple[str, int]:
+    """"tiled32" -> ("tiled", 32): compositing kernels and per-ray block size."""
+    for kernels in RENDER_KERNELS:
+        if variant.startswith(kernels) and variant[len(kernels):].isdigit():
+            return kernels, int(variant[len(kernels):])
+    raise SystemExit(f"--variants: expected loopN or tiledN (N a block size), got {variant!r}")
+
+
 def _impls(device: torch.device, only=None) -> list[str]:
     # The graph path exists on CUDA only (on the CPU it would be the eager one).
     names = list(_IMPLS) if device.type == "cuda" else ["warp_eager", "twin"]
@@ -96,12 +104,14 @@ def bench_device(device: torch.device, args) -> dict:
     rows = []
     print(f"== {environment(device)['device_name']} ({device}), median of {repeats} after {warmup} warm-up ==", flush=True)
     print(f"{'what':34s} {'warp ms':>10s} {'twin ms':>10s} {'speed-up':>9s} {'warp M items/s':>16s}", flush=True)
-    # The per-ray kernels' CUDA block size (ops._common.set_ray_block_dim):
-    # each size is a row of its own; the twin (no Warp) is timed once.
-    block_dims = args.ray_block_dims if device.type == "cuda" else [ray_block_dim()]
+    # Kernel variants (on CUDA): the per-ray kernels' block size and the
+    # compositing kernels (ops.set_ray_block_dim / set_render_kernels), one
+    # row each; the twin (no Warp) is timed once.
+    variants = args.variants if device.type == "cuda" else [f"{render_kernels()}{ray_block_dim()}"]
     twin_ms = {}
-    for block in block_dims:
-        previous = set_ray_block_dim(block)
+    for variant in variants:
+        kernels, block = _parse_variant(variant)
+        previous = set_ray_block_dim(block), set_render_kernels(kernels)
         for sampling in ("cdf", "uniform"):
             medians, loops = {}, {}
             for impl in _impls(device, args.impls):
@@ -117,11 +127,12 @@ def bench_device(device: torch.device, args) -> dict:
                     medians["graph_failed"] = True
             if "twin" in medians:
                 twin_ms[sampling] = medians["twin"]
-            label = f"train_step sampling={sampling}" + (f" ray_block={block}" if len(block_dims) > 1 else "")
+            label = f"train_step sampling={sampling}" + (f" {variant}" if len(variants) > 1 else "")
             row = _row(label, f"{args.n_rays}x{args.n_samples}", n_items, "samples", medians, loops)
-            row["ray_block_dim"] = block
+            row.update(variant=variant, render_kernels=kernels, ray_block_dim=block)
             rows.append(row)
-        set_ray_block_dim(previous)
+        set_ray_block_dim(previous[0])
+        set_render_kernels(previous[1])
     if args.impls is not None:
         return {"environment": environment(device), "warmup": warmup, "repeats": repeats, "rows": rows}
     medians = {}
@@ -170,12 +181,15 @@ def main(argv=None) -> int:
     parser.add_argument("--n-samples", type=int, default=32, help="samples per ray, N_c = N_r (paper: 32)")
     parser.add_argument("--impls", type=lambda v: v.split(","), default=None,
                         help="comma-separated subset of warp_graph,warp_eager,twin (default: all; then no grid row)")
-    parser.add_argument("--ray-block-dims", type=lambda v: [int(x) for x in v.split(",")], default=None,
-                        help="comma-separated CUDA block sizes of the per-ray kernels to time, one row each"
-                        " (default: the current one, PRENOM_RAY_BLOCK_DIM or 32)")
+    parser.add_argument("--variants", type=lambda v: v.split(","), default=None,
+                        help="comma-separated kernel variants to time on CUDA, one row each: loopN (one thread"
+                        " per ray, blocks of N threads) or tiledN (one block per ray; N: block size of the other"
+                        " per-ray kernels), e.g. loop32,loop256,tiled32 (default: the current settings)")
     parser.add_argument("--out", default="build/bench/train_step.json", help="output JSON file")
     args = parser.parse_args(argv)
-    args.ray_block_dims = args.ray_block_dims or [ray_block_dim()]
+    args.variants = args.variants or [f"{render_kernels()}{ray_block_dim()}"]
+    for variant in args.variants:
+        _parse_variant(variant)
 
     devices = select_devices(args.device)
     results = {name: bench_device(torch.device(name), args) for name in devices}

@@ -28,7 +28,7 @@ step() {  # step NAME SECONDS CMD...: run with a limit, keep its log, show its t
   tar czf "$pack.tmp" -C "$(dirname "$out")" "$(basename "$out")" && mv "$pack.tmp" "$pack"
 }
 # Session 9: the per-ray kernels' CUDA block size (PRENOM_RAY_BLOCK_DIM; 256 until session 8, 32 now).
-step train_step 120 python3 benchmarks/bench_train_step.py --device cuda --ray-block-dims 32,64,256 \
+step train_step 120 python3 benchmarks/bench_train_step.py --device cuda --variants loop32,loop64,loop256,tiled32 \
   --out "$out/train_step_cuda.json"
 # Session 8: the batched MLP's weight gradients per variant (session 7's K >= 2 steps: bmm's, 10-20 ms).
 TAIL=16 step batched 150 python3 benchmarks/bench_batched.py --device cuda --weight-grad per_object split bmm \
@@ -36,11 +36,13 @@ TAIL=16 step batched 150 python3 benchmarks/bench_batched.py --device cuda --wei
 TAIL=14 step batched_linear 60 python3 benchmarks/bench_batched_linear.py --device cuda --out "$out/batched_linear_cuda.json"
 step tests 120 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw tests/test_trainer_cuda.py \
   tests/test_batched.py tests/test_sampling.py tests/test_volume_rendering.py tests/test_mapping.py \
-  tests/test_launch_config.py
+  tests/test_launch_config.py tests/test_training_batch.py
 # Per-op kernels at both block sizes (the rendering, sampler and ray/box rows change with it).
 TAIL=30 step kernels 90 env PRENOM_RAY_BLOCK_DIM=32 python3 benchmarks/bench_kernels.py --device cuda --out "$out/kernels_block32"
 TAIL=30 step kernels_block256 90 env PRENOM_RAY_BLOCK_DIM=256 python3 benchmarks/bench_kernels.py --device cuda \
   --out "$out/kernels_block256"
+TAIL=30 step kernels_tiled 90 env PRENOM_RENDER_KERNELS=tiled python3 benchmarks/bench_kernels.py --device cuda \
+  --out "$out/kernels_tiled"
 step hash_backward 45 python3 benchmarks/bench_hash_backward.py --device cuda --out "$out/hash_backward_cuda.json"
 # Where the single-object step's time goes now (session 3's profile: per-ray kernels 70-120 us each).
 TAIL=32 step profile_step 60 python3 benchmarks/profile_train_step.py --device cuda --out "$out/profile_train_step.json"

@@ -4,7 +4,7 @@ Each op has a pure-torch twin of the same name and signature in
 :mod:`prenom_warp.reference`. Importing this package compiles no kernel.
 """
 
-from ._common import ray_block_dim, set_ray_block_dim
+from ._common import RENDER_KERNELS, ray_block_dim, render_kernels, set_ray_block_dim, set_render_kernels
 from .density_grid import density_grid_points, query_density_grid, yaw_sweep_scores
 from .hash_encoding import (
     BACKWARD_VARIANTS,
@@ -24,6 +24,9 @@ from .volume_rendering import render_rays
 __all__ = [
     "ray_block_dim",
     "set_ray_block_dim",
+    "RENDER_KERNELS",
+    "render_kernels",
+    "set_render_kernels",
     "HashGridConfig",
     "HashGridEncoding",
     "hash_grid_encode",
