@@ -17,6 +17,8 @@ out=/tmp/gpu-measure
 pack="${OUT:-build}/gpu-measure.tar.gz"
 mkdir -p "$out" "$(dirname "$pack")"
 export PYTHONPATH="/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1 WARP_CACHE_PATH="${WARP_CACHE_PATH:-/tmp/warpcache}"
+# Bytecode written by gpu_install.sh (the machine's Python keeps none of its own).
+[ -d /tmp/pycache ] && export PYTHONPYCACHEPREFIX=/tmp/pycache
 echo "commit ${PRENOM_COMMIT:-unknown}; $(nvidia-smi --query-gpu=name,driver_version --format=csv,noheader 2>/dev/null)" | tee "$out/measure.log"
 step() {  # step NAME SECONDS CMD...: run with a limit, keep its log, show its tail
   local name="$1" limit="$2"; shift 2

@@ -29,6 +29,8 @@ DRY="${DRY:-0}"
 mkdir -p "$OUT" "$WORK/$stage"
 export PYTHONPATH="/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 export WARP_CACHE_PATH="${WARP_CACHE_PATH:-/tmp/warpcache}"
+# Bytecode written by gpu_install.sh (the machine's Python keeps none of its own).
+[ -d /tmp/pycache ] && export PYTHONPYCACHEPREFIX=/tmp/pycache
 made_link=0
 [ -e prenom_warp/kernels ] || { ln -s ../kernels prenom_warp/kernels && made_link=1; }
 log="$OUT/$stage.log"
