@@ -15,7 +15,7 @@ so the padding adds nothing; stores past the end are dropped).
 Launch: ``dim=(n_rays, lanes)`` with ``block_dim=lanes`` (``lanes`` = TILE on
 CUDA; 1 on the CPU, where Warp runs a block as one thread and the tile
 operations as loops); ``r, lane = wp.tid()``, and only lane 0 writes the
-per-ray outputs and adds the loss terms.
+per-ray outputs and loss terms.
 
 Numerics against the loop kernels: the prefix sums associate differently, and
 the backward's suffix sum is ``chunk total - inclusive prefix`` (plus the later
@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .training_batch import colour_target, loss_scale, signum
+from .training_batch import colour_target, loss_scale, signum, write_ray_losses
 
 __all__ = [
     "TILE",
@@ -209,7 +209,7 @@ def render_loss_forward_tiled(
     opacity: wp.array(dtype=float),
     weights: wp.array2d(dtype=float),
     transmittance_after: wp.array2d(dtype=float),
-    losses: wp.array(dtype=float),
+    ray_losses: wp.array2d(dtype=float),
 ):
     """render_loss_forward (kernels/training_batch.py), one block per ray."""
     r, lane = wp.tid()
@@ -238,19 +238,8 @@ def render_loss_forward_tiled(
     colour[r] = c
     depth[r] = acc_depth
     opacity[r] = acc_opacity
-    scale = loss_scale(hit[r], n_hit[0])
-    if scale == 0.0:
-        return
-    err = c - colour_target(is_object[r], target_rgb[r], background[r])
-    colour_term = wp.dot(err, err) / 3.0 * scale
-    depth_term = float(0.0)
-    if is_object[r] > 0.0 and target_depth[r] > 0.0:
-        depth_term = wp.abs(acc_depth - target_depth[r]) * scale
-    density_term = (1.0 - is_object[r]) * sigma_sum * scale
-    wp.atomic_add(losses, 0, colour_term + lambda_depth * depth_term + lambda_density * density_term)
-    wp.atomic_add(losses, 1, colour_term)
-    wp.atomic_add(losses, 2, depth_term)
-    wp.atomic_add(losses, 3, density_term)
+    write_ray_losses(r, c, acc_depth, sigma_sum, hit, n_hit, is_object, target_rgb, target_depth, background,
+                     lambda_depth, lambda_density, ray_losses)  # fmt: skip
 
 
 @wp.kernel

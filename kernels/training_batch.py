@@ -22,8 +22,9 @@ torch twin (prenom_warp/reference/training_batch.py) draws the same numbers.
 rendering (kernels/volume_rendering.py's arithmetic) fused with the trainer's
 loss, L = L_colour + lambda_d L_depth + lambda_sigma L_density, each term a sum
 over in-box rays divided by their count n_hit (trainer.py documents the terms).
-The forward accumulates the four loss values with atomics; the backward takes
-the four cotangents from device memory and writes d/dsigma and d/drgb.
+The forward writes each ray's four loss terms (the op sums them over the rays
+in one reduction); the backward takes the four cotangents from device memory
+and writes d/dsigma and d/drgb.
 """
 
 from __future__ import annotations
@@ -139,6 +140,40 @@ def colour_target(is_object: float, target_rgb: wp.vec3, background: wp.vec3) ->
     return background
 
 
+@wp.func
+def write_ray_losses(
+    r: int,
+    c: wp.vec3,
+    ray_depth: float,
+    sigma_sum: float,
+    hit: wp.array(dtype=wp.bool),
+    n_hit: wp.array(dtype=float),
+    is_object: wp.array(dtype=float),
+    target_rgb: wp.array(dtype=wp.vec3),
+    target_depth: wp.array(dtype=float),
+    background: wp.array(dtype=wp.vec3),
+    lambda_depth: float,
+    lambda_density: float,
+    ray_losses: wp.array2d(dtype=float),
+):
+    """ray_losses[r] = [total, colour, depth, density] of ray r with colour c,
+    depth ray_depth and sum_i |sigma_i| sigma_sum, each divided by n_hit."""
+    scale = loss_scale(hit[r], n_hit[0])
+    colour_term = float(0.0)
+    depth_term = float(0.0)
+    density_term = float(0.0)
+    if scale != 0.0:
+        err = c - colour_target(is_object[r], target_rgb[r], background[r])
+        colour_term = wp.dot(err, err) / 3.0 * scale
+        if is_object[r] > 0.0 and target_depth[r] > 0.0:
+            depth_term = wp.abs(ray_depth - target_depth[r]) * scale
+        density_term = (1.0 - is_object[r]) * sigma_sum * scale
+    ray_losses[r, 0] = colour_term + lambda_depth * depth_term + lambda_density * density_term
+    ray_losses[r, 1] = colour_term
+    ray_losses[r, 2] = depth_term
+    ray_losses[r, 3] = density_term
+
+
 @wp.kernel
 def render_loss_forward(
     t: wp.array2d(dtype=float),
@@ -158,10 +193,13 @@ def render_loss_forward(
     opacity: wp.array(dtype=float),
     weights: wp.array2d(dtype=float),
     transmittance_after: wp.array2d(dtype=float),
-    losses: wp.array(dtype=float),
+    ray_losses: wp.array2d(dtype=float),
 ):
-    """Composite ray r (as render_rays_forward) and add its loss terms to
-    ``losses`` = [total, colour, depth, density] (zeroed before the launch)."""
+    """Composite ray r (as render_rays_forward) and write its loss terms
+    ``ray_losses[r] = [total, colour, depth, density]`` (zeros for a ray
+    outside the loss). The caller sums them over the rays: per-ray terms and
+    one reduction instead of four atomics per ray on the same four addresses,
+    which also makes the sum's order, and so the loss, reproducible."""
     r = wp.tid()
     optical_depth = float(0.0)
     transmittance = float(1.0)
@@ -186,19 +224,8 @@ def render_loss_forward(
     depth[r] = acc_depth
     opacity[r] = acc_opacity
 
-    scale = loss_scale(hit[r], n_hit[0])
-    if scale == 0.0:
-        return
-    err = c - colour_target(is_object[r], target_rgb[r], background[r])
-    colour_term = wp.dot(err, err) / 3.0 * scale
-    depth_term = float(0.0)
-    if is_object[r] > 0.0 and target_depth[r] > 0.0:
-        depth_term = wp.abs(acc_depth - target_depth[r]) * scale
-    density_term = (1.0 - is_object[r]) * sigma_sum * scale
-    wp.atomic_add(losses, 0, colour_term + lambda_depth * depth_term + lambda_density * density_term)
-    wp.atomic_add(losses, 1, colour_term)
-    wp.atomic_add(losses, 2, depth_term)
-    wp.atomic_add(losses, 3, density_term)
+    write_ray_losses(r, c, acc_depth, sigma_sum, hit, n_hit, is_object, target_rgb, target_depth, background,
+                     lambda_depth, lambda_density, ray_losses)  # fmt: skip
 
 
 @wp.func

@@ -41,7 +41,7 @@ def test_cuda_graph_step_matches_eager_step(sampling):
     assert graph_trainer._graph is not None, "the step was not captured"
     assert eager_trainer._graph is None
     assert graph_trainer.iteration == eager_trainer.iteration == 25
-    # Same kernels in the same order; only the loss atomics' summation order
+    # Same kernels in the same order; only the hash backward's atomic sums (order)
     # differs between runs (~1e-7 relative), carried through 25 Adam steps.
     torch.testing.assert_close(graph_losses, eager_losses, rtol=1e-3, atol=1e-6)
     for a, b in zip(graph_trainer.field.parameters(), eager_trainer.field.parameters()):

@@ -16,7 +16,8 @@ from prenom_warp.render import look_at
 # samples and points inherit that through the slab test. Relative 1e-5 is a
 # few ulps of float32 at these magnitudes (t up to ~4 in the normalised frame).
 SAMPLE_TOL = dict(rtol=1e-5, atol=1e-6)
-# Loss values: per-ray terms summed with atomics (kernel) or a tree (torch).
+# Loss values: the same per-ray terms, summed by torch in both, but each term's
+# compositing associates differently (loop or tiled kernels vs the twin's cumsum).
 LOSS_TOL = dict(rtol=1e-5, atol=1e-7)
 # Gradients: the same analytic backward in a different association order.
 GRAD_TOL = dict(rtol=1e-4, atol=1e-6)

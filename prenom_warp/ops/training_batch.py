@@ -279,7 +279,7 @@ _INPUT_IS_VEC3 = (False, False, False, True, True, True, False, False, False, Fa
 
 
 class _RenderLoss(torch.autograd.Function):
-    """Forward: composite and accumulate the losses; backward: one reverse
+    """Forward: composite, per-ray loss terms, their sum; backward: one reverse
     pass per ray from the saved weights and T_{i+1} (as render_rays)."""
 
     @staticmethod
@@ -292,15 +292,16 @@ class _RenderLoss(torch.autograd.Function):
         opacity = torch.empty((n_rays,), dtype=f32, device=device)
         weights = torch.empty((n_rays, n_samples), dtype=f32, device=device)
         transmittance_after = torch.empty((n_rays, n_samples), dtype=f32, device=device)
-        losses = torch.zeros((4,), dtype=f32, device=device)
+        ray_losses = torch.empty((n_rays, 4), dtype=f32, device=device)
         inputs = (t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit)
         outputs = (colour, depth, opacity, weights, transmittance_after)
         args = [*_views(inputs, _INPUT_IS_VEC3), l_d, l_s, *_views(outputs, (True, False, False, False, False))]
         ctx.tiled = render_kernels() == "tiled"
-        _launch_render_loss("forward", ctx.tiled, n_rays, [*args, warp_ctype(losses)], device)
+        _launch_render_loss("forward", ctx.tiled, n_rays, [*args, warp_ctype(ray_losses)], device)
         ctx.save_for_backward(*inputs, *outputs)
         ctx.lambdas = (l_d, l_s)
-        return losses
+        # One reduction of the per-ray terms (a fixed order: reproducible).
+        return ray_losses.sum(dim=0)
 
     @staticmethod
     def backward(ctx, grad_losses):
