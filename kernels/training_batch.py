@@ -82,12 +82,10 @@ def training_rays_kernel(
     is_object: wp.array(dtype=float),
     background: wp.array(dtype=wp.vec3),
     pixel_index: wp.array(dtype=wp.int64),
-    n_hit: wp.array(dtype=float),
 ):
-    """One training ray per thread (module docstring); n_hit[0] += 1 per in-box ray.
-
-    ``n_hit`` must be zeroed before the launch. ``use_grid`` 0: stratified
-    samples (``grid`` is then a placeholder, never read), 1: prior-CDF samples.
+    """One training ray per thread (module docstring); the caller counts the
+    in-box rays from ``hit``. ``use_grid`` 0: stratified samples (``grid`` is
+    then a placeholder, never read), 1: prior-CDF samples.
     """
     r = wp.tid()
     draw_seed, sample_seed = iteration_seeds(seed, step[0])
@@ -112,10 +110,8 @@ def training_rays_kernel(
     if not crosses:
         zero_ray(r, t, delta)
     elif use_grid != 0:
-        wp.atomic_add(n_hit, 0, 1.0)
         cdf_ray(r, o, d, tn, tf, grid, n_coarse, inv_n_coarse, inv_n, sample_seed, eps, t, delta)
     else:
-        wp.atomic_add(n_hit, 0, 1.0)
         stratified_ray(r, tn, tf, ray_norm(d), inv_n, sample_seed, t, delta)
     # Samples on the box faces may round a hair outside [0, 1]^3; misses
     # (t = 0) evaluate the field at the clamped origin, harmlessly.

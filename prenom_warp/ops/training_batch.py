@@ -191,7 +191,7 @@ def sample_training_rays(
         is_object=torch.empty((n_rays,), dtype=f32, device=device),
         background=torch.empty((n_rays, 3), dtype=f32, device=device),
         pixel=torch.empty((n_rays,), dtype=torch.int64, device=device),
-        n_hit=torch.zeros((1,), dtype=f32, device=device),
+        n_hit=torch.empty((0,), dtype=f32, device=device),  # counted after the launch
     )
     grid = density_grid if density_grid is not None else torch.zeros((2, 2, 2), dtype=f32, device=device)
     c = warp_ctype
@@ -201,10 +201,12 @@ def sample_training_rays(
         c(grid), int(density_grid is not None), n_coarse, 1.0 / n_coarse, 1.0 / n_samples,
         wp.uint32(seed), c(step), eps,
         c(out.t), c(out.delta), c(out.points, wp.vec3), c(out.hit), c(out.rgb, wp.vec3),
-        c(out.depth), c(out.is_object), c(out.background, wp.vec3), c(out.pixel), c(out.n_hit),
+        c(out.depth), c(out.is_object), c(out.background, wp.vec3), c(out.pixel),
     ]  # fmt: skip
     launch(k.training_rays_kernel, n_rays, inputs, device, per_ray=True)
-    return out
+    # The in-box count by one reduction (the kernel's 4096 same-address
+    # atomics were one per ray); exact in float32 up to 2^24 rays.
+    return out._replace(n_hit=out.hit.sum(dtype=f32).reshape(1))
 
 
 def _check_loss_inputs(t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit):
