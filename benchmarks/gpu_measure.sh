@@ -9,9 +9,9 @@
 # What runs, in order: the single-object step at three per-ray block sizes
 # (issues 3, 10), batched K objects per weight-gradient variant (10), the
 # CUDA tests (step, batched path, sampling, rendering, mapping, block sizes),
-# the per-op kernels at two block sizes (2), the hash backward (10), profiles
-# of the single and the batched (K = 2) step; FULL=1 adds host overhead and
-# the capture diagnosis.
+# the per-op kernels per block size and compositing kernels (2), profiles
+# of the single and the batched (K = 2) step; FULL=1 adds the hash
+# backward, host overhead and the capture diagnosis.
 set -uo pipefail
 out=/tmp/gpu-measure
 pack="${OUT:-build}/gpu-measure.tar.gz"
@@ -45,14 +45,15 @@ TAIL=30 step kernels_block256 90 env PRENOM_RAY_BLOCK_DIM=256 python3 benchmarks
   --out "$out/kernels_block256"
 TAIL=30 step kernels_tiled 90 env PRENOM_RENDER_KERNELS=tiled python3 benchmarks/bench_kernels.py --device cuda \
   --out "$out/kernels_tiled"
-step hash_backward 45 python3 benchmarks/bench_hash_backward.py --device cuda --out "$out/hash_backward_cuda.json"
 # Where the single-object step's time goes now (session 3's profile: per-ray kernels 70-120 us each).
 TAIL=32 step profile_step 60 python3 benchmarks/profile_train_step.py --device cuda --out "$out/profile_train_step.json"
 # Session 7: the batched step captures for K = 1, 2, 8 and still takes 10.2 ms at K = 2 (0.87 at K = 1):
 # where does a K >= 2 step's time go?
 TAIL=32 step profile_batched 60 python3 benchmarks/profile_train_step.py --device cuda --batched 2 --out "$out/profile_batched_2.json"
-# Host overhead and the capture diagnosis (session 7's figures, results/gpu/34b70be): FULL=1 to re-run them.
+# The hash backward, host overhead and the capture diagnosis (session 7's figures, unchanged code since,
+# results/gpu/34b70be): FULL=1 to re-run them.
 if [ "${FULL:-0}" = 1 ]; then
+  step hash_backward 45 python3 benchmarks/bench_hash_backward.py --device cuda --out "$out/hash_backward_cuda.json"
   step host_overhead 30 python3 benchmarks/bench_host_overhead.py --device cuda --out "$out/host_overhead_cuda.json"
   TAIL=30 step diagnose_capture 60 python3 benchmarks/diagnose_capture.py --objects 1 2 8
 fi
