@@ -6,7 +6,7 @@
 # after every step into $OUT/gpu-measure.tar.gz (one file: a call returns at
 # most 8; $OUT is the device's return folder, build/ here by default).
 #   PRENOM_COMMIT=<hash> bash benchmarks/gpu_measure.sh
-# What runs, in order: the single-object step at three per-ray block sizes
+# What runs, in order: the single-object step at three per-ray block sizes and tiled
 # (issues 3, 10), batched K objects per weight-gradient variant (10), the
 # CUDA tests (step, batched path, sampling, rendering, mapping, block sizes),
 # the per-op kernels per block size and compositing kernels (2), profiles
