@@ -71,11 +71,6 @@ def suffix_from_prefix(inclusive: float, total: float) -> float:
 
 
 @wp.func
-def sigma_gradient(delta: float, after: float, v: float, suffix: float) -> float:
-    return delta * (after * v - suffix)
-
-
-@wp.func
 def abs_value(x: float) -> float:
     return wp.abs(x)
 
@@ -83,6 +78,40 @@ def abs_value(x: float) -> float:
 @wp.func
 def signum_times(x: float, scale: float) -> float:
     return scale * signum(x)
+
+
+@wp.func
+def composite_chunk(
+    r: int,
+    start: int,
+    optical_depth: float,
+    t: wp.array2d(dtype=float),
+    delta: wp.array2d(dtype=float),
+    sigma: wp.array2d(dtype=float),
+    rgb: wp.array2d(dtype=wp.vec3),
+    store_transmittance: wp.int32,
+    weights: wp.array2d(dtype=float),
+    transmittance_after: wp.array2d(dtype=float),
+):
+    """Samples [start, start + TILE) of ray r, entered at optical depth S:
+    writes their weights (and T_{i+1} when asked) and returns their sums of
+    w c, w t, w, |sigma| and sigma delta (what S grows by)."""
+    sg = wp.tile_load(sigma, shape=(1, TILE), offset=(r, start))
+    thickness = wp.tile_map(wp.mul, sg, wp.tile_load(delta, shape=(1, TILE), offset=(r, start)))
+    before = wp.tile_map(wp.add, wp.tile_scan_exclusive(thickness), optical_depth)
+    w = wp.tile_map(weight_after, before, thickness)
+    wp.tile_store(weights, w, offset=(r, start))
+    if store_transmittance != 0:
+        wp.tile_store(transmittance_after, wp.tile_map(transmittance_past, before, thickness), offset=(r, start))
+    ts = wp.tile_load(t, shape=(1, TILE), offset=(r, start))
+    cs = wp.tile_load(rgb, shape=(1, TILE), offset=(r, start))
+    return (
+        wp.tile_extract(wp.tile_sum(wp.tile_map(scaled_colour, w, cs)), 0),
+        wp.tile_extract(wp.tile_sum(wp.tile_map(wp.mul, w, ts)), 0),
+        wp.tile_extract(wp.tile_sum(w), 0),
+        wp.tile_extract(wp.tile_sum(wp.tile_map(abs_value, sg)), 0),
+        wp.tile_extract(wp.tile_sum(thickness), 0),
+    )
 
 
 @wp.kernel
@@ -106,22 +135,13 @@ def render_rays_forward_tiled(
     acc_depth = float(0.0)
     acc_opacity = float(0.0)
     for start in range(0, sigma.shape[1], TILE):
-        thickness = wp.tile_map(
-            wp.mul,
-            wp.tile_load(sigma, shape=(1, TILE), offset=(r, start)),
-            wp.tile_load(delta, shape=(1, TILE), offset=(r, start)),
+        sum_wc, sum_wt, sum_w, _sum_abs_sigma, sum_thickness = composite_chunk(
+            r, start, optical_depth, t, delta, sigma, rgb, store_transmittance, weights, transmittance_after
         )
-        before = wp.tile_map(wp.add, wp.tile_scan_exclusive(thickness), optical_depth)
-        w = wp.tile_map(weight_after, before, thickness)
-        wp.tile_store(weights, w, offset=(r, start))
-        if store_transmittance != 0:
-            wp.tile_store(transmittance_after, wp.tile_map(transmittance_past, before, thickness), offset=(r, start))
-        ts = wp.tile_load(t, shape=(1, TILE), offset=(r, start))
-        cs = wp.tile_load(rgb, shape=(1, TILE), offset=(r, start))
-        acc_opacity += wp.tile_extract(wp.tile_sum(w), 0)
-        acc_depth += wp.tile_extract(wp.tile_sum(wp.tile_map(wp.mul, w, ts)), 0)
-        acc_colour += wp.tile_extract(wp.tile_sum(wp.tile_map(scaled_colour, w, cs)), 0)
-        optical_depth += wp.tile_extract(wp.tile_sum(thickness), 0)
+        acc_colour += sum_wc
+        acc_depth += sum_wt
+        acc_opacity += sum_w
+        optical_depth += sum_thickness
     if lane == 0:
         colour[r] = acc_colour + (1.0 - acc_opacity) * background[r]
         depth[r] = acc_depth
@@ -219,19 +239,14 @@ def render_loss_forward_tiled(
     acc_opacity = float(0.0)
     sigma_sum = float(0.0)
     for start in range(0, sigma.shape[1], TILE):
-        sg = wp.tile_load(sigma, shape=(1, TILE), offset=(r, start))
-        thickness = wp.tile_map(wp.mul, sg, wp.tile_load(delta, shape=(1, TILE), offset=(r, start)))
-        before = wp.tile_map(wp.add, wp.tile_scan_exclusive(thickness), optical_depth)
-        w = wp.tile_map(weight_after, before, thickness)
-        wp.tile_store(weights, w, offset=(r, start))
-        wp.tile_store(transmittance_after, wp.tile_map(transmittance_past, before, thickness), offset=(r, start))
-        ts = wp.tile_load(t, shape=(1, TILE), offset=(r, start))
-        cs = wp.tile_load(rgb, shape=(1, TILE), offset=(r, start))
-        acc_opacity += wp.tile_extract(wp.tile_sum(w), 0)
-        acc_depth += wp.tile_extract(wp.tile_sum(wp.tile_map(wp.mul, w, ts)), 0)
-        acc_colour += wp.tile_extract(wp.tile_sum(wp.tile_map(scaled_colour, w, cs)), 0)
-        sigma_sum += wp.tile_extract(wp.tile_sum(wp.tile_map(abs_value, sg)), 0)
-        optical_depth += wp.tile_extract(wp.tile_sum(thickness), 0)
+        sum_wc, sum_wt, sum_w, sum_abs_sigma, sum_thickness = composite_chunk(
+            r, start, optical_depth, t, delta, sigma, rgb, 1, weights, transmittance_after
+        )
+        acc_colour += sum_wc
+        acc_depth += sum_wt
+        acc_opacity += sum_w
+        sigma_sum += sum_abs_sigma
+        optical_depth += sum_thickness
     if lane != 0:
         return
     c = acc_colour + (1.0 - acc_opacity) * background[r]
