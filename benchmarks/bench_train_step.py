@@ -35,7 +35,13 @@ from _timing import select_devices, environment, time_median_ms, write_json  # n
 from prenom_warp.field import NeRFArchitecture, ObjectField  # noqa: E402
 from prenom_warp.frames import CameraIntrinsics  # noqa: E402
 from prenom_warp.mesh import field_density_grid  # noqa: E402
-from prenom_warp.ops import RENDER_KERNELS, ray_block_dim, render_kernels, set_ray_block_dim, set_render_kernels  # noqa: E402,E501
+from prenom_warp.ops import (  # noqa: E402
+    RENDER_KERNELS,
+    ray_block_dim,
+    render_kernels,
+    set_ray_block_dim,
+    set_render_kernels,
+)
 from prenom_warp.rays import ObjectState  # noqa: E402
 from prenom_warp.render import look_at  # noqa: E402
 from prenom_warp.trainer import ObjectTrainer, TrainerConfig, TrainingView  # noqa: E402

@@ -26,9 +26,12 @@ docstring of kernels/volume_rendering.py.
 
 from __future__ import annotations
 
+from typing import Any
+
 import warp as wp
 
-from .training_batch import colour_target, loss_scale, signum, write_ray_losses
+from .training_batch import loss_cotangents, loss_scale, signum, write_ray_losses
+from .volume_rendering import ray_cotangents
 
 __all__ = [
     "TILE",
@@ -114,6 +117,45 @@ def composite_chunk(
     )
 
 
+@wp.func
+def gradient_chunk(
+    r: int,
+    start: int,
+    later: float,
+    v_extra: Any,
+    sigma_extra: Any,
+    t: wp.array2d(dtype=float),
+    delta: wp.array2d(dtype=float),
+    rgb: wp.array2d(dtype=wp.vec3),
+    weights: wp.array2d(dtype=float),
+    transmittance_after: wp.array2d(dtype=float),
+    g_colour: wp.vec3,
+    g_depth: float,
+    base: float,
+    grad_sigma: wp.array2d(dtype=float),
+    grad_rgb: wp.array2d(dtype=wp.vec3),
+):
+    """Writes the gradients of samples [start, start + TILE) of ray r and
+    returns the chunk's sum of w_k v_k; ``later`` is that sum over the chunks
+    after this one. v_i = g_C . c_i + g_D t_i + base + v_extra_i,
+    dL/dsigma_i = delta_i (T_{i+1} v_i - sum_{k>i} w_k v_k) + sigma_extra_i,
+    dL/dc_i = w_i g_C (v_extra, sigma_extra: (1, TILE) tiles)."""
+    cs = wp.tile_load(rgb, shape=(1, TILE), offset=(r, start))
+    ts = wp.tile_load(t, shape=(1, TILE), offset=(r, start))
+    v = wp.tile_map(wp.add, wp.tile_map(colour_dot, cs, g_colour), wp.tile_map(wp.mul, ts, g_depth))
+    v = wp.tile_map(wp.add, wp.tile_map(wp.add, v, base), v_extra)
+    w = wp.tile_load(weights, shape=(1, TILE), offset=(r, start))
+    inclusive = wp.tile_scan_inclusive(wp.tile_map(wp.mul, w, v))
+    chunk_total = wp.tile_extract(inclusive, 0, TILE - 1)
+    suffix = wp.tile_map(suffix_from_prefix, inclusive, chunk_total + later)
+    after = wp.tile_load(transmittance_after, shape=(1, TILE), offset=(r, start))
+    dl = wp.tile_load(delta, shape=(1, TILE), offset=(r, start))
+    gs = wp.tile_map(wp.mul, dl, wp.tile_map(wp.sub, wp.tile_map(wp.mul, after, v), suffix))
+    wp.tile_store(grad_sigma, wp.tile_map(wp.add, gs, sigma_extra), offset=(r, start))
+    wp.tile_store(grad_rgb, wp.tile_map(scaled_colour, w, g_colour), offset=(r, start))
+    return chunk_total
+
+
 @wp.kernel
 def render_rays_forward_tiled(
     t: wp.array2d(dtype=wp.float32),
@@ -176,36 +218,18 @@ def render_rays_backward_tiled(
     way (a tile reassigned under a branch is avoided).
     """
     r, lane = wp.tid()
-    g_colour = wp.vec3(0.0)
-    if has_grad_colour != 0:
-        g_colour = grad_colour[r]
-    g_depth = float(0.0)
-    if has_grad_depth != 0:
-        g_depth = grad_depth[r]
-    g_opacity = float(0.0)
-    if has_grad_opacity != 0:
-        g_opacity = grad_opacity[r]
+    g_colour, g_depth, g_opacity = ray_cotangents(
+        r, grad_colour, grad_depth, grad_opacity, has_grad_colour, has_grad_depth, has_grad_opacity
+    )
     base = g_opacity - wp.dot(g_colour, background[r])
+    no_density_term = wp.tile_zeros(shape=(1, TILE), dtype=float)
     later = float(0.0)  # sum of w_k v_k over the chunks after this one
     n = weights.shape[1]
     for chunk in range((n + TILE - 1) // TILE - 1, -1, -1):
         start = chunk * TILE
-        cs = wp.tile_load(rgb, shape=(1, TILE), offset=(r, start))
-        ts = wp.tile_load(t, shape=(1, TILE), offset=(r, start))
-        v = wp.tile_map(wp.add, wp.tile_map(colour_dot, cs, g_colour), wp.tile_map(wp.mul, ts, g_depth))
-        v = wp.tile_map(wp.add, v, base)
-        v = wp.tile_map(wp.add, v, wp.tile_load(grad_weights, shape=(1, TILE), offset=(r, start)))
-        w = wp.tile_load(weights, shape=(1, TILE), offset=(r, start))
-        wv = wp.tile_map(wp.mul, w, v)
-        inclusive = wp.tile_scan_inclusive(wv)
-        chunk_total = wp.tile_extract(inclusive, 0, TILE - 1)
-        suffix = wp.tile_map(suffix_from_prefix, inclusive, chunk_total + later)
-        after = wp.tile_load(transmittance_after, shape=(1, TILE), offset=(r, start))
-        dl = wp.tile_load(delta, shape=(1, TILE), offset=(r, start))
-        gs = wp.tile_map(wp.mul, dl, wp.tile_map(wp.sub, wp.tile_map(wp.mul, after, v), suffix))
-        wp.tile_store(grad_sigma, gs, offset=(r, start))
-        wp.tile_store(grad_rgb, wp.tile_map(scaled_colour, w, g_colour), offset=(r, start))
-        later += chunk_total
+        g_weights = wp.tile_load(grad_weights, shape=(1, TILE), offset=(r, start))
+        later += gradient_chunk(r, start, later, g_weights, no_density_term, t, delta, rgb, weights,
+                                transmittance_after, g_colour, g_depth, base, grad_sigma, grad_rgb)  # fmt: skip
     if lane == 0:
         grad_background[r] = (1.0 - opacity[r]) * g_colour
 
@@ -288,33 +312,16 @@ def render_loss_backward_tiled(
     """
     r, lane = wp.tid()
     scale = loss_scale(hit[r], n_hit[0])
-    g_c = (grad_losses[0] + grad_losses[1]) * scale
-    g_d = (grad_losses[0] * lambda_depth + grad_losses[2]) * scale
-    g_s = (grad_losses[0] * lambda_density + grad_losses[3]) * scale * (1.0 - is_object[r])
-    bg = background[r]
-    g_colour = (2.0 / 3.0) * g_c * (colour[r] - colour_target(is_object[r], target_rgb[r], bg))
-    g_depth = float(0.0)
-    if is_object[r] > 0.0 and target_depth[r] > 0.0:
-        g_depth = g_d * signum(depth[r] - target_depth[r])
-    base = -wp.dot(g_colour, bg)
+    g_colour, g_depth, g_s = loss_cotangents(
+        r, scale, grad_losses, lambda_depth, lambda_density, is_object, colour, depth, target_rgb, target_depth,
+        background,
+    )  # fmt: skip
+    base = -wp.dot(g_colour, background[r])
+    no_weight_cotangent = wp.tile_zeros(shape=(1, TILE), dtype=float)
     later = float(0.0)
     n = sigma.shape[1]
     for chunk in range((n + TILE - 1) // TILE - 1, -1, -1):
         start = chunk * TILE
-        cs = wp.tile_load(rgb, shape=(1, TILE), offset=(r, start))
-        ts = wp.tile_load(t, shape=(1, TILE), offset=(r, start))
-        v = wp.tile_map(wp.add, wp.tile_map(colour_dot, cs, g_colour), wp.tile_map(wp.mul, ts, g_depth))
-        v = wp.tile_map(wp.add, v, base)
-        w = wp.tile_load(weights, shape=(1, TILE), offset=(r, start))
-        wv = wp.tile_map(wp.mul, w, v)
-        inclusive = wp.tile_scan_inclusive(wv)
-        chunk_total = wp.tile_extract(inclusive, 0, TILE - 1)
-        suffix = wp.tile_map(suffix_from_prefix, inclusive, chunk_total + later)
-        after = wp.tile_load(transmittance_after, shape=(1, TILE), offset=(r, start))
-        dl = wp.tile_load(delta, shape=(1, TILE), offset=(r, start))
-        gs = wp.tile_map(wp.mul, dl, wp.tile_map(wp.sub, wp.tile_map(wp.mul, after, v), suffix))
-        sg = wp.tile_load(sigma, shape=(1, TILE), offset=(r, start))
-        gs = wp.tile_map(wp.add, gs, wp.tile_map(signum_times, sg, g_s))
-        wp.tile_store(grad_sigma, gs, offset=(r, start))
-        wp.tile_store(grad_rgb, wp.tile_map(scaled_colour, w, g_colour), offset=(r, start))
-        later += chunk_total
+        density = wp.tile_map(signum_times, wp.tile_load(sigma, shape=(1, TILE), offset=(r, start)), g_s)
+        later += gradient_chunk(r, start, later, no_weight_cotangent, density, t, delta, rgb, weights,
+                                transmittance_after, g_colour, g_depth, base, grad_sigma, grad_rgb)  # fmt: skip

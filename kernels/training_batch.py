@@ -234,6 +234,33 @@ def signum(x: float) -> float:
     return 0.0
 
 
+@wp.func
+def loss_cotangents(
+    r: int,
+    scale: float,
+    grad_losses: wp.array(dtype=float),
+    lambda_depth: float,
+    lambda_density: float,
+    is_object: wp.array(dtype=float),
+    colour: wp.array(dtype=wp.vec3),
+    depth: wp.array(dtype=float),
+    target_rgb: wp.array(dtype=wp.vec3),
+    target_depth: wp.array(dtype=float),
+    background: wp.array(dtype=wp.vec3),
+):
+    """(dL/dC, dL/dD, g_s) of ray r, whose loss terms are divided by ``scale``'s
+    inverse (see render_loss_backward): g_s weighs the density term's
+    sign(sigma_i)."""
+    g_c = (grad_losses[0] + grad_losses[1]) * scale
+    g_d = (grad_losses[0] * lambda_depth + grad_losses[2]) * scale
+    g_s = (grad_losses[0] * lambda_density + grad_losses[3]) * scale * (1.0 - is_object[r])
+    g_colour = (2.0 / 3.0) * g_c * (colour[r] - colour_target(is_object[r], target_rgb[r], background[r]))
+    g_depth = float(0.0)
+    if is_object[r] > 0.0 and target_depth[r] > 0.0:
+        g_depth = g_d * signum(depth[r] - target_depth[r])
+    return g_colour, g_depth, g_s
+
+
 @wp.kernel
 def render_loss_backward(
     t: wp.array2d(dtype=float),
@@ -275,15 +302,11 @@ def render_loss_backward(
             grad_sigma[r, i] = 0.0
             grad_rgb[r, i] = wp.vec3(0.0)
         return
-    g_c = (grad_losses[0] + grad_losses[1]) * scale
-    g_d = (grad_losses[0] * lambda_depth + grad_losses[2]) * scale
-    g_s = (grad_losses[0] * lambda_density + grad_losses[3]) * scale * (1.0 - is_object[r])
-    bg = background[r]
-    g_colour = (2.0 / 3.0) * g_c * (colour[r] - colour_target(is_object[r], target_rgb[r], bg))
-    g_depth = float(0.0)
-    if is_object[r] > 0.0 and target_depth[r] > 0.0:
-        g_depth = g_d * signum(depth[r] - target_depth[r])
-    g_colour_dot_background = wp.dot(g_colour, bg)
+    g_colour, g_depth, g_s = loss_cotangents(
+        r, scale, grad_losses, lambda_depth, lambda_density, is_object, colour, depth, target_rgb, target_depth,
+        background,
+    )  # fmt: skip
+    g_colour_dot_background = wp.dot(g_colour, background[r])
     suffix = float(0.0)  # sum_{k>i} w_k v_k
     for i in range(n - 1, -1, -1):
         v = sample_cotangent(g_colour, g_depth, 0.0, 0.0, g_colour_dot_background, rgb[r, i], t[r, i])

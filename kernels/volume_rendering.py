@@ -45,6 +45,30 @@ def sample_cotangent(
     return wp.dot(g_colour, colour) + g_depth * t + g_opacity + g_weight - g_colour_dot_background
 
 
+@wp.func
+def ray_cotangents(
+    ray: int,
+    grad_colour: wp.array(dtype=wp.vec3),
+    grad_depth: wp.array(dtype=wp.float32),
+    grad_opacity: wp.array(dtype=wp.float32),
+    has_grad_colour: wp.int32,
+    has_grad_depth: wp.int32,
+    has_grad_opacity: wp.int32,
+):
+    """(g_C, g_D, g_A) of one ray; an output whose flag is 0 has a zero
+    cotangent and its array (a placeholder) is never read."""
+    g_colour = wp.vec3(0.0)
+    if has_grad_colour != 0:
+        g_colour = grad_colour[ray]
+    g_depth = float(0.0)
+    if has_grad_depth != 0:
+        g_depth = grad_depth[ray]
+    g_opacity = float(0.0)
+    if has_grad_opacity != 0:
+        g_opacity = grad_opacity[ray]
+    return g_colour, g_depth, g_opacity
+
+
 @wp.kernel
 def render_rays_forward(
     t: wp.array2d(dtype=wp.float32),
@@ -112,15 +136,9 @@ def render_rays_backward(
     passed None); its array is then a placeholder and never read.
     """
     ray = wp.tid()
-    g_colour = wp.vec3(0.0)
-    if has_grad_colour != 0:
-        g_colour = grad_colour[ray]
-    g_depth = float(0.0)
-    if has_grad_depth != 0:
-        g_depth = grad_depth[ray]
-    g_opacity = float(0.0)
-    if has_grad_opacity != 0:
-        g_opacity = grad_opacity[ray]
+    g_colour, g_depth, g_opacity = ray_cotangents(
+        ray, grad_colour, grad_depth, grad_opacity, has_grad_colour, has_grad_depth, has_grad_opacity
+    )
     g_colour_dot_background = wp.dot(g_colour, background[ray])
 
     suffix = float(0.0)  # sum_{k>i} w_k v_k

@@ -200,6 +200,18 @@ def set_render_kernels(name: str) -> str:
     return previous
 
 
+def launch_compositing(loop_kernel, n_rays: int, inputs: list, device: torch.device, *, tiled: bool) -> None:
+    """Launch a compositing kernel (rendering or the fused render loss): the
+    one-thread-per-ray ``loop_kernel`` or, with ``tiled``, its twin of the same
+    name plus ``_tiled`` in kernels/tiled_rendering.py (same arguments)."""
+    if tiled:
+        from ..kernels import tiled_rendering
+
+        launch(getattr(tiled_rendering, f"{loop_kernel.key}_tiled"), n_rays, inputs, device, tiled_rays=True)
+    else:
+        launch(loop_kernel, n_rays, inputs, device, per_ray=True)
+
+
 def launch(
     kernel, dim, inputs: list, device: torch.device, *, per_ray: bool = False, tiled_rays: bool = False
 ) -> None:

@@ -178,9 +178,8 @@ def ray_box_intersect(
     t_far = torch.empty_like(t_near)
     hit = torch.empty(n_rays, dtype=torch.bool, device=device)
     inputs = [warp_ctype(rays_o, wp.vec3), warp_ctype(rays_d, wp.vec3), t_min]
-    launch(
-        k.ray_box_kernel, n_rays, [*inputs, warp_ctype(t_near), warp_ctype(t_far), warp_ctype(hit)], device, per_ray=True
-    )
+    outputs = [warp_ctype(t_near), warp_ctype(t_far), warp_ctype(hit)]
+    launch(k.ray_box_kernel, n_rays, [*inputs, *outputs], device, per_ray=True)
     if check_values:
         _check_rays_values(rays_o, rays_d, t_near, t_far)
     return t_near, t_far, hit

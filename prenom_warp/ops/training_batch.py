@@ -16,7 +16,7 @@ from typing import NamedTuple, Optional
 import torch
 
 from ..errors import InputValueError
-from ._common import check_tensor, launch, render_kernels, warp, warp_ctype
+from ._common import check_tensor, launch, launch_compositing, render_kernels, warp, warp_ctype
 from .density_grid import check_grid
 from .sampling import _check_count, _check_float, _check_seed
 
@@ -59,16 +59,6 @@ def _kernels():
     from ..kernels import training_batch
 
     return training_batch
-
-
-def _launch_render_loss(name: str, tiled: bool, n_rays: int, args: list, device: torch.device) -> None:
-    """Launch ``render_loss_<name>``: one thread per ray, or one block per ray (tiled)."""
-    if tiled:
-        from ..kernels import tiled_rendering
-
-        launch(getattr(tiled_rendering, f"render_loss_{name}_tiled"), n_rays, args, device, tiled_rays=True)
-    else:
-        launch(getattr(_kernels(), f"render_loss_{name}"), n_rays, args, device, per_ray=True)
 
 
 def _check_pool(pool_uv, pool_rgb, pool_depth, pool_is_object, view_offsets, view_counts, ray_linear, ray_origin):
@@ -286,7 +276,7 @@ class _RenderLoss(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit, l_d, l_s):
-        _kernels()  # initialises Warp for the views below
+        k = _kernels()
         n_rays, n_samples = sigma.shape
         f32, device = torch.float32, sigma.device
         colour = torch.empty((n_rays, 3), dtype=f32, device=device)
@@ -299,7 +289,7 @@ class _RenderLoss(torch.autograd.Function):
         outputs = (colour, depth, opacity, weights, transmittance_after)
         args = [*_views(inputs, _INPUT_IS_VEC3), l_d, l_s, *_views(outputs, (True, False, False, False, False))]
         ctx.tiled = render_kernels() == "tiled"
-        _launch_render_loss("forward", ctx.tiled, n_rays, [*args, warp_ctype(ray_losses)], device)
+        launch_compositing(k.render_loss_forward, n_rays, [*args, warp_ctype(ray_losses)], device, tiled=ctx.tiled)
         ctx.save_for_backward(*inputs, *outputs)
         ctx.lambdas = (l_d, l_s)
         # One reduction of the per-ray terms (a fixed order: reproducible).
@@ -307,7 +297,7 @@ class _RenderLoss(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_losses):
-        _kernels()
+        k = _kernels()
         saved = ctx.saved_tensors
         inputs, outputs = saved[:10], saved[10:]
         sigma, rgb = inputs[2], inputs[3]
@@ -321,5 +311,5 @@ class _RenderLoss(torch.autograd.Function):
             *_views(outputs, (True, False, False, False, False)),
             *_views((grad_losses.contiguous(), grad_sigma, grad_rgb), (False, False, True)),
         ]
-        _launch_render_loss("backward", ctx.tiled, sigma.shape[0], args, sigma.device)
+        launch_compositing(k.render_loss_backward, sigma.shape[0], args, sigma.device, tiled=ctx.tiled)
         return None, None, grad_sigma, grad_rgb, None, None, None, None, None, None, None, None

@@ -11,7 +11,7 @@ from typing import Optional
 
 import torch
 
-from ._common import check_tensor, launch, render_kernels, warp, warp_ctype
+from ._common import check_tensor, launch_compositing, render_kernels, warp, warp_ctype
 
 __all__ = ["render_rays"]
 
@@ -56,7 +56,9 @@ def render_rays(
     needs_grad = torch.is_grad_enabled() and (sigma.requires_grad or rgb.requires_grad or background.requires_grad)
     if needs_grad:
         return _RenderRays.apply(t, delta, sigma, rgb, background)
-    colour, depth, opacity, weights, _ = _forward(t, delta, sigma, rgb, background, store_transmittance=False)
+    colour, depth, opacity, weights, _ = _forward(
+        t, delta, sigma, rgb, background, store_transmittance=False, tiled=render_kernels() == "tiled"
+    )
     return colour, depth, opacity, weights
 
 
@@ -86,17 +88,7 @@ def _kernels():
     return volume_rendering
 
 
-def _launch_render(name: str, n_rays: int, inputs: list, device: torch.device) -> None:
-    """Launch ``render_rays_<name>`` from the kernels chosen by set_render_kernels."""
-    if render_kernels() == "tiled":
-        from ..kernels import tiled_rendering
-
-        launch(getattr(tiled_rendering, f"render_rays_{name}_tiled"), n_rays, inputs, device, tiled_rays=True)
-    else:
-        launch(getattr(_kernels(), f"render_rays_{name}"), n_rays, inputs, device, per_ray=True)
-
-
-def _forward(t, delta, sigma, rgb, background, *, store_transmittance: bool):
+def _forward(t, delta, sigma, rgb, background, *, store_transmittance: bool, tiled: bool):
     """Launch the forward kernel; returns the four outputs and T_{i+1}
     (n_rays, n_samples), or an empty placeholder when not stored."""
     wp = _warp()
@@ -124,7 +116,7 @@ def _forward(t, delta, sigma, rgb, background, *, store_transmittance: bool):
         warp_ctype(weights),
         warp_ctype(transmittance_after),
     ]
-    _launch_render("forward", n_rays, inputs, sigma.device)
+    launch_compositing(_kernels().render_rays_forward, n_rays, inputs, sigma.device, tiled=tiled)
     return colour, depth, opacity, weights, transmittance_after
 
 
@@ -150,8 +142,10 @@ class _RenderRays(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, t, delta, sigma, rgb, background):
+        # The backward uses the same kernel family as the forward.
+        ctx.tiled = render_kernels() == "tiled"
         colour, depth, opacity, weights, transmittance_after = _forward(
-            t, delta, sigma, rgb, background, store_transmittance=True
+            t, delta, sigma, rgb, background, store_transmittance=True, tiled=ctx.tiled
         )
         ctx.save_for_backward(t, delta, rgb, background, weights, transmittance_after, opacity)
         ctx.set_materialize_grads(False)  # unused outputs arrive as None
@@ -159,11 +153,11 @@ class _RenderRays(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_colour, grad_depth, grad_opacity, grad_weights):
-        grads = _backward(ctx.saved_tensors, (grad_colour, grad_depth, grad_opacity, grad_weights))
+        grads = _backward(ctx.saved_tensors, (grad_colour, grad_depth, grad_opacity, grad_weights), tiled=ctx.tiled)
         return (None, None) + tuple(g if need else None for g, need in zip(grads, ctx.needs_input_grad[2:]))
 
 
-def _backward(saved, cotangents):
+def _backward(saved, cotangents, *, tiled: bool):
     """Launch the backward kernel; returns the gradients of sigma
     (n_rays, n_samples), rgb (n_rays, n_samples, 3) and background (n_rays, 3)."""
     wp = _warp()
@@ -200,5 +194,5 @@ def _backward(saved, cotangents):
         warp_ctype(grad_rgb, dtype=wp.vec3),
         warp_ctype(grad_background, dtype=wp.vec3),
     ]
-    _launch_render("backward", n_rays, inputs, weights.device)
+    launch_compositing(_kernels().render_rays_backward, n_rays, inputs, weights.device, tiled=tiled)
     return grad_sigma, grad_rgb, grad_background
