@@ -71,6 +71,8 @@ def main(argv=None) -> int:
     parser.add_argument("--warm-up", choices=("on", "off", "both"), default="off")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--cprofile", type=int, default=0, metavar="N", help="print the N top functions of one more run")
+    parser.add_argument("--sort", choices=("tottime", "cumulative"), default="tottime",
+                        help="order of the --cprofile listing (own time, or time including callees)")
     parser.add_argument("--out", default=None, help="JSON file to write")
     parser.add_argument("--checkpoints", choices=("none", "background", "foreground"), default="none",
                         help="checkpoint every --checkpoint-every frames, written in the background (the mapper's way) or not")
@@ -96,7 +98,7 @@ def main(argv=None) -> int:
     if args.cprofile:
         profile = cProfile.Profile()
         profile.runcall(run_once, frames, config, args.one == "on", args.checkpoints)
-        pstats.Stats(profile, stream=sys.stderr).sort_stats("tottime").print_stats(args.cprofile)
+        pstats.Stats(profile, stream=sys.stderr).sort_stats(args.sort).print_stats(args.cprofile)
     return 0
 
 
@@ -110,7 +112,7 @@ def _parent(args) -> int:
     runs = []
     for repeat in range(args.repeats):
         for warm in settings:
-            extra = ["--cprofile", str(args.cprofile)] if args.cprofile and repeat == args.repeats - 1 else []
+            extra = ["--cprofile", str(args.cprofile), "--sort", args.sort] if args.cprofile and repeat == args.repeats - 1 else []
             out = subprocess.run([*child, *extra, "--one", "on" if warm else "off"],
                                  check=True, stdout=subprocess.PIPE, text=True).stdout  # fmt: skip
             runs.append(json.loads(out.strip().splitlines()[-1]))

@@ -189,6 +189,61 @@ def test_cloud_tests_accept_a_new_side_and_reject_a_touching_twin():
     assert not twin.passed and twin.ranksum_p < cfg.ranksum_alpha / 10
 
 
+def test_track_cloud_test_reuses_samples_and_equals_cloud_tests():
+    """Track.cloud_test (the merged cloud from the fusion, the track's sample
+    kept from the last passed test) gives cloud_tests' very numbers, for
+    tested-then-added observations, for a tested-but-not-added one, and for
+    observations added without a test."""
+    size = np.array([0.12, 0.1, 0.1])
+    T_a, T_b = _yaw_pose(0.0, [0.0, 0.0, 0.05]), _yaw_pose(0.0, [0.125, 0.0, 0.05])
+    cfg = assoc.AssociationConfig()
+    poses = _orbit([0, 0, 0.05], 0.8, np.arange(0, 360, 30))
+    track = assoc.Track(1, _observe_box(0, T_a, size, poses[0]), cfg.voxel_size)
+    reused = 0
+    for step in range(1, 12):
+        observation = _observe_box(step, T_a, size, poses[step], seed=step)
+        if step in (3, 7):  # a twin tested in between, never added
+            twin = _observe_box(step, T_b, size, poses[step], seed=50 + step)
+            expected = assoc.cloud_tests(track.points(), track.centroid_history, twin.points, cfg)
+            assert track.cloud_test(twin, cfg) == expected
+        reused += track._test_sample[0] is track.points()
+        if step % 4 != 1:  # steps 1, 5, 9 are added untested
+            expected = assoc.cloud_tests(track.points(), track.centroid_history, observation.points, cfg)
+            assert track.cloud_test(observation, cfg) == expected
+        track.add(observation)
+    assert reused >= 4  # the sample was taken over after consecutive tested adds
+
+
+def test_point_fusion_is_voxel_downsample_of_everything_added():
+    """Incremental fusion = voxel_downsample of all added points in order
+    (first point per voxel, order of first occurrence), dtype kept; merged_with
+    previews without adding; restored chunks fuse the same way."""
+    from prenom_warp.datasets.fusion import PointFusion
+
+    rng = np.random.default_rng(5)
+    base = rng.random((400, 3)) * 0.05
+    clouds = [np.concatenate([base[rng.permutation(400)[:150]], rng.random((200, 3)) * 0.05 + 0.01 * k]) for k in range(6)]
+    clouds.insert(2, np.zeros((0, 3)))  # an empty cloud changes nothing
+    for dtype in (np.float64, np.float32):
+        fusion = PointFusion(0.004)
+        added = []
+        for cloud in clouds:
+            cloud = cloud.astype(dtype)
+            before = fusion.points().copy()
+            preview = fusion.merged_with(cloud)
+            np.testing.assert_array_equal(fusion.points(), before)  # a preview adds nothing
+            fusion.add(cloud if len(added) % 2 else cloud.copy())  # the previewed array, or an equal other one
+            added.append(cloud)
+            expected = voxel_downsample(np.concatenate(added), 0.004)
+            np.testing.assert_array_equal(fusion.points(), expected)
+            np.testing.assert_array_equal(preview, expected)
+            assert fusion.points().dtype == expected.dtype
+    restored = PointFusion(0.004)
+    restored._chunks = [voxel_downsample(c, 0.004) for c in clouds[:4]]  # a checkpoint of the earlier, chunked fusion
+    restored.add(clouds[4])
+    np.testing.assert_array_equal(restored.points(), voxel_downsample(np.concatenate(clouds[:5]), 0.004))
+
+
 def test_centroid_ttest_is_scipys_predictive_form_above_the_floor():
     from scipy import stats
 

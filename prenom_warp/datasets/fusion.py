@@ -117,28 +117,73 @@ def remove_isolated(points: np.ndarray, radius: float, min_neighbors: int) -> np
 
 
 class PointFusion:
-    """Accumulates an object's points over frames, voxel-downsampled as it goes.
+    """Accumulates an object's points over frames, one point per voxel.
 
-    Re-downsampling every ``compact_every`` additions keeps memory at about
-    one point per voxel of surface instead of one per pixel per frame.
+    The fused cloud is what ``voxel_downsample`` of all points added so far,
+    in order, returns (the first point of each voxel, in the order of first
+    occurrence), kept up to date incrementally: the sorted voxel keys of the
+    fused cloud are kept, and an added cloud only contributes the first point
+    of each voxel not yet occupied. An addition costs a sort of the new points
+    and a merge, instead of re-sorting everything seen so far (association
+    asks for the fused cloud after every observation; issue 10).
+
+    ``compact_every`` is kept for checkpoints written before the incremental
+    fusion (``_chunks`` then held up to that many separately downsampled
+    chunks); the cloud is now always one chunk once read.
     """
 
     def __init__(self, voxel_size: float = 0.002, compact_every: int = 16):
         self.voxel_size = voxel_size
         self.compact_every = compact_every
         self._chunks: list[np.ndarray] = []
+        self._keys: Optional[np.ndarray] = None  # sorted voxel keys of _chunks[0], when fused
+        self._preview: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]] = None  # (points, fused, keys)
+
+    def _fused(self) -> tuple[np.ndarray, np.ndarray]:
+        """The fused cloud and its sorted voxel keys (fusing restored chunks first)."""
+        if self._keys is None or len(self._chunks) != 1:
+            points = voxel_downsample(np.concatenate(self._chunks), self.voxel_size) if self._chunks else np.zeros((0, 3))
+            self._chunks = [points] if len(points) else []
+            self._keys = np.sort(_voxel_keys(points, self.voxel_size)) if len(points) else np.zeros(0, dtype=np.int64)
+        return (self._chunks[0] if self._chunks else np.zeros((0, 3))), self._keys
+
+    def merged_with(self, points: np.ndarray) -> np.ndarray:
+        """(n, 3) the fused cloud as it would be after ``add(points)``, without adding them.
+
+        Equal to ``voxel_downsample(np.concatenate([self.points(), points]))``.
+        The result is remembered: adding the very same ``points`` array next
+        (the same object, unmodified) takes it over instead of computing it again.
+        """
+        fused, keys = self._fused()
+        if len(points) == 0:
+            return fused
+        new_keys = _voxel_keys(points, self.voxel_size)
+        unique_keys, first = np.unique(new_keys, return_index=True)
+        fresh = np.ones(len(unique_keys), dtype=bool)
+        if len(keys):
+            at = np.minimum(np.searchsorted(keys, unique_keys), len(keys) - 1)
+            fresh = keys[at] != unique_keys
+        order = np.sort(first[fresh])  # the new voxels' first points, in the order they came
+        if not len(order):
+            merged = fused
+        else:  # (no concatenation with an empty float64 cloud: the dtype stays the points')
+            merged = np.concatenate([fused, points[order]]) if len(fused) else points[order]
+        merged_keys = np.insert(keys, np.searchsorted(keys, unique_keys[fresh]), unique_keys[fresh])
+        self._preview = (points, merged, merged_keys)
+        return merged
 
     def add(self, points: np.ndarray) -> None:
-        if len(points):
-            self._chunks.append(voxel_downsample(points, self.voxel_size))
-        if len(self._chunks) >= self.compact_every:
-            self._chunks = [self.points()]
+        if len(points) == 0:
+            return
+        if self._preview is None or self._preview[0] is not points:
+            self.merged_with(points)
+        _, merged, merged_keys = self._preview
+        self._preview = None
+        self._chunks, self._keys = [merged], merged_keys
 
     def points(self) -> np.ndarray:
-        """(n_points, 3) fused points, one per voxel."""
-        if not self._chunks:
-            return np.zeros((0, 3))
-        return voxel_downsample(np.concatenate(self._chunks), self.voxel_size)
+        """(n_points, 3) fused points, one per voxel (the fusion's own array: do not modify it)."""
+        return self._fused()[0]
 
 
 def robust_bounds(points: np.ndarray, tail: float = 0.001) -> tuple[np.ndarray, np.ndarray]:

@@ -361,10 +361,23 @@ def cloud_tests(
             observation.
         new_points: (m, 3) the detection's cloud.
     """
+    merged = voxel_downsample(np.concatenate([track_points, new_points]), config.voxel_size)
+    return _cloud_tests(track_points, centroid_history, merged, config)[0]
+
+
+def _cloud_tests(
+    track_points: np.ndarray,
+    centroid_history: np.ndarray,
+    merged: np.ndarray,
+    config: AssociationConfig,
+    track_sample: Optional[np.ndarray] = None,
+) -> tuple[CloudTest, np.ndarray]:
+    """cloud_tests given the merged cloud (the track's fused cloud with the new
+    points) and, if known, the track cloud's farthest-point sample; returns
+    the test and the merged cloud's sample (the track's sample once merged)."""
     from scipy import stats
 
-    merged = voxel_downsample(np.concatenate([track_points, new_points]), config.voxel_size)
-    a = farthest_point_sample(track_points, config.n_test_points)
+    a = farthest_point_sample(track_points, config.n_test_points) if track_sample is None else track_sample
     b = farthest_point_sample(merged, config.n_test_points)
     ranksum_p = float(stats.ranksums(a, b, axis=0).pvalue.min())  # per axis, in one call
     ttest_p = None
@@ -373,7 +386,7 @@ def cloud_tests(
         floor = np.maximum(config.centroid_std_floor, config.centroid_std_fraction * extent)
         ttest_p = centroid_ttest(centroid_history, merged.mean(axis=0), floor)
     passed = ranksum_p >= config.ranksum_alpha and (ttest_p is None or ttest_p >= config.ttest_alpha)
-    return CloudTest(ranksum_p, ttest_p, passed)
+    return CloudTest(ranksum_p, ttest_p, passed), b
 
 
 # --------------------------------------------------------------------------- tracks
@@ -433,6 +446,7 @@ class Track:
         self.sightings: list[Sighting] = []
         self._fusion = PointFusion(voxel_size)
         self._points: Optional[np.ndarray] = None
+        self.clear_test_samples()
         self._centroids: list[np.ndarray] = []
         self.box: Optional[tuple[np.ndarray, np.ndarray]] = None
         self.last_step = -1
@@ -451,7 +465,34 @@ class Track:
     def _add_points(self, points: np.ndarray) -> None:
         self._fusion.add(points)
         self._points = None
-        self._centroids.append(self.points().mean(axis=0))
+        fused = self.points()
+        # The last cloud test's merged cloud is the fused cloud when its points
+        # were the ones added (PointFusion took the merge over): its sample is
+        # the next test's track sample.
+        self._test_sample = self._merged_sample if self._merged_sample[0] is fused else (None, None)
+        self._merged_sample = (None, None)
+        self._centroids.append(fused.mean(axis=0))
+
+    def clear_test_samples(self) -> None:
+        """Forget the farthest-point samples kept between cloud tests (they are
+        recomputed when needed; a restored track starts without them)."""
+        # (cloud, its farthest-point sample): of the current fused cloud, and of
+        # the cloud that the last tested observation would make.
+        self._test_sample: tuple = (None, None)
+        self._merged_sample: tuple = (None, None)
+
+    def cloud_test(self, observation: "Observation", config: AssociationConfig) -> CloudTest:
+        """cloud_tests of merging ``observation`` into this track (its points
+        against the track's fused cloud), reusing what earlier tests computed:
+        the merged cloud comes from the fusion, which keeps it for the add that
+        follows a passed test, and the track's farthest-point sample is the
+        last passed test's merged sample. Same result as cloud_tests."""
+        points = self.points()
+        merged = self._fusion.merged_with(observation.points)
+        sample = self._test_sample[1] if self._test_sample[0] is points else None
+        test, merged_sample = _cloud_tests(points, self.centroid_history, merged, config, sample)
+        self._merged_sample = (merged, merged_sample)
+        return test
 
     def absorb(self, other: "Track") -> None:
         """Take over another track's cloud and sightings (merge_overlapping)."""
@@ -582,7 +623,7 @@ class Associator:
     def _test(self, track: Track, observation: Observation) -> CloudTest:
         if track.n_observations < self.config.min_history:
             return CloudTest(None, None, True)
-        return cloud_tests(track.points(), track.centroid_history, observation.points, self.config)
+        return track.cloud_test(observation, self.config)
 
     def _by_id(self, observation: Observation) -> tuple[Observation, Track, str]:
         key = (observation.detection.instance_id, observation.label)

@@ -234,6 +234,7 @@ def _restore_track(doc: dict, arrays: dict) -> Track:
     track._fusion = PointFusion(float(doc["voxel_size"]), int(doc["compact_every"]))
     track._fusion._chunks = [_array(arrays, f"{key}.chunk{k}") for k in range(int(doc["n_chunks"]))]
     track._points = None
+    track.clear_test_samples()
     track._centroids = list(_array(arrays, f"{key}.centroids"))
     track.box = (_array(arrays, f"{key}.box_T"), _array(arrays, f"{key}.box_size")) if doc["has_box"] else None
     track.last_step, track.last_box = int(doc["last_step"]), tuple(doc["last_box"])
