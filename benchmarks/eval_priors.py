@@ -51,7 +51,9 @@ from prenom_warp.trainer import ObjectTrainer  # noqa: E402
 
 CLAIM = 0.20  # mean relative CD reduction the prior must reach (issue 5)
 # What the runs did before these options existed.
-_BEFORE_SESSION_6 = {"random_sampling": "cdf", "prior_sampling": "cdf", "close_box_faces": False}
+# Arguments that older runs lack, as those runs had them (before session 6: the CDF for
+# both and open meshes; before session 10: no uniform share in the prior's CDF).
+_BEFORE_SESSION_6 = {"random_sampling": "cdf", "prior_sampling": "cdf", "close_box_faces": False, "cdf_uniform_mix": 0.0}
 
 
 def _run_config(prior, category: str, preset: str) -> PriorRunConfig:
@@ -62,6 +64,11 @@ def _run_config(prior, category: str, preset: str) -> PriorRunConfig:
         trained = PriorRunConfig.from_dict(run)
         config = dataclasses.replace(config, n_instances=trained.n_instances, shapes=trained.shapes, split_seed=trained.split_seed)
     return config
+
+
+def _mix_note(args) -> str:
+    mix = getattr(args, "cdf_uniform_mix", 0.0)
+    return f" (uniform mix {mix:g})" if getattr(args, "prior_sampling", "cdf") == "cdf" and mix else ""
 
 
 def _score(field, prepared, args) -> dict:
@@ -84,6 +91,8 @@ def _reconstruct(prior, prepared, init: str, trainer_config, device, args) -> li
         field, grid = prior.make_field(device), prior.density_grid_tensor(device)
         if args.prior_sampling == "uniform":  # the meta-learned initialisation alone (paper Table IV, ML without PS)
             trainer_config, grid = dataclasses.replace(trainer_config, sampling="uniform"), None
+        else:  # the prior's CDF, mixed with uniform sampling by --cdf-uniform-mix (0: the paper's)
+            trainer_config = dataclasses.replace(trainer_config, cdf_uniform_mix=getattr(args, "cdf_uniform_mix", 0.0))
     else:
         field, grid = ObjectField(prior.architecture, device=device, seed=trainer_config.seed), None
         if args.random_sampling == "uniform":  # as the mapper treats an object without a prior
@@ -138,7 +147,8 @@ def _markdown(results: list, summary: dict, env: dict, args) -> str:
         "",
         f"Device: {env['device_name']}; commit {env['commit']}; preset `{args.preset}`;"
         f" {args.n_test_tasks or 'all'} test tasks per category; mesh resolution {args.mesh_resolution};"
-        f" prior with {getattr(args, 'prior_sampling', 'cdf')} sampling, random initialisation with"
+        f" prior with {getattr(args, 'prior_sampling', 'cdf')} sampling"
+        f"{_mix_note(args)}, random initialisation with"
         f" {getattr(args, 'random_sampling', 'cdf')} sampling; meshes"
         f" {'closed' if getattr(args, 'close_box_faces', False) else 'open'} at the box's faces.",
         "CD: Chamfer distance (mm, lower is better); CR: completion ratio < 0.4 cm / < 1 cm (higher is better);"
@@ -199,7 +209,7 @@ def merge(folders: list, out: str) -> int:
     args.out, args.merged_from = out, [str(f) for f in folders]
     for other in runs[1:]:
         for key in ("preset", "budgets", "n_test_tasks", "mesh_resolution", "n_samples", "seed", "n_rays", "random_sampling",
-                    "prior_sampling", "close_box_faces"):
+                    "prior_sampling", "cdf_uniform_mix", "close_box_faces"):
             # Runs from before session 6 lack the newer keys: they sampled with the CDF and meshed open.
             a, b = (run["arguments"].get(key, _BEFORE_SESSION_6.get(key)) for run in (first, other))
             if a != b:
@@ -230,6 +240,9 @@ def main(argv=None) -> int:
     parser.add_argument("--prior-sampling", choices=["cdf", "uniform"], default="cdf",
                         help="ray sampling of the prior's run: cdf from the prior's grid (PRENOM) or uniform (its"
                              " initialisation alone)")
+    parser.add_argument("--cdf-uniform-mix", type=float, default=0.0,
+                        help="with --prior-sampling cdf: the share of each ray's samples spread uniformly"
+                             " (TrainerConfig.cdf_uniform_mix; default 0, the paper's pure prior CDF)")
     parser.add_argument("--open-box-faces", dest="close_box_faces", action="store_false",
                         help="mesh without closing the object at its box's faces (the evaluations before session 6);"
                              " by default the mesh is closed there: the task's box is tight, so the object touches it"

@@ -181,6 +181,8 @@ def cdf_ray(
     inv_n: float,
     seed: wp.uint32,
     eps: float,
+    mix: float,
+    keep: float,
     t: wp.array2d(dtype=float),
     delta: wp.array2d(dtype=float),
 ):
@@ -192,6 +194,12 @@ def cdf_ray(
     the first bin with a positive weight whose cumulative sum reaches it, and is
     placed linearly inside that bin. Escaped rays (total < eps, or total = 0)
     take the stratified samples instead.
+
+    ``mix`` > 0 (with ``keep`` = 1 - mix, rounded on the host) spreads that
+    fraction of the ray's weight evenly over the bins: bin i weighs
+    ``keep w_i + (mix total) / n_coarse``, a defensive mixture of the prior
+    CDF with uniform sampling that keeps some samples everywhere in the box.
+    mix = 0 is the paper's pure prior CDF (the weights are then unchanged).
     """
     d_norm = ray_norm(d)
     bin_t = (tf - tn) * inv_n_coarse
@@ -210,8 +218,10 @@ def cdf_ray(
 
     n = t.shape[1]
     base = wp.uint32(r) * wp.uint32(n)
+    floor_w = (mix * total) * inv_n_coarse
     i = int(0)
     w, trans_next = coarse_bin_weight(grid, o, d, tn, bin_t, bin_len, 0, 1.0)
+    w = keep * w + floor_w
     cum_lo = float(0.0)
     cum_hi = w
     for k in range(n):
@@ -220,6 +230,7 @@ def cdf_ray(
         while i < n_coarse - 1 and (target > cum_hi or w <= 0.0):
             i += 1
             w, trans_next = coarse_bin_weight(grid, o, d, tn, bin_t, bin_len, i, trans_next)
+            w = keep * w + floor_w
             cum_lo = cum_hi
             cum_hi = cum_hi + w
         frac = float(0.0)
@@ -243,6 +254,8 @@ def cdf_kernel(
     inv_n: float,
     seed: wp.uint32,
     eps: float,
+    mix: float,
+    keep: float,
     t: wp.array2d(dtype=float),
     delta: wp.array2d(dtype=float),
 ):
@@ -251,4 +264,4 @@ def cdf_kernel(
     if not hit[r]:
         zero_ray(r, t, delta)
         return
-    cdf_ray(r, rays_o[r], rays_d[r], t_near[r], t_far[r], grid, n_coarse, inv_n_coarse, inv_n, seed, eps, t, delta)
+    cdf_ray(r, rays_o[r], rays_d[r], t_near[r], t_far[r], grid, n_coarse, inv_n_coarse, inv_n, seed, eps, mix, keep, t, delta)

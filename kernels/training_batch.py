@@ -73,6 +73,8 @@ def training_rays_kernel(
     seed: wp.uint32,
     step: wp.array(dtype=wp.int64),
     eps: float,
+    mix: float,
+    keep: float,
     t: wp.array2d(dtype=float),
     delta: wp.array2d(dtype=float),
     points: wp.array2d(dtype=wp.vec3),
@@ -110,7 +112,7 @@ def training_rays_kernel(
     if not crosses:
         zero_ray(r, t, delta)
     elif use_grid != 0:
-        cdf_ray(r, o, d, tn, tf, grid, n_coarse, inv_n_coarse, inv_n, sample_seed, eps, t, delta)
+        cdf_ray(r, o, d, tn, tf, grid, n_coarse, inv_n_coarse, inv_n, sample_seed, eps, mix, keep, t, delta)
     else:
         stratified_ray(r, tn, tf, ray_norm(d), inv_n, sample_seed, t, delta)
     # Samples on the box faces may round a hair outside [0, 1]^3; misses

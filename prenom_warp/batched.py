@@ -48,7 +48,7 @@ __all__ = [
 # the batched tensors or the Adam hyper-parameters of the stacked optimizer.
 # The seed (and the lambdas, applied per object) may differ.
 _SHARED_CONFIG = (
-    "n_rays", "n_samples", "n_coarse", "sampling", "grid_resolution", "grid_refresh_every", "cdf_eps",
+    "n_rays", "n_samples", "n_coarse", "sampling", "grid_resolution", "grid_refresh_every", "cdf_eps", "cdf_uniform_mix",
     "adam_betas", "adam_eps", "cuda_graph",
 )  # fmt: skip
 

@@ -142,6 +142,11 @@ class TrainerConfig:
         grid_refresh_every: m, iterations between refreshes of the sampling
             grid from the network's own density (paper: 50); 0 never refreshes.
         cdf_eps: escape threshold epsilon of CDF sampling (paper: 1e-4).
+        cdf_uniform_mix: fraction in [0, 1) of each CDF ray's sampling weight
+            spread evenly over the ray's box interval (a mixture of the prior
+            CDF with uniform sampling, so that some samples still reach where
+            the grid says nothing is; ops.cdf_samples' ``uniform_mix``). 0:
+            the paper's pure prior CDF (default).
         seed: seed of ray, background and sample draws.
         adam_betas, adam_eps: Adam's (authors' code: (0.9, 0.99), 1e-15).
         learning_rate, lambda_depth, lambda_density: None takes the value of
@@ -160,6 +165,7 @@ class TrainerConfig:
     grid_resolution: int = 64
     grid_refresh_every: int = 50
     cdf_eps: float = 1e-4
+    cdf_uniform_mix: float = 0.0
     seed: int = 0
     adam_betas: tuple = (0.9, 0.99)
     adam_eps: float = 1e-15
@@ -185,6 +191,9 @@ class TrainerConfig:
         object.__setattr__(self, "adam_betas", (float(betas[0]), float(betas[1])))
         if not 0.0 < float(self.adam_eps) < 1.0 or not 0.0 <= float(self.cdf_eps) < 1.0:
             raise InputValueError("adam_eps must be in (0, 1) and cdf_eps in [0, 1)")
+        mix = self.cdf_uniform_mix
+        if isinstance(mix, bool) or not isinstance(mix, (int, float)) or not 0.0 <= float(mix) < 1.0:
+            raise InputValueError(f"cdf_uniform_mix: expected a fraction in [0, 1), got {mix!r}")
         for name in ("learning_rate", "lambda_depth", "lambda_density"):
             value = getattr(self, name)
             if value is not None and (not np.isfinite(value) or value < 0 or (name == "learning_rate" and value == 0)):
@@ -425,6 +434,7 @@ class ObjectTrainer:
             pool.uv, pool.rgb, pool.depth, pool.is_object, pool.offsets, pool.counts,
             self._ray_linear, self._ray_origin, self.density_grid if cfg.sampling == "cdf" else None,
             self._step_counter, cfg.n_rays, cfg.n_samples, cfg.n_coarse, cfg.seed, cfg.cdf_eps, check_values=False,
+            uniform_mix=float(cfg.cdf_uniform_mix),
         )  # fmt: skip
 
     def _eager_step(self) -> torch.Tensor:

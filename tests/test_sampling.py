@@ -199,6 +199,51 @@ def test_cdf_concentrates_samples_on_a_dense_blob(device):
     _check_samples(t, delta, d, t_near, t_far, hit)
 
 
+@pytest.mark.parametrize("mix", [0.25, 0.5, 0.9])
+def test_cdf_uniform_mix_matches_twin_and_spreads_a_share_of_the_samples(device, mix):
+    """uniform_mix: the kernel agrees with the twin (the tolerance of
+    test_cdf_matches_twin), mix = 0 is the plain CDF bit for bit, and on the
+    opaque blob about ``mix`` of the samples (in proportion to the chord
+    outside the blob ball) leave it, against ~1% without the mixture."""
+    o, d = _hitting_rays(300, device)
+    t_near, t_far, hit = ops.ray_box_intersect(o, d)
+    grid = (torch.rand(12, 12, 12, generator=torch.Generator().manual_seed(2)) * 4 - 0.5).to(device)
+    got = ops.cdf_samples(o, d, t_near, t_far, hit, grid, 32, 24, seed=11, uniform_mix=mix)
+    want = ref.cdf_samples(o, d, t_near, t_far, hit, grid, 32, 24, seed=11, uniform_mix=mix)
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, rtol=0, atol=2e-5)
+    _check_samples(*got, d, t_near, t_far, hit)
+    plain = ops.cdf_samples(o, d, t_near, t_far, hit, grid, 32, 24, seed=11)
+    zero = ops.cdf_samples(o, d, t_near, t_far, hit, grid, 32, 24, seed=11, uniform_mix=0.0)
+    assert torch.equal(plain[0], zero[0]) and torch.equal(plain[1], zero[1])
+    assert not torch.equal(got[0], plain[0])
+
+    centre, radius = (0.5, 0.45, 0.55), 0.05
+    blob = _blob_grid(48, centre, radius, peak=400.0, device=device)
+    g = torch.Generator().manual_seed(7)
+    d = torch.randn(200, 3, generator=g)
+    d = (d / d.norm(dim=1, keepdim=True)).to(device)
+    o = (torch.tensor(centre, device=device) - 2.0 * d).contiguous()
+    t_near, t_far, hit = ops.ray_box_intersect(o, d)
+    t, _ = ops.cdf_samples(o, d, t_near, t_far, hit, blob, 32, 32, seed=1, uniform_mix=mix)
+    x = o[:, None, :] + t[..., None] * d[:, None, :]
+    outside = float(((x - torch.tensor(centre, device=device)).norm(dim=-1) >= 3.5 * radius).float().mean())
+    # Stratified samples leave the 3.5-sigma ball ~75% of the time (chords 1.0 to 1.7
+    # long, the ball's 0.35): the uniform share does so too, the CDF share ~1%.
+    assert 0.6 * mix < outside < 0.85 * mix + 0.03
+
+
+def test_cdf_uniform_mix_must_be_a_fraction_below_one():
+    o, d = _hitting_rays(4, "cpu")
+    t_near, t_far, hit = ops.ray_box_intersect(o, d)
+    grid = torch.ones(4, 4, 4)
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(InputValueError, match="uniform_mix"):
+            ops.cdf_samples(o, d, t_near, t_far, hit, grid, 8, 8, seed=0, uniform_mix=bad)
+    with pytest.raises(InputTypeError, match="uniform_mix"):
+        ops.cdf_samples(o, d, t_near, t_far, hit, grid, 8, 8, seed=0, uniform_mix="0.5")
+
+
 def test_empty_batches(device):
     o = torch.zeros(0, 3, device=device)
     t_near, t_far, hit = ops.ray_box_intersect(o, o)

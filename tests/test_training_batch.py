@@ -59,10 +59,22 @@ def blob_grid(device, resolution=16):
     return (40.0 * torch.exp(-r2 / 0.02)).contiguous()
 
 
-def _sample(module, pool, grid, step_value, device, n_rays=300, n_samples=12, n_coarse=10):
+def _sample(module, pool, grid, step_value, device, n_rays=300, n_samples=12, n_coarse=10, uniform_mix=0.0):
     step = torch.tensor([step_value], dtype=torch.int64, device=device)
     return module.sample_training_rays(**pool, density_grid=grid, step=step, n_rays=n_rays, n_samples=n_samples,
-                                       n_coarse=n_coarse, seed=1234)  # fmt: skip
+                                       n_coarse=n_coarse, seed=1234, uniform_mix=uniform_mix)  # fmt: skip
+
+
+def test_sample_training_rays_with_a_uniform_mix_matches_twin(device):
+    """The fused ray kernel's CDF with uniform_mix (0.5) agrees with the twin
+    as the plain CDF does, and differs from the plain CDF."""
+    pool = make_pool(device)
+    grid = (torch.rand(12, 12, 12, generator=torch.Generator().manual_seed(2)) * 4 - 0.5).to(device)
+    got = _sample(op, pool, grid, 7, device, uniform_mix=0.5)
+    want = _sample(twin, pool, grid, 7, device, uniform_mix=0.5)
+    for name in ("t", "delta", "points"):
+        torch.testing.assert_close(getattr(got, name), getattr(want, name), rtol=0, atol=2e-5, msg=name)
+    assert not torch.equal(got.t, _sample(op, pool, grid, 7, device).t)
 
 
 @pytest.mark.parametrize("use_grid", [False, True], ids=["stratified", "cdf"])

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from ..errors import InputTypeError, InputValueError
@@ -142,6 +143,16 @@ def _check_float(name: str, value, minimum: float | None = None) -> float:
     return float(value)
 
 
+def check_uniform_mix(uniform_mix) -> tuple[float, float]:
+    """``uniform_mix`` checked to lie in [0, 1), as the float32 pair (mix, 1 - mix)
+    that the CDF kernels and their twins use (rounded here, once, so both agree)."""
+    mix = _check_float("uniform_mix", uniform_mix, minimum=0.0)
+    if not mix < 1.0:
+        raise InputValueError(f"uniform_mix: expected a fraction in [0, 1) (1 is stratified sampling), got {mix}")
+    mix32 = np.float32(mix)
+    return float(mix32), float(np.float32(1.0) - mix32)
+
+
 def ray_box_intersect(
     rays_o: torch.Tensor, rays_d: torch.Tensor, t_min: float = 0.0, *, check_values: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -257,6 +268,7 @@ def cdf_samples(
     seed: int,
     eps: float = 1e-4,
     *,
+    uniform_mix: float = 0.0,
     check_values: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The paper's probabilistic ray sampling, steered by a prior density grid.
@@ -279,6 +291,11 @@ def cdf_samples(
             passes over the bins, no per-thread array).
         n_samples: samples per ray (N_r, paper: 32), >= 1.
         seed: any int (used mod 2^32). eps: escape threshold (paper: 1e-4).
+        uniform_mix: fraction in [0, 1) of each ray's weight spread evenly
+            over its bins (bin i weighs ``(1 - mix) rho_term_i + mix sum /
+            n_coarse``): a mixture of the prior CDF with uniform sampling, so
+            that part of the samples still covers the whole box. 0 (default):
+            the paper's pure prior CDF.
         check_values: check the intervals' and the grid's values (one host
             sync); False skips it (as :func:`ray_box_intersect`'s).
 
@@ -297,6 +314,7 @@ def cdf_samples(
     n_samples = _check_count("n_samples", n_samples)
     seed = _check_seed(seed)
     eps = _check_float("eps", eps, minimum=0.0)
+    mix, keep = check_uniform_mix(uniform_mix)
     if check_values:
         _check_interval_values(rays_d, t_near, t_far, hit, density_grid)
     k = _kernels()
@@ -304,7 +322,7 @@ def cdf_samples(
     t, delta = _empty_samples(rays_o.shape[0], n_samples, device)
     rays = [warp_ctype(rays_o, wp.vec3), warp_ctype(rays_d, wp.vec3)]
     interval = [warp_ctype(t_near), warp_ctype(t_far), warp_ctype(hit)]
-    counts = [n_coarse, 1.0 / n_coarse, 1.0 / n_samples, wp.uint32(seed), eps]
+    counts = [n_coarse, 1.0 / n_coarse, 1.0 / n_samples, wp.uint32(seed), eps, mix, keep]
     launch(
         k.cdf_kernel,
         rays_o.shape[0],

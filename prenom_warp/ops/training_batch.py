@@ -18,7 +18,7 @@ import torch
 from ..errors import InputValueError
 from ._common import check_tensor, launch, launch_compositing, render_kernels, warp, warp_ctype
 from .density_grid import check_grid
-from .sampling import _check_count, _check_float, _check_seed
+from .sampling import _check_count, _check_float, _check_seed, check_uniform_mix
 
 __all__ = ["TrainingRays", "sample_training_rays", "render_loss", "LOSS_NAMES"]
 
@@ -123,6 +123,7 @@ def sample_training_rays(
     seed: int,
     eps: float = 1e-4,
     check_values: bool = True,
+    uniform_mix: float = 0.0,
 ) -> TrainingRays:
     """Draw one iteration's training rays and their samples.
 
@@ -151,6 +152,8 @@ def sample_training_rays(
         seed: any int (mod 2^32). eps: CDF escape threshold (paper: 1e-4).
         check_values: check the pool's ranges and finiteness (one host sync);
             a trainer that built the pool itself passes False.
+        uniform_mix: CDF sampling's uniform share, as
+            :func:`~prenom_warp.ops.sampling.cdf_samples`' (0: the paper's).
 
     Returns:
         TrainingRays.
@@ -166,6 +169,7 @@ def sample_training_rays(
     n_coarse = _check_count("n_coarse", n_coarse)
     seed = _check_seed(seed)
     eps = _check_float("eps", eps, minimum=0.0)
+    mix, keep = check_uniform_mix(uniform_mix)
     if check_values:
         _check_pool_values(pool_uv, view_offsets, view_counts, ray_linear, ray_origin, density_grid, n_pixels)
     wp = warp()
@@ -189,7 +193,7 @@ def sample_training_rays(
         c(pool_uv, wp.vec2), c(pool_rgb, wp.vec3), c(pool_depth), c(pool_is_object),
         c(view_offsets), c(view_counts), c(ray_linear, wp.mat33), c(ray_origin, wp.vec3),
         c(grid), int(density_grid is not None), n_coarse, 1.0 / n_coarse, 1.0 / n_samples,
-        wp.uint32(seed), c(step), eps,
+        wp.uint32(seed), c(step), eps, mix, keep,
         c(out.t), c(out.delta), c(out.points, wp.vec3), c(out.hit), c(out.rgb, wp.vec3),
         c(out.depth), c(out.is_object), c(out.background, wp.vec3), c(out.pixel),
     ]  # fmt: skip

@@ -10,6 +10,7 @@ Conventions: docs/design.md, "Depth, rays and samples".
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from ._random import uniform01
@@ -128,6 +129,22 @@ def _coarse_weights(rays_o, rays_d, t_near, bin_t, density_grid, n_coarse):
     return weights, cumulative
 
 
+def _uniform_mix_pair(uniform_mix: float) -> tuple[float, float]:
+    # The ops' float32 rounding of (mix, 1 - mix), without their validation.
+    mix32 = np.float32(uniform_mix)
+    return float(mix32), float(np.float32(1.0) - mix32)
+
+
+def _running_sum(weights: torch.Tensor) -> torch.Tensor:
+    """(n_rays, n_bins) sums over bins 0..b, added in bin order (the kernel's, no scan)."""
+    cumulative = torch.empty_like(weights)
+    total = torch.zeros_like(weights[:, 0])
+    for b in range(weights.shape[1]):
+        total = total + weights[:, b]
+        cumulative[:, b] = total
+    return cumulative
+
+
 def _invert_cdf(target: torch.Tensor, weights: torch.Tensor, cumulative: torch.Tensor) -> torch.Tensor:
     """(n_rays, n_samples) continuous bin coordinate (bin index + fraction) of each target.
 
@@ -158,6 +175,7 @@ def cdf_samples(
     seed: int,
     eps: float = 1e-4,
     *,
+    uniform_mix: float = 0.0,
     check_values: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The paper's probabilistic ray sampling from a prior density grid
@@ -169,7 +187,9 @@ def cdf_samples(
     n_samples sorted samples by inverse transform of the discrete CDF with
     stratified u_k = (k + uniform01(seed, r n_samples + k)) / n_samples,
     uniform inside the chosen bin. Escaped rays (sum rho_term < eps, or = 0)
-    get stratified_samples' exact result.
+    get stratified_samples' exact result. ``uniform_mix`` > 0: bin i weighs
+    ``(1 - mix) rho_term_i + (mix sum) / n_coarse`` (in float32, summed in
+    bin order like the kernel's walk).
 
     Returns:
         t, delta: (n_rays, n_samples) float32, as stratified_samples.
@@ -179,6 +199,11 @@ def cdf_samples(
     bin_t = (t_far - t_near) * (1.0 / n_coarse)
     weights, cumulative = _coarse_weights(rays_o, rays_d, t_near, bin_t, density_grid, n_coarse)
     total = cumulative[:, -1]
+    mix, keep = _uniform_mix_pair(uniform_mix)
+    if mix > 0.0:
+        floor = (total * mix) * (1.0 / n_coarse)
+        weights = keep * weights + floor[:, None]
+        cumulative = _running_sum(weights)
     k = torch.arange(n_samples, dtype=torch.float32, device=device)
     u = (k + _draws(seed, n_rays, n_samples, device)) * (1.0 / n_samples)
     target = u * total[:, None]

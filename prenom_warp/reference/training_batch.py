@@ -56,6 +56,7 @@ def sample_training_rays(
     seed: int,
     eps: float = 1e-4,
     check_values: bool = True,
+    uniform_mix: float = 0.0,
 ) -> TrainingRays:
     """Twin of :func:`prenom_warp.ops.training_batch.sample_training_rays`
     (``check_values`` is accepted and ignored: twins do not validate)."""
@@ -75,7 +76,9 @@ def sample_training_rays(
     if density_grid is None:
         t, delta = stratified_samples(rays_o, rays_d, t_near, t_far, hit, n_samples, sample_seed)
     else:
-        t, delta = cdf_samples(rays_o, rays_d, t_near, t_far, hit, density_grid, n_coarse, n_samples, sample_seed, eps)
+        t, delta = cdf_samples(
+            rays_o, rays_d, t_near, t_far, hit, density_grid, n_coarse, n_samples, sample_seed, eps, uniform_mix=uniform_mix
+        )
     points = (rays_o[:, None, :] + t[..., None] * rays_d[:, None, :]).clamp(0.0, 1.0)
     return TrainingRays(
         points=points,
