@@ -22,7 +22,28 @@ PYTHONPATH=/tmp/site python3 -c "import warp, trimesh, pymoo; print('warp', warp
 python3 -c "import sys; print('dont_write_bytecode', sys.flags.dont_write_bytecode, 'pycache_prefix', sys.pycache_prefix)"
 export PYTHONPYCACHEPREFIX=/tmp/pycache
 t0=$SECONDS
-# shellcheck disable=SC2046
-python3 -m compileall -q -j 0 $(python3 -c "import site; print(' '.join(site.getsitepackages()))") \
-  /tmp/site prenom_warp kernels > /dev/null 2>&1 || true
-echo "compileall into $PYTHONPYCACHEPREFIX: $((SECONDS - t0)) s, $(du -sh /tmp/pycache 2>/dev/null | cut -f1)"
+# Only what a run imports: the machine's environment holds jax, transformers and
+# much more that a run never loads (all of it took minutes). The modules loaded
+# by importing the library's entry points, torch's compiler stack (torch.optim
+# imports torch._dynamo at the first step) and the libraries the mapper and
+# benchmarks use, listed by file, then compiled in parallel.
+PYTHONPATH="/tmp/site:$PWD" python3 - > /tmp/pycache-files.txt 2>/tmp/pycache-skipped.txt <<'PY'
+import importlib, sys
+names = ["prenom_warp", "prenom_warp.cli", "prenom_warp.mapping", "prenom_warp.trainer", "prenom_warp.batched",
+         "prenom_warp.meta_learning", "prenom_warp.evaluation", "prenom_warp.mesh", "torch", "torch.optim",
+         "torch._dynamo", "numpy", "scipy.stats", "scipy.spatial", "scipy.sparse.csgraph", "scipy.optimize", "cv2",
+         "skimage.measure", "trimesh", "pymoo", "warp", "safetensors", "PIL.Image", "pytest", "hypothesis"]
+for name in names:
+    try:
+        importlib.import_module(name)
+    except Exception as error:  # noqa: BLE001 - compile what there is
+        print(f"skipped {name}: {error}", file=sys.stderr)
+for module in list(sys.modules.values()):
+    path = getattr(module, "__file__", None)
+    if path and path.endswith(".py"):
+        print(path)
+PY
+python3 -m compileall -q -j 0 -i /tmp/pycache-files.txt > /dev/null 2>&1 || true
+python3 -m compileall -q -j 0 /tmp/site/warp /tmp/site/trimesh prenom_warp kernels benchmarks tests > /dev/null 2>&1 || true
+echo "compileall into $PYTHONPYCACHEPREFIX: $(wc -l < /tmp/pycache-files.txt) imported files, $((SECONDS - t0)) s," \
+  "$(du -sh /tmp/pycache 2>/dev/null | cut -f1); $(wc -l < /tmp/pycache-skipped.txt) imports skipped"
