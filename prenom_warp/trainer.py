@@ -130,7 +130,8 @@ def _describe(value) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class TrainerConfig:
-    """Training settings of one object NeRF; defaults are the paper's (IV-A).
+    """Training settings of one object NeRF; defaults are the paper's (IV-A),
+    except ``cdf_uniform_mix`` (the paper's pure prior CDF is 0; see there).
 
     Attributes:
         n_rays: rays per iteration (paper: 4096).
@@ -145,8 +146,13 @@ class TrainerConfig:
         cdf_uniform_mix: fraction in [0, 1) of each CDF ray's sampling weight
             spread evenly over the ray's box interval (a mixture of the prior
             CDF with uniform sampling, so that some samples still reach where
-            the grid says nothing is; ops.cdf_samples' ``uniform_mix``). 0:
-            the paper's pure prior CDF (default).
+            the grid says nothing is; ops.cdf_samples' ``uniform_mix``).
+            Default 0.5; 0 is the paper's pure prior CDF. On held-out shapes
+            of the eight shipped priors (benchmarks/eval_priors.py, one test
+            shape each, 1024 rays, CPU; session 10) 0.5 lowered the Chamfer
+            distance in 22 of 24 (category, budget) pairs against 0, and the
+            mean reduction against a random start from 8.4 % to 19.5 %
+            (docs/priors.md, "Sampling from the prior").
         seed: seed of ray, background and sample draws.
         adam_betas, adam_eps: Adam's (authors' code: (0.9, 0.99), 1e-15).
         learning_rate, lambda_depth, lambda_density: None takes the value of
@@ -165,7 +171,7 @@ class TrainerConfig:
     grid_resolution: int = 64
     grid_refresh_every: int = 50
     cdf_eps: float = 1e-4
-    cdf_uniform_mix: float = 0.0
+    cdf_uniform_mix: float = 0.5
     seed: int = 0
     adam_betas: tuple = (0.9, 0.99)
     adam_eps: float = 1e-15
