@@ -149,8 +149,8 @@ class TrainerConfig:
             the grid says nothing is; ops.cdf_samples' ``uniform_mix``).
             Default 0.5; 0 is the paper's pure prior CDF. On held-out shapes
             of the eight shipped priors (benchmarks/eval_priors.py, one test
-            shape each, 1024 rays, CPU; session 10) 0.5 lowered the Chamfer
-            distance in 22 of 24 (category, budget) pairs against 0, and the
+            shape each, 1024 rays, CPU; session 10) 0.5 gave a lower Chamfer
+            distance than 0 in 22 of 24 (category, budget) pairs, and the
             mean reduction against a random start from 8.4 % to 19.5 %
             (docs/priors.md, "Sampling from the prior").
         seed: seed of ray, background and sample draws.
