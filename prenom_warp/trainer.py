@@ -128,6 +128,19 @@ def _describe(value) -> str:
     return type(value).__name__
 
 
+# TrainerConfig keys that dicts saved before the key existed (in checkpoints)
+# lack, with the value those runs used: a resume compares the saved settings
+# with the current ones, and a missing key must read as what the run did.
+LEGACY_TRAINER_SETTINGS = {"cdf_uniform_mix": 0.0}  # added in session 10; the pure prior CDF before
+
+
+def with_legacy_trainer_settings(saved: Optional[dict]) -> Optional[dict]:
+    """A saved TrainerConfig dict with the keys it predates filled in as that run had them."""
+    if not isinstance(saved, dict):
+        return saved
+    return {**LEGACY_TRAINER_SETTINGS, **saved}
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainerConfig:
     """Training settings of one object NeRF; defaults are the paper's (IV-A),

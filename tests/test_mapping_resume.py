@@ -257,6 +257,31 @@ def _objects(out):
     return [{k: v for k, v in r.items() if k != "train_seconds"} for r in records], meshes
 
 
+def test_a_checkpoint_from_before_the_uniform_mix_resumes_as_it_ran(reference, scene, tmp_path):
+    """A checkpoint written before TrainerConfig.cdf_uniform_mix existed ran the
+    pure prior CDF: it resumes with cdf_uniform_mix 0 and is refused with
+    another value (naming the setting), not silently continued with the new default."""
+    from prenom_warp.mapping import Mapper
+
+    sequence, _, copies = reference
+    arrays, state = load_checkpoint(copies[1])
+    config = state["config"]
+    written = config["trainer"]["cdf_uniform_mix"]
+    old_trainer = {k: v for k, v in config["trainer"].items() if k != "cdf_uniform_mix"}
+    old = tmp_path / "old.safetensors"
+    save_checkpoint(old, arrays, dict(state, config=dict(config, trainer=old_trainer)))
+
+    def resume(mix):
+        trainer = dataclasses.replace(_config().trainer, cdf_uniform_mix=mix)
+        return Mapper.from_checkpoint(old, _config(trainer=trainer), lambda step: sequence[step],
+                                      prior_lookup=_tiny_prior, run=_run_identity(scene))  # fmt: skip
+
+    assert written != 0.0  # the reference run used the current default, so the two below differ
+    assert resume(0.0).step_count > 0
+    with pytest.raises(CheckpointError, match=r"trainer\.cdf_uniform_mix"):
+        resume(written)
+
+
 def test_map_command_resumes_an_interrupted_run(scene, tmp_path, monkeypatch, capsys):
     """``prenom map --resume`` after an interruption at frame 7 (checkpoint of frame 6): the uninterrupted result."""
     from prenom_warp.cli import main

@@ -456,3 +456,19 @@ def test_graph_step_warms_up_only_the_first_capture(
         values = trainer_module.graph_step(owner, "training step")
         assert values is owner._graph.last_values and owner._graph_captured and not owner._graph_failed
     assert _FakeCapture.attempts == attempts
+
+
+def test_saved_trainer_settings_without_the_uniform_mix_read_as_the_pure_cdf():
+    """A TrainerConfig dict saved before cdf_uniform_mix existed ran the paper's
+    pure CDF (0); a dict that has the key keeps it; a new config defaults to 0.5."""
+    from prenom_warp.trainer import with_legacy_trainer_settings
+
+    saved = TrainerConfig().to_dict()
+    assert saved["cdf_uniform_mix"] == 0.5
+    old = {k: v for k, v in saved.items() if k != "cdf_uniform_mix"}
+    assert with_legacy_trainer_settings(old) == {**old, "cdf_uniform_mix": 0.0}
+    assert with_legacy_trainer_settings(saved) == saved and with_legacy_trainer_settings(None) is None
+    assert TrainerConfig.from_dict(with_legacy_trainer_settings(old)).cdf_uniform_mix == 0.0
+    for bad in (-0.1, 1.0, True, "0.5"):
+        with pytest.raises(InputValueError, match="cdf_uniform_mix"):
+            TrainerConfig(cdf_uniform_mix=bad)

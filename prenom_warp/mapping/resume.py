@@ -49,7 +49,7 @@ from ..checkpoint import (
 from ..datasets.fusion import PointFusion
 from ..errors import PrenomError
 from ..frames import RGBDFrame
-from ..trainer import ObjectTrainer, TrainingView
+from ..trainer import ObjectTrainer, TrainingView, with_legacy_trainer_settings
 from .association import Sighting, Track
 from .object_state import LineObservation
 from .output import _json_safe
@@ -353,7 +353,10 @@ def _check(path, document: dict, config, run: Optional[dict]) -> None:
         raise CheckpointError(f"{path}: mapper checkpoint version {version!r}; this prenom_warp reads up to {MAPPER_CHECKPOINT_VERSION}")
     # Round-trip through JSON so tuples compare equal to the stored lists.
     current = _via_json(_config_dict(config))
-    diff = _differences(document.get("config"), current)
+    saved = document.get("config")
+    if isinstance(saved, dict) and "trainer" in saved:  # settings added since the checkpoint was written
+        saved = {**saved, "trainer": with_legacy_trainer_settings(saved["trainer"])}
+    diff = _differences(saved, current)
     if diff:
         raise CheckpointError(f"{path}: the checkpointed run had other mapper settings: {', '.join(diff)}")
     if run is not None:

@@ -40,7 +40,7 @@ from ..field import NeRFArchitecture, ObjectField
 from ..mesh import DEFAULT_MESH_THRESHOLD
 from ..meta_learning import NeRFTaskTrainer, Reptile, ReptileConfig, TaskPool, paper_settings
 from ..tasks import TaskConfig
-from ..trainer import TrainerConfig
+from ..trainer import TrainerConfig, with_legacy_trainer_settings
 from .collection import prior_filename
 from .format import save_prior
 from .prior import DEFAULT_GRID_RESOLUTION, TABLE_DTYPES, build_prior
@@ -267,7 +267,9 @@ def train_prior(
     run = config.to_dict()
     if resume and checkpoint.is_file():
         reptile = Reptile.from_checkpoint(checkpoint, trainer, config.reptile, device=device)
-        saved = reptile.metadata.get("run", {})
+        saved = dict(reptile.metadata.get("run", {}))
+        if "trainer" in saved:  # settings added since the checkpoint was written, as that run had them
+            saved["trainer"] = with_legacy_trainer_settings(saved["trainer"])
         if _without_meta_steps(saved) != _without_meta_steps(run):
             diff = sorted(k for k in run if _without_meta_steps(saved).get(k) != _without_meta_steps(run).get(k))
             raise InputValueError(f"{checkpoint}: written by a run with other settings ({', '.join(diff)} differ); "
