@@ -47,13 +47,13 @@ from prenom_warp.metrics import reconstruction_metrics  # noqa: E402
 from prenom_warp.priors import contact_sheet, find_prior  # noqa: E402
 from prenom_warp.priors.training import PriorRunConfig, make_source, run_config_for  # noqa: E402
 from prenom_warp.shapes import CATEGORY_NAMES  # noqa: E402
-from prenom_warp.trainer import ObjectTrainer  # noqa: E402
+from prenom_warp.trainer import ObjectTrainer, TrainerConfig  # noqa: E402
 
 CLAIM = 0.20  # mean relative CD reduction the prior must reach (issue 5)
 # What the runs did before these options existed.
 # Arguments that older runs lack, as those runs had them (before session 6: the CDF for
 # both and open meshes; before session 10: no uniform share in the prior's CDF).
-_BEFORE_SESSION_6 = {"random_sampling": "cdf", "prior_sampling": "cdf", "close_box_faces": False, "cdf_uniform_mix": 0.0}
+_MISSING_ARGUMENTS = {"random_sampling": "cdf", "prior_sampling": "cdf", "close_box_faces": False, "cdf_uniform_mix": 0.0}
 
 
 def _run_config(prior, category: str, preset: str) -> PriorRunConfig:
@@ -210,8 +210,8 @@ def merge(folders: list, out: str) -> int:
     for other in runs[1:]:
         for key in ("preset", "budgets", "n_test_tasks", "mesh_resolution", "n_samples", "seed", "n_rays", "random_sampling",
                     "prior_sampling", "cdf_uniform_mix", "close_box_faces"):
-            # Runs from before session 6 lack the newer keys: they sampled with the CDF and meshed open.
-            a, b = (run["arguments"].get(key, _BEFORE_SESSION_6.get(key)) for run in (first, other))
+            # Older runs lack the newer keys: read as those runs had them (_MISSING_ARGUMENTS).
+            a, b = (run["arguments"].get(key, _MISSING_ARGUMENTS.get(key)) for run in (first, other))
             if a != b:
                 raise SystemExit(f"--merge: the runs differ in {key}: {a!r} vs {b!r}")
     results = [r for run in runs for r in run["results"]]
@@ -240,9 +240,9 @@ def main(argv=None) -> int:
     parser.add_argument("--prior-sampling", choices=["cdf", "uniform"], default="cdf",
                         help="ray sampling of the prior's run: cdf from the prior's grid (PRENOM) or uniform (its"
                              " initialisation alone)")
-    parser.add_argument("--cdf-uniform-mix", type=float, default=0.0,
+    parser.add_argument("--cdf-uniform-mix", type=float, default=None,
                         help="with --prior-sampling cdf: the share of each ray's samples spread uniformly"
-                             " (TrainerConfig.cdf_uniform_mix; default 0, the paper's pure prior CDF)")
+                             " (default: TrainerConfig's, 0.5; 0 is the paper's pure prior CDF)")
     parser.add_argument("--open-box-faces", dest="close_box_faces", action="store_false",
                         help="mesh without closing the object at its box's faces (the evaluations before session 6);"
                              " by default the mesh is closed there: the task's box is tight, so the object touches it"
@@ -252,6 +252,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.merge:
         return merge(args.merge, args.out)
+    if args.cdf_uniform_mix is None:  # the trainer's default, recorded as a number
+        args.cdf_uniform_mix = TrainerConfig().cdf_uniform_mix
     small = args.preset == "cpu"
     args.n_test_tasks = args.n_test_tasks if args.n_test_tasks is not None else (2 if small else None)
     args.mesh_resolution = args.mesh_resolution or (64 if small else 128)

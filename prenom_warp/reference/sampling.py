@@ -118,15 +118,11 @@ def _coarse_weights(rays_o, rays_d, t_near, bin_t, density_grid, n_coarse):
     occ = 1.0 - torch.exp(-(sigma * bin_len[:, None]))
     # Sequential product and sum, in the kernel's order (no scan reassociation).
     weights = torch.empty_like(occ)
-    cumulative = torch.empty_like(occ)
     trans = torch.ones_like(t_near)
-    total = torch.zeros_like(t_near)
     for b in range(n_coarse):
         weights[:, b] = occ[:, b] * trans
         trans = trans * (1.0 - occ[:, b])
-        total = total + weights[:, b]
-        cumulative[:, b] = total
-    return weights, cumulative
+    return weights, _running_sum(weights)
 
 
 def _uniform_mix_pair(uniform_mix: float) -> tuple[float, float]:
