@@ -18,7 +18,7 @@ from .errors import InputTypeError, InputValueError
 from .field import ObjectField
 from .rays import ObjectState, normalised_to_object, object_to_world
 
-__all__ = ["field_density_grid", "fill_enclosed_cavities", "extract_mesh", "DEFAULT_MESH_THRESHOLD"]
+__all__ = ["field_density_grid", "fill_enclosed_cavities", "mesh_density_grid", "extract_mesh", "DEFAULT_MESH_THRESHOLD"]
 
 # Marching-cubes level on raw density (authors' code: about 2.0).
 DEFAULT_MESH_THRESHOLD = 2.0
@@ -114,6 +114,62 @@ def fill_enclosed_cavities(grid: np.ndarray, threshold: float, seal_gaps: int = 
     return out
 
 
+def mesh_density_grid(
+    grid: np.ndarray,
+    threshold: float = DEFAULT_MESH_THRESHOLD,
+    *,
+    fill_cavities: bool = True,
+    close_box_faces: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes on a density grid over the unit cube (the mesh part of :func:`extract_mesh`).
+
+    Args:
+        grid: (R, R, R) raw densities, value ``grid[i, j, k]`` at ``(i, j, k) / (R - 1)``.
+        threshold, fill_cavities, close_box_faces: as :func:`extract_mesh`.
+
+    Returns:
+        (V, 3) float64 vertices in [0, 1]^3 and (F, 3) int64 faces, wound so
+        the normals point out of the dense region.
+
+    Raises:
+        InputValueError: the density never crosses ``threshold`` (no surface).
+    """
+    from skimage.measure import marching_cubes
+
+    grid = np.asarray(grid)
+    if grid.ndim != 3 or len(set(grid.shape)) != 1 or grid.shape[0] < 2:
+        raise InputValueError(f"grid: expected an (R, R, R) array with R >= 2, got shape {grid.shape}")
+    resolution = grid.shape[0]
+    threshold = float(threshold)
+    low, high = float(grid.min()), float(grid.max())
+    if not low < threshold < high:
+        raise InputValueError(
+            f"extract_mesh: the density on the {resolution}^3 grid spans [{low:.4g}, {high:.4g}] and never"
+            f" crosses the threshold {threshold:g}: there is no surface (untrained or empty field?)"
+        )
+    if fill_cavities:
+        grid = fill_enclosed_cavities(grid, threshold)
+        if float(grid.min()) >= threshold:
+            # Every empty voxel was enclosed (a shell of density on the box's faces).
+            raise InputValueError(
+                f"extract_mesh: the density on the {resolution}^3 grid reaches the threshold {threshold:g} on the"
+                " box's faces all round, and filling the enclosed cavities fills the whole box: there is no surface"
+                " inside it (untrained field?)"
+            )
+    spacing = 1.0 / (resolution - 1)
+    if close_box_faces:
+        grid = np.pad(grid, 1, constant_values=0.0)  # empty outside the box (the density grid's convention)
+    # Density grows into the object: "ascent" is the winding whose normals point
+    # outwards here (positive trimesh volume; checked in tests/test_mesh.py).
+    vertices, faces, _, _ = marching_cubes(grid, level=threshold, spacing=(spacing,) * 3, gradient_direction="ascent")
+    if close_box_faces:
+        # Back to the box's vertex coordinates; a face between the last grid vertex
+        # and the pad lies on the box face (the clip below puts it there).
+        vertices = vertices - spacing
+    vertices = np.clip(vertices, 0.0, 1.0)  # float round-off at the grid's faces
+    return vertices.astype(np.float64), faces.astype(np.int64)
+
+
 @torch.no_grad()
 def extract_mesh(
     field: ObjectField,
@@ -157,7 +213,6 @@ def extract_mesh(
             (an empty or a completely full box: no surface to extract).
     """
     import trimesh
-    from skimage.measure import marching_cubes
 
     _check_field(field)
     resolution = _check_resolution(resolution)
@@ -165,34 +220,8 @@ def extract_mesh(
         raise InputValueError("world=True needs the object's state")
     if state is not None and not isinstance(state, ObjectState):
         raise InputTypeError(f"state: expected an ObjectState, got {type(state).__name__}")
-    threshold = float(threshold)
     grid = field_density_grid(field, resolution, chunk).cpu().numpy()
-    low, high = float(grid.min()), float(grid.max())
-    if not low < threshold < high:
-        raise InputValueError(
-            f"extract_mesh: the density on the {resolution}^3 grid spans [{low:.4g}, {high:.4g}] and never"
-            f" crosses the threshold {threshold:g}: there is no surface (untrained or empty field?)"
-        )
-    if fill_cavities:
-        grid = fill_enclosed_cavities(grid, threshold)
-        if float(grid.min()) >= threshold:
-            # Every empty voxel was enclosed (a shell of density on the box's faces).
-            raise InputValueError(
-                f"extract_mesh: the density on the {resolution}^3 grid reaches the threshold {threshold:g} on the"
-                " box's faces all round, and filling the enclosed cavities fills the whole box: there is no surface"
-                " inside it (untrained field?)"
-            )
-    spacing = 1.0 / (resolution - 1)
-    if close_box_faces:
-        grid = np.pad(grid, 1, constant_values=0.0)  # empty outside the box (the density grid's convention)
-    # Density grows into the object: "ascent" is the winding whose normals point
-    # outwards here (positive trimesh volume; checked in tests/test_mesh.py).
-    vertices, faces, _, _ = marching_cubes(grid, level=threshold, spacing=(spacing,) * 3, gradient_direction="ascent")
-    if close_box_faces:
-        # Back to the box's vertex coordinates; a face between the last grid vertex
-        # and the pad lies on the box face (the clip below puts it there).
-        vertices = vertices - spacing
-    vertices = np.clip(vertices, 0.0, 1.0)  # float round-off at the grid's faces
+    vertices, faces = mesh_density_grid(grid, threshold, fill_cavities=fill_cavities, close_box_faces=close_box_faces)
     points = torch.as_tensor(vertices, dtype=torch.float32, device=field.device).contiguous()
     rgb = torch.cat(_evaluate_chunked(lambda p: field(p)[0], points, chunk)).cpu().numpy()
     colours = np.concatenate([np.round(rgb * 255.0), np.full((len(rgb), 1), 255.0)], axis=1).astype(np.uint8)

@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 from prenom_warp.errors import InputValueError
 from prenom_warp.field import NeRFArchitecture, ObjectField
-from prenom_warp.mesh import extract_mesh, field_density_grid
+from prenom_warp.mesh import extract_mesh, field_density_grid, mesh_density_grid
 from prenom_warp.rays import ObjectState
 
 ARCH = NeRFArchitecture(n_levels=8, log2_hashmap_size=12, base_resolution=8, per_level_scale=1.5, n_neurons=32)
@@ -135,6 +135,25 @@ def test_close_box_faces_closes_an_object_that_fills_the_box_up_to_its_faces():
     assert v.min() == 0.0 and v[:, :2].max() == 1.0  # on the box's faces, not beyond
     # The top plane sits between the grid vertices at z = 0.5 - 1/32 and 0.5 + 1/32 (as in the open mesh).
     assert closed.volume == pytest.approx(np.asarray(open_mesh.vertices)[:, 2].mean(), abs=1e-6)
+
+
+@pytest.mark.parametrize("close_box_faces", [False, True])
+def test_mesh_density_grid_is_extract_meshs_geometry(close_box_faces):
+    """The grid-level marching cubes (what a prior's M_k is made of) gives extract_mesh's vertices and faces."""
+    field = ObjectField(ARCH, seed=0)
+    field.density = lambda p: 10.0 * (p[:, 2] < 0.5).float() * (p[:, 0] < 0.7).float()
+    mesh = extract_mesh(field, resolution=17, threshold=2.0, close_box_faces=close_box_faces)
+    vertices, faces = mesh_density_grid(field_density_grid(field, 17).numpy(), 2.0, close_box_faces=close_box_faces)
+    assert vertices.dtype == np.float64 and faces.dtype == np.int64
+    np.testing.assert_array_equal(vertices, np.asarray(mesh.vertices))
+    np.testing.assert_array_equal(faces, np.asarray(mesh.faces))
+
+
+def test_mesh_density_grid_refuses_a_grid_that_is_not_a_cube():
+    with pytest.raises(InputValueError, match=r"\(R, R, R\)"):
+        mesh_density_grid(np.zeros((4, 4, 5), np.float32))
+    with pytest.raises(InputValueError, match="never crosses"):
+        mesh_density_grid(np.ones((4, 4, 4), np.float32), 2.0)
 
 
 def _shell_grid(resolution: int, open_top: bool) -> np.ndarray:

@@ -33,6 +33,7 @@ from prenom_warp.priors import (
     load_prior,
     parameter_counts,
     plot_curves,
+    rebuild_prior_mesh,
     save_prior,
 )
 from prenom_warp.priors import collection
@@ -102,6 +103,75 @@ def test_build_prior_artefacts(prior):
 def test_build_prior_needs_a_surface():
     with pytest.raises(InputValueError, match="never crosses"):
         build_prior(_field(), "mug", grid_resolution=R, threshold=100.0)
+
+
+def _slab_prior(close_box_faces: bool) -> CategoryPrior:
+    """A "book" whose grid is dense in all of its box but a thin layer at the top (a slab filling its box),
+    with the mesh build_prior would make of that grid."""
+    import dataclasses
+
+    from prenom_warp.mesh import mesh_density_grid
+
+    z = np.linspace(0.0, 1.0, R)[None, None, :]
+    grid = np.broadcast_to(np.where(z < 0.8, 10.0, 0.0), (R, R, R)).astype(np.float32).copy()
+    vertices, faces = mesh_density_grid(grid, 2.0, close_box_faces=close_box_faces)
+    return dataclasses.replace(
+        _prior("book"), density_grid=grid, mesh_vertices=vertices.astype(np.float32), mesh_faces=faces.astype(np.int32),
+        training={"mesh_threshold": 2.0, "mesh_close_box_faces": close_box_faces}, provenance={"marker": "old"},
+    )
+
+
+def test_prior_mesh_is_closed_at_the_box_faces_by_default(prior):
+    """M_k is marching cubes on F_k closed at the box's faces unless asked otherwise (session 11)."""
+    from prenom_warp.mesh import mesh_density_grid
+
+    assert prior.training["mesh_close_box_faces"] is True
+    vertices, faces = mesh_density_grid(prior.density_grid, prior.training["mesh_threshold"], close_box_faces=True)
+    np.testing.assert_array_equal(prior.mesh_vertices, vertices.astype(np.float32))
+    np.testing.assert_array_equal(prior.mesh_faces, faces)
+    field = _field()
+    opened = build_prior(field, "mug", grid_resolution=R, threshold=_median_threshold(field), close_box_faces=False)
+    assert opened.training["mesh_close_box_faces"] is False
+    vertices, _ = mesh_density_grid(opened.density_grid, opened.training["mesh_threshold"], close_box_faces=False)
+    np.testing.assert_array_equal(opened.mesh_vertices, vertices.astype(np.float32))
+
+
+def test_rebuild_prior_mesh_closes_a_slab(tmp_path):
+    """A shape that fills its tight box has its surface on the box's faces: open, the mesh is the top plane
+    alone (the CPU-trained book prior of session 11 kept only its rims); rebuilt closed, a watertight slab of
+    the right volume. Parameters and grid untouched, the rebuild recorded, the file round-trips."""
+    opened = _slab_prior(close_box_faces=False)
+    assert not opened.mesh().is_watertight and np.ptp(opened.mesh_vertices[:, 2]) < 1.0 / (R - 1)
+    rebuilt = rebuild_prior_mesh(opened, note={"reason": "test"})
+    mesh = rebuilt.mesh()
+    assert mesh.is_watertight and mesh.volume > 0
+    # The top plane lies between the grid vertices on either side of z = 0.8.
+    assert 0.8 - 1.0 / (R - 1) < mesh.volume < 0.8 + 1.0 / (R - 1)
+    np.testing.assert_array_equal(rebuilt.mesh_vertices, _slab_prior(close_box_faces=True).mesh_vertices)
+    assert torch.equal(rebuilt.parameters, opened.parameters)
+    np.testing.assert_array_equal(rebuilt.density_grid, opened.density_grid)
+    assert rebuilt.training["mesh_close_box_faces"] is True
+    assert rebuilt.provenance["marker"] == "old"
+    assert rebuilt.provenance["mesh_rebuilds"] == [{"close_box_faces": True, "reason": "test"}]
+    back = load_prior(save_prior(rebuilt, tmp_path / "book.safetensors"))
+    np.testing.assert_array_equal(back.mesh_vertices, rebuilt.mesh_vertices)
+    assert back.provenance["mesh_rebuilds"] == rebuilt.provenance["mesh_rebuilds"]
+    again = rebuild_prior_mesh(rebuilt, close_box_faces=False)  # and back
+    np.testing.assert_array_equal(again.mesh_vertices, opened.mesh_vertices)
+    assert len(again.provenance["mesh_rebuilds"]) == 2
+    with pytest.raises(TypeError, match="CategoryPrior"):
+        rebuild_prior_mesh(opened.parameters)
+
+
+def test_rebuild_script_rewrites_the_given_files(tmp_path):
+    source = save_prior(_slab_prior(close_box_faces=False), tmp_path / "book.safetensors")
+    script = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "rebuild_prior_meshes.py"
+    done = subprocess.run([sys.executable, str(script), str(source), "--out", str(tmp_path / "closed")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    rebuilt = load_prior(tmp_path / "closed" / "book.safetensors")
+    assert rebuilt.mesh().is_watertight and rebuilt.provenance["mesh_rebuilds"][0]["close_box_faces"] is True
+    assert load_prior(source).provenance.get("mesh_rebuilds") is None  # --out leaves the source alone
 
 
 def test_float16_tables_round_trip_and_halve_the_table(tmp_path):

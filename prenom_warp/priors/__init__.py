@@ -6,7 +6,8 @@ Public API (docs/priors.md; the mapper loads priors through these names only):
   density_grid (64^3 raw densities), mesh_vertices / mesh_faces (normalised
   frame), symmetric, canonical_frame, training, provenance; ``mesh()``,
   ``make_field(device)``, ``density_grid_tensor(device)``.
-- :func:`build_prior`: the grid and mesh of a trained field.
+- :func:`build_prior`: the grid and mesh of a trained field;
+  :func:`rebuild_prior_mesh`: the same prior meshed again from its parameters.
 - :func:`save_prior` / :func:`load_prior`: the versioned, checksummed
   safetensors file (:mod:`.format`); every problem is a PriorFileError.
 - :func:`find_prior` / :func:`available_priors`: lookup by label in user
@@ -26,12 +27,14 @@ from .prior import (
     CategoryPrior,
     build_prior,
     canonical_frame_of,
+    rebuild_prior_mesh,
     parameter_counts,
 )
 
 __all__ = [
     "CategoryPrior",
     "build_prior",
+    "rebuild_prior_mesh",
     "save_prior",
     "load_prior",
     "find_prior",

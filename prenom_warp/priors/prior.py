@@ -18,11 +18,12 @@ import torch
 
 from ..errors import InputTypeError, InputValueError
 from ..field import NeRFArchitecture, ObjectField
-from ..mesh import DEFAULT_MESH_THRESHOLD, extract_mesh, field_density_grid
+from ..mesh import DEFAULT_MESH_THRESHOLD, extract_mesh, field_density_grid, mesh_density_grid
 
 __all__ = [
     "CategoryPrior",
     "build_prior",
+    "rebuild_prior_mesh",
     "parameter_counts",
     "canonical_frame_of",
     "CANONICAL_FRAME_RULE",
@@ -208,6 +209,7 @@ def build_prior(
     table_dtype: str = "float32",
     symmetric: Optional[bool] = None,
     canonical_frame: Optional[str] = None,
+    close_box_faces: bool = True,
 ) -> CategoryPrior:
     """The prior artefacts of a (meta-)trained field: F_k and M_k (paper, "Normalized mesh generation").
 
@@ -223,6 +225,13 @@ def build_prior(
             grid and the mesh are computed, so the stored grid and mesh are
             exactly those of the stored parameters.
         symmetric, canonical_frame: required for a category outside the nine.
+        close_box_faces: mesh M_k closed where the density reaches the unit
+            cube's faces (``extract_mesh(close_box_faces=True)``; recorded in
+            ``training["mesh_close_box_faces"]``). The normalised frame is the
+            object's tight box, so the category's shapes touch all six faces,
+            and an open mesh lacks every surface that lies on one: a book's
+            prior (a slab filling its box) kept only its rims, a keyboard's
+            lacked its bottom. False: open there, as before session 11.
 
     Raises:
         InputValueError: the prior's density never crosses ``threshold``
@@ -241,9 +250,10 @@ def build_prior(
     work = ObjectField(field.architecture, device=field.device, use_reference=field.use_reference)
     work.load_flat_parameters(parameters)
     grid = field_density_grid(work, grid_resolution).cpu().numpy()
-    mesh = extract_mesh(work, resolution=grid_resolution, threshold=threshold)
+    mesh = extract_mesh(work, resolution=grid_resolution, threshold=threshold, close_box_faces=close_box_faces)
     training = dict(training or {})
     training["mesh_threshold"] = float(threshold)
+    training["mesh_close_box_faces"] = bool(close_box_faces)
     return CategoryPrior(
         category=category,
         architecture=field.architecture,
@@ -256,4 +266,36 @@ def build_prior(
         training=training,
         provenance=dict(provenance or {}),
         table_dtype=table_dtype,
+    )
+
+
+def rebuild_prior_mesh(prior: CategoryPrior, *, close_box_faces: bool = True, note: Optional[dict] = None) -> CategoryPrior:
+    """The same prior with M_k meshed again from its stored grid F_k (e.g. closed at the box's faces).
+
+    Marching cubes on ``prior.density_grid`` at the prior's
+    ``training["mesh_threshold"]`` (the paper's M_k = MC(F_k)); parameters,
+    grid, architecture and history are kept as they are. The grid is used
+    rather than the field evaluated again, so the mesh belongs to the stored
+    grid exactly: a GPU-trained prior's field evaluated on the CPU differs
+    from its stored grid by float round-off, which the exponential density
+    amplifies (up to 7 % relative in the shipped mouse's densest voxels).
+    ``note`` (JSON-safe) is appended to ``provenance["mesh_rebuilds"]``, so
+    the file says when and why its mesh changed.
+    """
+    if not isinstance(prior, CategoryPrior):
+        raise InputTypeError(f"prior: expected a CategoryPrior, got {type(prior).__name__}")
+    threshold = float((prior.training or {}).get("mesh_threshold", DEFAULT_MESH_THRESHOLD))
+    vertices, faces = mesh_density_grid(prior.density_grid, threshold, close_box_faces=close_box_faces)
+    training = dict(prior.training or {})
+    training["mesh_close_box_faces"] = bool(close_box_faces)
+    provenance = dict(prior.provenance or {})
+    provenance["mesh_rebuilds"] = list(provenance.get("mesh_rebuilds", [])) + [
+        {"close_box_faces": bool(close_box_faces), **dict(note or {})}
+    ]
+    return dataclasses.replace(
+        prior,
+        mesh_vertices=vertices.astype(np.float32),
+        mesh_faces=faces.astype(np.int32),
+        training=training,
+        provenance=provenance,
     )
