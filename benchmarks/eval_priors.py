@@ -66,6 +66,12 @@ def _run_config(prior, category: str, preset: str) -> PriorRunConfig:
     return config
 
 
+def _merged_note(args) -> str:
+    """For a --merge table: which runs it joins (their own commits are in each run's JSON)."""
+    merged = getattr(args, "merged_from", None)
+    return f" (the first of the merged runs {', '.join(f'`{m}`' for m in merged)})" if merged else ""
+
+
 def _mix_note(args) -> str:
     mix = getattr(args, "cdf_uniform_mix", 0.0)
     return f" (uniform mix {mix:g})" if getattr(args, "prior_sampling", "cdf") == "cdf" and mix else ""
@@ -145,7 +151,8 @@ def _markdown(results: list, summary: dict, env: dict, args) -> str:
     lines = [
         "# Prior vs random initialisation on held-out test shapes",
         "",
-        f"Device: {env['device_name']}; commit {env['commit']}; preset `{args.preset}`;"
+        f"Device: {env['device_name']}; commit {env['commit']}"
+        f"{_merged_note(args)}; preset `{args.preset}`;"
         f" {args.n_test_tasks or 'all'} test tasks per category; mesh resolution {args.mesh_resolution};"
         f" prior with {getattr(args, 'prior_sampling', 'cdf')} sampling"
         f"{_mix_note(args)}, random initialisation with"
@@ -215,7 +222,9 @@ def merge(folders: list, out: str) -> int:
             if a != b:
                 raise SystemExit(f"--merge: the runs differ in {key}: {a!r} vs {b!r}")
     results = [r for run in runs for r in run["results"]]
-    missing = [c for run in runs for c in run["summary"]["missing"]]
+    # A category one run lacked a prior for is not missing when another run evaluated it.
+    evaluated = {r["category"] for r in results}
+    missing = sorted({c for run in runs for c in run["summary"]["missing"]} - evaluated)
     seconds = max(run["summary"]["seconds"] for run in runs)  # they ran side by side
     _write(results, missing, [], first["environment"], args, seconds)
     return 0
