@@ -26,7 +26,7 @@ from prenom_warp.datasets import (
     detect_format,
     open_sequence,
 )
-from prenom_warp.datasets.fusion import backproject, camera_rays, fit_box, frame_points, voxel_downsample
+from prenom_warp.datasets.fusion import backproject, camera_rays, fit_box, frame_points, remove_isolated, voxel_downsample
 from prenom_warp.datasets.tum import read_opencv_yaml
 from prenom_warp.errors import DatasetError, InputValueError
 from prenom_warp.frames import CameraIntrinsics
@@ -485,3 +485,17 @@ def test_detections_from_mask_boxes_and_ids_for_small_large_and_negative_ids(id_
         assert det.box == (cols.min(), rows.min(), cols.max() + 1, rows.max() + 1)
         assert det.label == f"c{det.instance_id}" and det.score == (0.5 if det.instance_id == ids[0] else 1.0)
     np.testing.assert_array_equal(instance_ids(mask), np.unique(mask))
+
+
+def test_remove_isolated_keeps_exactly_the_points_with_enough_neighbours():
+    """Against brute-force counts (all pairwise distances): the KD-tree count runs on every core (workers=-1)."""
+    rng = np.random.default_rng(5)
+    points = np.concatenate([rng.normal(scale=0.02, size=(400, 3)), rng.uniform(-0.2, 0.2, size=(60, 3))])
+    radius, min_neighbors = 0.01, 3
+    distances = np.linalg.norm(points[:, None] - points[None], axis=-1)
+    counts = (distances <= radius).sum(axis=1) - 1
+    kept = remove_isolated(points, radius, min_neighbors)
+    np.testing.assert_array_equal(kept, points[counts >= min_neighbors])
+    assert 0 < len(kept) < len(points)  # the test separates something
+    assert remove_isolated(np.zeros((0, 3)), radius, min_neighbors).shape == (0, 3)
+

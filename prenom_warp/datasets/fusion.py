@@ -112,7 +112,9 @@ def remove_isolated(points: np.ndarray, radius: float, min_neighbors: int) -> np
         return points
     from scipy.spatial import cKDTree
 
-    counts = cKDTree(points).query_ball_point(points, radius, return_length=True) - 1
+    # workers=-1: the per-point counts are independent, so every core counts a share
+    # (same counts; the mapper refits an object's box this way at every keyframe).
+    counts = cKDTree(points).query_ball_point(points, radius, return_length=True, workers=-1) - 1
     return points[counts >= min_neighbors]
 
 
