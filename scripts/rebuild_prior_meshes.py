@@ -1,8 +1,8 @@
-"""Mesh prior files again from their own parameters, closed at the box's faces (session 11).
+"""Mesh prior files again from their stored density grids, closed at the box's faces (session 11).
 
 Priors built before session 11 have their mesh M_k open wherever the
 category's shapes reach the unit cube's faces (docs/priors.md, "The prior
-mesh"). This writes each given prior again with the mesh of
+mesh closed at the box's faces"). This writes each given prior again with the mesh of
 ``rebuild_prior_mesh``; parameters, density grid and history stay as they
 are, and the provenance records the rebuild.
 

@@ -7,7 +7,7 @@ Public API (docs/priors.md; the mapper loads priors through these names only):
   frame), symmetric, canonical_frame, training, provenance; ``mesh()``,
   ``make_field(device)``, ``density_grid_tensor(device)``.
 - :func:`build_prior`: the grid and mesh of a trained field;
-  :func:`rebuild_prior_mesh`: the same prior meshed again from its parameters.
+  :func:`rebuild_prior_mesh`: the same prior meshed again from its stored grid.
 - :func:`save_prior` / :func:`load_prior`: the versioned, checksummed
   safetensors file (:mod:`.format`); every problem is a PriorFileError.
 - :func:`find_prior` / :func:`available_priors`: lookup by label in user

@@ -18,7 +18,7 @@ import torch
 
 from ..errors import InputTypeError, InputValueError
 from ..field import NeRFArchitecture, ObjectField
-from ..mesh import DEFAULT_MESH_THRESHOLD, extract_mesh, field_density_grid, mesh_density_grid
+from ..mesh import DEFAULT_MESH_THRESHOLD, field_density_grid, mesh_density_grid
 
 __all__ = [
     "CategoryPrior",
@@ -226,7 +226,7 @@ def build_prior(
             exactly those of the stored parameters.
         symmetric, canonical_frame: required for a category outside the nine.
         close_box_faces: mesh M_k closed where the density reaches the unit
-            cube's faces (``extract_mesh(close_box_faces=True)``; recorded in
+            cube's faces (``mesh_density_grid(close_box_faces=True)``; recorded in
             ``training["mesh_close_box_faces"]``). The normalised frame is the
             object's tight box, so the category's shapes touch all six faces,
             and an open mesh lacks every surface that lies on one: a book's
@@ -250,7 +250,7 @@ def build_prior(
     work = ObjectField(field.architecture, device=field.device, use_reference=field.use_reference)
     work.load_flat_parameters(parameters)
     grid = field_density_grid(work, grid_resolution).cpu().numpy()
-    mesh = extract_mesh(work, resolution=grid_resolution, threshold=threshold, close_box_faces=close_box_faces)
+    vertices, faces = mesh_density_grid(grid, threshold, close_box_faces=close_box_faces)  # M_k = MC(F_k)
     training = dict(training or {})
     training["mesh_threshold"] = float(threshold)
     training["mesh_close_box_faces"] = bool(close_box_faces)
@@ -259,8 +259,8 @@ def build_prior(
         architecture=field.architecture,
         parameters=parameters,
         density_grid=grid,
-        mesh_vertices=np.asarray(mesh.vertices, dtype=np.float32),
-        mesh_faces=np.asarray(mesh.faces, dtype=np.int32),
+        mesh_vertices=vertices.astype(np.float32),
+        mesh_faces=faces.astype(np.int32),
         symmetric=bool(symmetric),
         canonical_frame=canonical_frame,
         training=training,
