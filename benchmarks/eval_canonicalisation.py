@@ -9,7 +9,11 @@ and ``mapping.canonicalise`` (the mapper's canonicalisation) is run with
 each sweep score ("clipped": density clipped at the prior mesh's iso level,
 the default; "raw": the paper's plain density sum) and number of yaw
 hypotheses (1: the sweep's maximum, the paper; 4, the default: the best
-four maxima, each ICP-refined, the one closest to the prior mesh kept). The error is the
+four maxima, each ICP-refined, the one closest to the prior mesh kept;
+``--box-hypotheses on`` adds the coarse box's yaw and its quarter turns,
+``--long-side-ratios`` the long-side check, both the defaults since session
+12; ``--coarse zero`` fits the coarse box at yaw 0 as sessions 1-11 did,
+``estimate`` (the default) at the mapper's yaw from the cloud). The error is the
 difference between the estimated and the true yaw, in (-180, 180]; a
 result counts as wrong when it is more than 30 degrees off (beyond what the
 ICP step may correct).
@@ -38,7 +42,7 @@ from eval_priors import _run_config  # noqa: E402
 
 from prenom_warp.datasets.fusion import backproject  # noqa: E402
 from prenom_warp.mapping.canonicalisation import SWEEP_SCORES, CanonicalisationConfig, canonicalise  # noqa: E402
-from prenom_warp.mapping.object_state import StateConfig, box_from_points, yaw_rotation  # noqa: E402
+from prenom_warp.mapping.object_state import StateConfig, box_from_points, estimate_yaw, yaw_rotation  # noqa: E402
 from prenom_warp.priors import find_prior  # noqa: E402
 from prenom_warp.priors.training import make_source  # noqa: E402
 from prenom_warp.render import RaycastRenderer, RenderObject, intrinsics_from_fov, look_at  # noqa: E402
@@ -87,14 +91,19 @@ def evaluate_category(category: str, prior, args) -> dict:
             points = observe(mesh, yaw, arc, rng, args.views, args.width, args.height, args.device)
             if len(points) > args.max_points:  # the mapper's clouds are voxel-thinned; a random subset keeps the density
                 points = points[rng.choice(len(points), args.max_points, replace=False)]
-            coarse = box_from_points(points, 0.0, StateConfig())
-            for score, n_hypotheses in _methods(args):
+            coarse_yaw = estimate_yaw(points, [], StateConfig())[0] if args.coarse == "estimate" else 0.0
+            coarse = box_from_points(points, coarse_yaw, StateConfig())
+            for method in _methods(args):
+                score, n_hypotheses, box, ratio = method
                 cfg = CanonicalisationConfig(sweep_score=score, n_hypotheses=n_hypotheses, icp=not args.no_icp,
-                                             icp_backend=args.icp_backend)
+                                             icp_backend=args.icp_backend, box_hypotheses=box, long_side_ratio=ratio)
+                t0 = time.perf_counter()
                 result = canonicalise(points, coarse, prior, cfg, device=args.sweep_device)
                 rows.append({
-                    "instance": instance, "arc_deg": float(arc), "method": _label(score, n_hypotheses), "score": score,
-                    "n_hypotheses": n_hypotheses, "n_points": int(len(points)),
+                    "instance": instance, "arc_deg": float(arc), "method": _label(*method), "score": score,
+                    "n_hypotheses": n_hypotheses, "box_hypotheses": box, "long_side_ratio": ratio,
+                    "seconds": time.perf_counter() - t0, "n_points": int(len(points)),
+                    "coarse_yaw_deg": float(np.degrees(coarse_yaw)),
                     "true_yaw_deg": float(np.degrees(yaw)),
                     "sweep_error_deg": _wrap_deg(result.sweep_yaw_deg - np.degrees(yaw)),
                     "error_deg": _wrap_deg(result.yaw_deg - np.degrees(yaw)),
@@ -106,18 +115,36 @@ def evaluate_category(category: str, prior, args) -> dict:
     for arc in args.arcs:
         for method in map(lambda m: _label(*m), _methods(args)):
             errors = np.abs([r["error_deg"] for r in rows if r["arc_deg"] == float(arc) and r["method"] == method])
+            seconds = [r["seconds"] for r in rows if r["arc_deg"] == float(arc) and r["method"] == method]
             table.append({"category": category, "arc_deg": float(arc), "method": method, "n": int(len(errors)),
-                          "median_error_deg": float(np.median(errors)), "wrong": int((errors > WRONG_DEG).sum())})
+                          "median_error_deg": float(np.median(errors)), "wrong": int((errors > WRONG_DEG).sum()),
+                          "median_seconds": float(np.median(seconds))})
     return {"category": category, "table": table, "rows": rows, "prior_provenance": prior.provenance}
 
 
 def _methods(args) -> list:
-    """(sweep_score, n_hypotheses) pairs evaluated."""
-    return [(score, n) for n in args.hypotheses for score in args.scores]
+    """(sweep_score, n_hypotheses, box_hypotheses, long_side_ratio) evaluated; box and long side need n > 1."""
+    methods = []
+    for n in args.hypotheses:
+        for score in args.scores:
+            if n == 1:
+                methods.append((score, 1, False, 0.0))
+                continue
+            for box in args.box_hypotheses:
+                for ratio in args.long_side_ratios:
+                    methods.append((score, n, box == "on", float(ratio)))
+    return methods
 
 
-def _label(score: str, n_hypotheses: int) -> str:
-    return score if n_hypotheses == 1 else f"{score}, {n_hypotheses} hypotheses"
+def _label(score: str, n_hypotheses: int, box: bool = False, ratio: float = 0.0) -> str:
+    if n_hypotheses == 1:
+        return score
+    label = f"{score}, {n_hypotheses} hypotheses"
+    if box:
+        label += " + box turns"
+    if ratio:
+        label += f", long side {ratio:g}"
+    return label
 
 
 def _markdown(results: list, env: dict, args) -> str:
@@ -128,7 +155,8 @@ def _markdown(results: list, env: dict, args) -> str:
         "",
         f"Device: {env['device_name']}; commit {env['commit']}; held-out shapes per category (up to {args.instances}):"
         f" {counts};"
-        f" {args.views} views {args.width}x{args.height} over each arc; ICP {'off' if args.no_icp else 'on (' + args.icp_backend + ')'}.",
+        f" {args.views} views {args.width}x{args.height} over each arc; ICP {'off' if args.no_icp else 'on (' + args.icp_backend + ')'};"
+        f" coarse box yaw {'estimated from the cloud (PCA or footprint)' if args.coarse == 'estimate' else '0'}.",
         f"Error: |estimated - true yaw| after canonicalisation; wrong: more than {WRONG_DEG:.0f} degrees off.",
         "",
         "| category | arc (deg) | " + " | ".join(f"{m}: median error (deg) | {m}: wrong" for m in methods) + " |",
@@ -141,13 +169,15 @@ def _markdown(results: list, env: dict, args) -> str:
                 (r,) = [t for t in result["table"] if t["arc_deg"] == float(arc) and t["method"] == method]
                 cells.append(f"{r['median_error_deg']:.1f} | {r['wrong']}/{r['n']}")
             lines.append(f"| {result['category']} | {arc:.0f} | " + " | ".join(cells) + " |")
-    lines += ["", "| arc (deg) | " + " | ".join(f"{m}: wrong (all categories)" for m in methods) + " |",
-              "| ---: | " + " | ".join("---:" for _ in methods) + " |"]
+    lines += ["", "| arc (deg) | " + " | ".join(f"{m}: wrong (all categories) | {m}: median time (s)" for m in methods) + " |",
+              "| ---: | " + " | ".join("---: | ---:" for _ in methods) + " |"]
     for arc in args.arcs:
         cells = []
         for method in methods:
             picked = [t for res in results for t in res["table"] if t["arc_deg"] == float(arc) and t["method"] == method]
-            cells.append(f"{sum(t['wrong'] for t in picked)}/{sum(t['n'] for t in picked)}")
+            seconds = [row["seconds"] for res in results for row in res["rows"]
+                       if row["arc_deg"] == float(arc) and row["method"] == method]
+            cells.append(f"{sum(t['wrong'] for t in picked)}/{sum(t['n'] for t in picked)} | {np.median(seconds):.2f}")
         lines.append(f"| {arc:.0f} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -161,6 +191,13 @@ def main(argv=None) -> int:
     parser.add_argument("--scores", nargs="+", choices=SWEEP_SCORES, default=list(SWEEP_SCORES))
     parser.add_argument("--hypotheses", type=int, nargs="+", default=[1, 4],
                         help="canonicalisation.n_hypotheses values (1: the sweep's maximum alone)")
+    parser.add_argument("--box-hypotheses", nargs="+", choices=("on", "off"), default=["on"],
+                        help="add the coarse box's yaw and its quarter turns to the hypotheses (canonicalisation.box_hypotheses)")
+    parser.add_argument("--long-side-ratios", type=float, nargs="+", default=[CanonicalisationConfig().long_side_ratio],
+                        help="canonicalisation.long_side_ratio values (0: no long-side check)")
+    parser.add_argument("--coarse", choices=("estimate", "zero"), default="estimate",
+                        help="coarse box yaw: the mapper's estimate from the cloud (PCA or footprint; no image lines here), "
+                             "or 0 (sessions 1-11)")
     parser.add_argument("--views", type=int, default=12)
     parser.add_argument("--width", type=int, default=160)
     parser.add_argument("--height", type=int, default=120)

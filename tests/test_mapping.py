@@ -437,9 +437,48 @@ def test_hypotheses_pick_the_yaw_whose_cloud_fits_the_prior_mesh():
     assert abs(wrap(single.yaw_deg)) > 60.0  # the decoy wins the sweep
     assert abs(wrap(several.yaw_deg)) < 4.0 and len(several.hypotheses) >= 2
     assert several.hypotheses[0]["yaw_deg"] == several.yaw_deg
-    distances = [h["mesh_distance_m"] for h in several.hypotheses]
+    kept = [h for h in several.hypotheses if h["long_side"] == "ok"]
+    distances = [h["mesh_distance_m"] for h in kept]
     assert distances == sorted(distances) and several.info()["hypotheses"] == several.hypotheses
+    assert several.hypotheses[: len(kept)] == kept  # the dropped ones come last, without a distance
+    assert all(h["mesh_distance_m"] is None for h in several.hypotheses[len(kept):])
     assert single.hypotheses == []
+
+
+def test_box_turns_and_long_axes():
+    np.testing.assert_allclose(np.degrees(canon.box_turns(np.radians(10.0))), [10.0, 100.0, -170.0, -80.0], atol=1e-9)
+    assert canon.long_axis([0.3, 0.2, 0.1], 1.15) == 0 and canon.long_axis([0.2, 0.3, 0.1], 1.15) == 1
+    assert canon.long_axis([0.21, 0.2, 0.1], 1.15) is None and canon.long_axis([0.3, 0.2, 0.1], 0.0) is None
+    # shapes.CATEGORIES' mean boxes: a book's long side is y, a mouse's x; a chair's box is square.
+    assert canon.category_long_axis("book", 1.15) == 1 and canon.category_long_axis("mouse", 1.15) == 0
+    assert canon.category_long_axis("chair", 1.15) is None and canon.category_long_axis("my_own", 1.15) is None
+    with pytest.raises(InputValueError, match="long_side_ratio"):
+        canon.CanonicalisationConfig(long_side_ratio=1.0)
+
+
+def test_box_hypotheses_find_the_yaw_of_a_box_like_prior_up_to_a_half_turn():
+    """A prior that scores every yaw alike (a solid box: what a meta-learned book grid nearly is): the sweep
+    cannot choose, the coarse box's quarter turns can, and the book's long side (y) rules out two of them."""
+    from prenom_warp.shapes import make_shape
+
+    mesh = make_shape("book", seed=4, detail=0.5)
+    lo, hi = mesh.bounds
+    assert hi[1] - lo[1] > 1.15 * (hi[0] - lo[0])  # the generator's books: long side along y
+    prior = SimpleNamespace(category="book", density_grid=np.full((32, 32, 32), 100.0, np.float32),
+                            mesh_vertices=((mesh.vertices - lo) / (hi - lo)).astype(np.float32), mesh_faces=mesh.faces,
+                            symmetric=False)
+    for yaw in (70.0, -35.0, 150.0):
+        points = _seen_cloud(mesh, _yaw_pose(yaw, [0.1, 0.2, 0.02]))
+        coarse_yaw, _, _ = ostate.estimate_yaw(points, [])  # in [-45, 45): modulo a quarter turn
+        coarse = ostate.box_from_points(points, coarse_yaw)
+        half = lambda a: (a - yaw + 90.0) % 180.0 - 90.0  # noqa: E731
+        sweep_only = canon.canonicalise(points, coarse, prior, canon.CanonicalisationConfig(box_hypotheses=False, long_side_ratio=0))
+        with_box = canon.canonicalise(points, coarse, prior, canon.CanonicalisationConfig())
+        assert abs(half(with_box.yaw_deg)) < 4.0, (yaw, with_box.hypotheses)
+        assert {h["source"] for h in with_box.hypotheses} == {"sweep", "box"}
+        assert sum(h["long_side"] == "conflict" for h in with_box.hypotheses) >= 2
+        if yaw == 70.0:  # the sweep alone keeps its constant score's first yaw (0), then ICP: far off
+            assert abs(half(sweep_only.yaw_deg)) > 20.0
 
 
 def test_clipped_sweep_finds_the_yaw_of_held_out_chairs_with_the_shipped_prior():

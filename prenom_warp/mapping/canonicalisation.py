@@ -25,6 +25,17 @@ Two steps, for objects whose category has a prior:
    cloud lies closest to the prior mesh placed at it wins: where a small
    part decides the yaw (a display's front, a mug's handle) the sweep's
    runner-up is often the right one.
+4. **Box hypotheses** (ours): the coarse state's own yaw (from the image
+   lines, else the cloud's footprint) and its three quarter turns join the
+   hypotheses. A box-like prior (a book) scores nearly every yaw alike, so
+   its sweep maxima are noise, while the coarse yaw is right modulo a quarter
+   turn; which turn is then decided like any hypothesis, by the mesh
+   distance, after
+5. **the long-side check** (ours): where the category's mean box has a long
+   horizontal side (``shapes.CATEGORIES``: a book's is y, a mouse's x), a
+   hypothesis whose refit box is clearly longer along the other axis is
+   dropped (unless every one would be). The prior's normalised frame scales
+   every box to the unit cube, so the mesh distance cannot see the aspect.
 
 The sweep's rotation convention: ``yaw_sweep_scores`` rotates the *points* by
 ``Rz(g)``; points of an object with yaw psi are ``Rz(psi) P_object``, so the
@@ -59,6 +70,9 @@ __all__ = [
     "icp_yaw_translation",
     "refine_with_icp",
     "canonicalise",
+    "box_turns",
+    "long_axis",
+    "category_long_axis",
 ]
 
 _ICP_BACKENDS = ("auto", "torch", "open3d", "numpy")
@@ -126,6 +140,13 @@ class CanonicalisationConfig:
             (docs/mapping.md, "Re-checking the canonical yaw").
         recheck_until_deg: no re-check after a canonicalisation that had
             this much viewpoint range.
+        box_hypotheses: add the coarse state's yaw and its three quarter
+            turns to the sweep's hypotheses (step 4 of the module docstring;
+            needs ``n_hypotheses > 1`` and the prior mesh).
+        long_side_ratio: the long-side check (step 5): a category's mean box
+            has a long horizontal side when its x / y ratio (or y / x) is at
+            least this, and a hypothesis's refit box is "clearly longer along
+            the other axis" at this ratio too. 0 turns the check off.
     """
 
     n_yaws: int = 180
@@ -143,6 +164,8 @@ class CanonicalisationConfig:
     seed: int = 0
     recheck_every_deg: float = 45.0
     recheck_until_deg: float = 180.0
+    box_hypotheses: bool = True
+    long_side_ratio: float = 1.15
 
     def __post_init__(self):
         if isinstance(self.n_yaws, bool) or not isinstance(self.n_yaws, int) or self.n_yaws < 1:
@@ -161,6 +184,9 @@ class CanonicalisationConfig:
         for name in ("icp_max_distance", "max_translation", "max_yaw_deg"):
             if not getattr(self, name) > 0:
                 raise InputValueError(f"canonicalisation.{name}: expected a positive number")
+        ratio = self.long_side_ratio
+        if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not (ratio == 0 or ratio > 1.0):
+            raise InputValueError(f"canonicalisation.long_side_ratio: expected 0 (off) or a ratio > 1, got {ratio!r}")
         for name in ("recheck_every_deg", "recheck_until_deg"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 360.0:
@@ -182,8 +208,10 @@ class CanonicalisationResult:
         icp_fitness: fraction of cloud points with a correspondence at the end.
         sweep_density_clip: the density each point could add to a sweep
             score (None: the raw sum, or no sweep).
-        hypotheses: one dict per yaw hypothesis tried (``sweep_yaw_deg``,
-            ``yaw_deg``, ``icp``, ``mesh_distance_m``), the chosen one first;
+        hypotheses: one dict per yaw hypothesis tried (``source``: "sweep"
+            or "box", ``sweep_yaw_deg``, ``yaw_deg``, ``icp``, ``box_size_m``,
+            ``long_side``: "ok" or "conflict", ``mesh_distance_m``: None for a
+            dropped conflict), the chosen one first, the dropped ones last;
             empty when only one was tried.
     """
 
@@ -566,14 +594,21 @@ def canonicalise(
     has_mesh = vertices is not None and len(vertices) > 0 and len(points) >= 10
     clip = None
     if prior.symmetric:
-        yaws, scores, searched = [state_yaw(state, R_wg)], np.zeros(0), False
+        yaws, sources, scores, searched = [state_yaw(state, R_wg)], ["state"], np.zeros(0), False
     else:
         clip = sweep_density_clip(prior, config)
         yaw, scores, angles = canonical_yaw(points, prior.density_grid, state.T_world_object[:3, 3], R_wg, config.n_yaws, device,
                                             density_clip=clip)
-        yaws, searched = [yaw], True
+        yaws, sources, searched = [yaw], ["sweep"], True
         if config.n_hypotheses > 1 and has_mesh:  # choosing between hypotheses needs the prior mesh
             yaws = sweep_peaks(scores, angles, config.n_hypotheses, config.hypothesis_separation_deg) or [yaw]
+            sources = ["sweep"] * len(yaws)
+            if config.box_hypotheses:
+                for yaw in box_turns(state_yaw(state, R_wg)):
+                    # One sweep step apart counts as the same yaw (refit and ICP would repeat the work).
+                    if all(abs(_wrap(yaw - other)) > np.pi / config.n_yaws for other in yaws):
+                        yaws.append(yaw)
+                        sources.append("box")
     candidates = []
     for yaw in yaws:
         start = box_from_points(points, yaw, state_config) if searched else state
@@ -588,12 +623,45 @@ def canonicalise(
         candidates.append(result)
     if len(candidates) == 1:
         return candidates[0]
-    distances = [mesh_distance(points, c.state, vertices, prior.mesh_faces, config.n_reference_points, config.seed) for c in candidates]
-    order = np.argsort(distances, kind="stable")  # ties keep the sweep's order
-    best = candidates[int(order[0])]
+    category_axis = category_long_axis(getattr(prior, "category", None), config.long_side_ratio)
+    conflicts = [category_axis is not None and long_axis(c.state.size, config.long_side_ratio) not in (None, category_axis)
+                 for c in candidates]
+    if all(conflicts):  # the check drops hypotheses, never all of them
+        conflicts = [False] * len(candidates)
+    kept = [i for i, conflict in enumerate(conflicts) if not conflict]
+    distances = {i: mesh_distance(points, candidates[i].state, vertices, prior.mesh_faces, config.n_reference_points, config.seed)
+                 for i in kept}
+    order = sorted(kept, key=lambda i: distances[i])  # stable: ties keep the sweep's order
+    best = candidates[order[0]]
     best.hypotheses = [
-        dict(sweep_yaw_deg=candidates[i].sweep_yaw_deg, yaw_deg=candidates[i].yaw_deg, icp=candidates[i].icp,
-             mesh_distance_m=distances[i])
-        for i in order
+        dict(source=sources[i], sweep_yaw_deg=candidates[i].sweep_yaw_deg, yaw_deg=candidates[i].yaw_deg, icp=candidates[i].icp,
+             box_size_m=[float(v) for v in candidates[i].state.size], long_side="conflict" if conflicts[i] else "ok",
+             mesh_distance_m=distances.get(i))
+        for i in order + [i for i in range(len(candidates)) if conflicts[i]]
     ]
     return best
+
+
+def box_turns(yaw: float) -> list:
+    """``yaw`` (radians) and its three quarter turns, wrapped to [-pi, pi)."""
+    return [_wrap(yaw + k * np.pi / 2.0) for k in range(4)]
+
+
+def long_axis(size, ratio: float) -> Optional[int]:
+    """0 when a box's x extent is at least ``ratio`` times its y extent, 1 for the converse, None otherwise (or ratio 0)."""
+    if not ratio:
+        return None
+    sx, sy = float(size[0]), float(size[1])
+    if sx >= ratio * sy:
+        return 0
+    if sy >= ratio * sx:
+        return 1
+    return None
+
+
+def category_long_axis(category, ratio: float) -> Optional[int]:
+    """The long horizontal axis (0: x, 1: y) of a known category's mean box (``shapes.CATEGORIES``), else None."""
+    from ..shapes import CATEGORIES
+
+    spec = CATEGORIES.get(category) if isinstance(category, str) else None
+    return None if spec is None else long_axis(spec.mean_size, ratio)
