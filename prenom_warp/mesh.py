@@ -18,7 +18,16 @@ from .errors import InputTypeError, InputValueError
 from .field import ObjectField
 from .rays import ObjectState, normalised_to_object, object_to_world
 
-__all__ = ["field_density_grid", "fill_enclosed_cavities", "mesh_density_grid", "extract_mesh", "DEFAULT_MESH_THRESHOLD"]
+__all__ = [
+    "field_density_grid",
+    "fill_enclosed_cavities",
+    "observed_space",
+    "fill_unobserved_from_prior",
+    "resample_grid",
+    "mesh_density_grid",
+    "extract_mesh",
+    "DEFAULT_MESH_THRESHOLD",
+]
 
 # Marching-cubes level on raw density (authors' code: about 2.0).
 DEFAULT_MESH_THRESHOLD = 2.0
@@ -114,12 +123,115 @@ def fill_enclosed_cavities(grid: np.ndarray, threshold: float, seal_gaps: int = 
     return out
 
 
+def observed_space(views, state: ObjectState, resolution: int, margin: float = 0.004) -> tuple[np.ndarray, np.ndarray]:
+    """What the views saw of the object's grid: (free, hidden), each (R, R, R) bool.
+
+    A vertex (``(i, j, k) / (R - 1)`` in the normalised frame, placed by
+    ``state``) that lies in front of a view's camera and projects into its
+    image (nearest pixel) onto a valid depth ``d`` is, in that view, *free*
+    when nearer than ``d - margin`` (the camera saw past it) and *behind*
+    when farther than ``d + margin`` (a surface hid it). ``free``: free in
+    some view; ``hidden``: behind in some view and free in none (inside the
+    object, or occluded wherever it was in view). Vertices within ``margin``
+    of every observed depth, or never in view, are neither.
+
+    Args:
+        views: objects with ``depth`` ((H, W) float32 metres, 0 invalid),
+            ``intrinsics`` (CameraIntrinsics) and ``T_world_camera`` ((4, 4),
+            OpenCV axes), e.g. ``trainer.TrainingView``.
+        state: the object's box (world frame).
+        resolution: R.
+        margin: metres; depth noise, and the band around the observed
+            surface that is left to the field.
+    """
+    if not isinstance(state, ObjectState):
+        raise InputTypeError(f"state: expected an ObjectState, got {type(state).__name__}")
+    resolution = _check_resolution(resolution)
+    if not (isinstance(margin, (int, float)) and not isinstance(margin, bool) and np.isfinite(margin) and margin >= 0):
+        raise InputValueError(f"margin: expected metres >= 0, got {margin!r}")
+    axis = np.arange(resolution, dtype=np.float64) / (resolution - 1)
+    normalised = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    world = object_to_world(normalised_to_object(normalised, state.size), state.T_world_object)
+    free = np.zeros(len(world), dtype=bool)
+    behind = np.zeros(len(world), dtype=bool)
+    for view in views:
+        K = view.intrinsics
+        T_cw = np.linalg.inv(np.asarray(view.T_world_camera, dtype=np.float64))
+        camera = world @ T_cw[:3, :3].T + T_cw[:3, 3]
+        z = camera[:, 2]
+        in_front = z > 1e-6
+        safe_z = np.where(in_front, z, 1.0)
+        u = np.rint(K.fx * camera[:, 0] / safe_z + K.cx)
+        v = np.rint(K.fy * camera[:, 1] / safe_z + K.cy)
+        index = np.flatnonzero(in_front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height))
+        depth = view.depth[v[index].astype(np.int64), u[index].astype(np.int64)]
+        valid = depth > 0
+        free[index[valid & (z[index] < depth - margin)]] = True
+        behind[index[valid & (z[index] > depth + margin)]] = True
+    shape = (resolution,) * 3
+    return free.reshape(shape), (behind & ~free).reshape(shape)
+
+
+def fill_unobserved_from_prior(grid: np.ndarray, prior_grid: np.ndarray, hidden: np.ndarray) -> np.ndarray:
+    """``grid``, with the larger of ``grid`` and ``prior_grid`` where ``hidden``.
+
+    Rays end at the first surface, so nothing trains the density behind it:
+    a field started from a solid prior (a book) drifts below the iso level
+    inside and meshes as internal surfaces no camera saw (the room's book:
+    65 % of its mesh area more than 4 mm inside its box). Where the views saw
+    only surfaces in front of a vertex (``observed_space``'s ``hidden``), the
+    category prior's occupancy stands; elsewhere the field alone decides.
+    The prior only adds: a cavity both leave empty (a mug's inside) stays
+    empty.
+
+    Args:
+        grid: (R, R, R) the field's raw densities.
+        prior_grid: (R, R, R) the prior's densities at the same vertices (the
+            normalised frames coincide).
+        hidden: (R, R, R) bool, :func:`observed_space`.
+
+    Returns:
+        A float32 copy.
+    """
+    grid = np.asarray(grid, dtype=np.float32)
+    prior_grid = np.asarray(prior_grid, dtype=np.float32)
+    hidden = np.asarray(hidden)
+    if grid.ndim != 3 or prior_grid.shape != grid.shape or hidden.shape != grid.shape or hidden.dtype != bool:
+        raise InputValueError(
+            f"fill_unobserved_from_prior: expected grid, prior_grid (float) and hidden (bool) of one (R, R, R) shape,"
+            f" got {grid.shape}, {prior_grid.shape} and {hidden.shape} {hidden.dtype}"
+        )
+    return np.where(hidden, np.maximum(grid, prior_grid), grid).astype(np.float32)
+
+
+def resample_grid(grid, resolution: int, device=None, scale=None) -> np.ndarray:
+    """(R, R, R) trilinear samples of a vertex-aligned grid over the unit cube at another resolution R.
+
+    ``scale``: (3,) the target box's extents over the source box's, both
+    centred alike (a padded NeRF box around a prior's box): target vertex
+    ``p`` samples the source at ``(p - 1/2) * scale + 1/2`` (0 outside it).
+    """
+    from .ops.density_grid import density_grid_points, query_density_grid
+
+    resolution = _check_resolution(resolution)
+    if isinstance(grid, torch.Tensor):
+        source = grid.detach().to(dtype=torch.float32, device=device if device is not None else grid.device)
+    else:
+        source = torch.as_tensor(np.asarray(grid, dtype=np.float32), device=device)
+    source = source.contiguous()
+    points = density_grid_points(resolution, source.device)
+    if scale is not None:
+        factor = torch.as_tensor(np.asarray(scale, dtype=np.float64).reshape(3), dtype=torch.float32, device=source.device)
+        points = ((points - 0.5) * factor + 0.5).contiguous()
+    return query_density_grid(points, source).reshape((resolution,) * 3).cpu().numpy()
+
+
 def mesh_density_grid(
     grid: np.ndarray,
     threshold: float = DEFAULT_MESH_THRESHOLD,
     *,
     fill_cavities: bool = True,
-    close_box_faces: bool = False,
+    close_box_faces: bool | str = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Marching cubes on a density grid over the unit cube (the mesh part of :func:`extract_mesh`).
 
@@ -157,15 +269,20 @@ def mesh_density_grid(
                 " inside it (untrained field?)"
             )
     spacing = 1.0 / (resolution - 1)
+    if close_box_faces not in (True, False, "except_bottom"):
+        raise InputValueError(f"close_box_faces: expected True, False or 'except_bottom', got {close_box_faces!r}")
+    bottom_pad = 0 if close_box_faces == "except_bottom" else 1
     if close_box_faces:
-        grid = np.pad(grid, 1, constant_values=0.0)  # empty outside the box (the density grid's convention)
+        # Empty outside the box (the density grid's convention); "except_bottom" pads no layer below the
+        # bottom face, so marching cubes finds no surface on it, as without padding.
+        grid = np.pad(grid, ((1, 1), (1, 1), (bottom_pad, 1)), constant_values=0.0)
     # Density grows into the object: "ascent" is the winding whose normals point
     # outwards here (positive trimesh volume; checked in tests/test_mesh.py).
     vertices, faces, _, _ = marching_cubes(grid, level=threshold, spacing=(spacing,) * 3, gradient_direction="ascent")
     if close_box_faces:
         # Back to the box's vertex coordinates; a face between the last grid vertex
         # and the pad lies on the box face (the clip below puts it there).
-        vertices = vertices - spacing
+        vertices = vertices - spacing * np.array([1.0, 1.0, bottom_pad])
     vertices = np.clip(vertices, 0.0, 1.0)  # float round-off at the grid's faces
     return vertices.astype(np.float64), faces.astype(np.int64)
 
@@ -179,7 +296,10 @@ def extract_mesh(
     world: bool = False,
     chunk: int = 1 << 18,
     fill_cavities: bool = True,
-    close_box_faces: bool = False,
+    close_box_faces: bool | str = False,
+    prior_grid=None,
+    hidden: Optional[np.ndarray] = None,
+    prior_scale=None,
 ):
     """Marching cubes on the field's density grid, vertex colours from the field.
 
@@ -203,6 +323,15 @@ def extract_mesh(
             bottom (28 % of its ground-truth surface more than 3 mm from the
             mesh, from its prior, by an ad hoc count). False (default): open there, as the
             grid has it (a table-top object's bottom is never seen).
+            "except_bottom": closed at every face but the bottom one
+            (normalised z = 0, the object frame's down).
+        prior_grid: the category prior's density grid (any resolution; the
+            same normalised frame); with ``hidden``, hidden vertices take the
+            larger of the field's and the prior's density
+            (:func:`fill_unobserved_from_prior`) before the cavities are filled.
+        hidden: (resolution,)^3 bool, :func:`observed_space`'s second grid.
+        prior_scale: (3,) the field's box over the prior's box when the
+            field's is padded (:func:`resample_grid`); None: the same box.
 
     Returns:
         trimesh.Trimesh with per-vertex RGBA colours (uint8), faces wound so
@@ -220,7 +349,11 @@ def extract_mesh(
         raise InputValueError("world=True needs the object's state")
     if state is not None and not isinstance(state, ObjectState):
         raise InputTypeError(f"state: expected an ObjectState, got {type(state).__name__}")
+    if (prior_grid is None) != (hidden is None):
+        raise InputValueError("extract_mesh: prior_grid and hidden go together (both or neither)")
     grid = field_density_grid(field, resolution, chunk).cpu().numpy()
+    if prior_grid is not None:
+        grid = fill_unobserved_from_prior(grid, resample_grid(prior_grid, resolution, field.device, prior_scale), hidden)
     vertices, faces = mesh_density_grid(grid, threshold, fill_cavities=fill_cavities, close_box_faces=close_box_faces)
     points = torch.as_tensor(vertices, dtype=torch.float32, device=field.device).contiguous()
     rgb = torch.cat(_evaluate_chunked(lambda p: field(p)[0], points, chunk)).cpu().numpy()

@@ -719,8 +719,17 @@ def test_mapper_maps_two_rendered_mugs_with_a_prior(offline, tmp_path):
         # sweep: within 10 deg of the true canonical yaw, 1 cm, 5 % in size.
         assert errors["rotation_error_deg"] < 10.0 and errors["translation_error_cm"] < 1.0 and errors["size_error_pct"] < 5.0
         assert obj.iterations == 4
+        # The mesh took the prior where the keyframes saw only surfaces in front (mapper.mesh_prior_fill).
+        assert 0.0 < obj.info["mesh_hidden_fraction"] < 1.0
     if not offline:
         assert all(o.info["ready"] == "ready" and o.info["ready_step"] < 15 for o in objects)
+
+
+def test_mapper_config_checks_the_mesh_free_margin():
+    from prenom_warp.mapping import MapperConfig
+
+    with pytest.raises(InputValueError, match="mesh_free_margin"):
+        MapperConfig(mesh_free_margin=-0.01)
 
 
 @pytest.mark.slow

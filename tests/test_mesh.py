@@ -137,6 +137,23 @@ def test_close_box_faces_closes_an_object_that_fills_the_box_up_to_its_faces():
     assert closed.volume == pytest.approx(np.asarray(open_mesh.vertices)[:, 2].mean(), abs=1e-6)
 
 
+def test_close_box_faces_except_bottom_leaves_the_bottom_face_open():
+    """Dense below z = 0.5: closed at the four sides and the top plane, open on the bottom face (z = 0)."""
+    R = 17
+    z = np.arange(R) / (R - 1)
+    grid = np.broadcast_to(np.where(z < 0.5, 10.0, 0.0), (R, R, R)).astype(np.float32)
+    closed_v, closed_f = mesh_density_grid(grid, 2.0, close_box_faces=True)
+    open_v, open_f = mesh_density_grid(grid, 2.0, close_box_faces="except_bottom")
+    height = float(open_v[:, 2].max())  # the top plane, between the grid vertices at z = 0.5 -/+ 1/32
+    on_bottom = lambda v, f: np.all(v[f][:, :, 2] == 0.0, axis=1)  # noqa: E731
+    assert on_bottom(closed_v, closed_f).any() and not on_bottom(open_v, open_f).any()
+    # The open mesh: the top plane (area 1) and four sides of the height; the closed one adds the bottom (1).
+    assert trimesh_area(open_v, open_f) == pytest.approx(1.0 + 4.0 * height, rel=1e-6)
+    assert trimesh_area(closed_v, closed_f) == pytest.approx(2.0 + 4.0 * height, rel=1e-6)
+    with pytest.raises(InputValueError, match="except_bottom"):
+        mesh_density_grid(grid, 2.0, close_box_faces="bottom")
+
+
 @pytest.mark.parametrize("close_box_faces", [False, True])
 def test_mesh_density_grid_is_extract_meshs_geometry(close_box_faces):
     """The grid-level marching cubes (what a prior's M_k is made of) gives extract_mesh's vertices and faces."""
@@ -215,3 +232,106 @@ def test_fill_seals_pinholes_but_not_openings():
     np.testing.assert_array_equal(fill_enclosed_cavities(bowl, 2.0, seal_gaps=1), bowl)
     with pytest.raises(InputValueError, match="seal_gaps"):
         fill_enclosed_cavities(shell, 2.0, seal_gaps=-1)
+
+
+# --------------------------------------------------------------------------- unobserved space and the prior
+
+
+def _wall_view(depth_m=2.0, width=64, height=48, focal=40.0):
+    """A camera at the origin looking along +z at a wall ``depth_m`` away (OpenCV axes)."""
+    from types import SimpleNamespace
+
+    from prenom_warp.frames import CameraIntrinsics
+
+    K = CameraIntrinsics(focal, focal, (width - 1) / 2, (height - 1) / 2, width, height)
+    return SimpleNamespace(depth=np.full((height, width), depth_m, np.float32), intrinsics=K, T_world_camera=np.eye(4)), K
+
+
+def test_observed_space_is_free_in_front_of_the_depth_and_hidden_behind_it():
+    from prenom_warp.mesh import observed_space
+
+    view, K = _wall_view()
+    T = np.eye(4)
+    T[:3, 3] = (0.0, 0.0, 2.0)  # a box straddling the wall
+    state = ObjectState(T, np.array([0.4, 0.3, 0.4]))
+    free, hidden = observed_space([view], state, 9, margin=0.01)
+    axis = np.arange(9) / 8.0
+    z = 2.0 + (axis - 0.5) * 0.4  # world z of the vertices' third index: 1.8 ... 2.2 in steps of 0.05
+    # The box projects inside the image (fx 40, 64 px); the vertices at z = 2.0 are within the margin.
+    np.testing.assert_array_equal(free, np.broadcast_to(z < 2.0 - 0.01, (9, 9, 9)))
+    np.testing.assert_array_equal(hidden, np.broadcast_to(z > 2.0 + 0.01, (9, 9, 9)))
+    # Seen free from a second view (a nearer wall seen from farther back), a vertex is not hidden.
+    T_back = np.eye(4)
+    T_back[2, 3] = -1.0
+    far = type(view)(depth=np.full((48, 64), 3.3, np.float32), intrinsics=K, T_world_camera=T_back)
+    free2, hidden2 = observed_space([view, far], state, 9, margin=0.01)
+    np.testing.assert_array_equal(free2, np.broadcast_to(z < 2.3 - 0.01, (9, 9, 9)))
+    assert not hidden2.any()
+    # Invalid depth (0) tells nothing; a view looking away sees nothing of the box.
+    view.depth[:] = 0.0
+    assert not any(m.any() for m in observed_space([view], state, 9))
+    away = type(view)(depth=np.full((48, 64), 5.0, np.float32), intrinsics=K, T_world_camera=np.diag([-1.0, 1.0, -1.0, 1.0]))
+    assert not any(m.any() for m in observed_space([away], state, 9))
+    with pytest.raises(InputValueError, match="margin"):
+        observed_space([view], state, 9, margin=-1.0)
+
+
+def test_fill_unobserved_from_prior_takes_the_prior_only_where_hidden():
+    from prenom_warp.mesh import fill_unobserved_from_prior
+
+    rng = np.random.default_rng(0)
+    grid, prior = rng.uniform(0, 5, (6, 6, 6)).astype(np.float32), rng.uniform(0, 5, (6, 6, 6)).astype(np.float32)
+    hidden = rng.uniform(size=(6, 6, 6)) < 0.5
+    out = fill_unobserved_from_prior(grid, prior, hidden)
+    np.testing.assert_array_equal(out[~hidden], grid[~hidden])
+    np.testing.assert_array_equal(out[hidden], np.maximum(grid, prior)[hidden])
+    with pytest.raises(InputValueError, match="one \\(R, R, R\\) shape"):
+        fill_unobserved_from_prior(grid, prior[:5], hidden)
+    with pytest.raises(InputValueError, match="bool"):
+        fill_unobserved_from_prior(grid, prior, hidden.astype(np.float32))
+
+
+def test_resample_grid_matches_a_linear_grid_with_and_without_scale():
+    from prenom_warp.mesh import resample_grid
+
+    axis = np.arange(5, dtype=np.float32) / 4.0
+    linear = np.broadcast_to(axis[:, None, None], (5, 5, 5)).copy()  # density = x
+    out = resample_grid(linear, 9)
+    np.testing.assert_allclose(out, np.broadcast_to((np.arange(9) / 8.0)[:, None, None], (9, 9, 9)), atol=1e-6)
+    scaled = resample_grid(linear, 9, scale=[0.5, 1.0, 1.0])  # the target box is half as wide along x
+    np.testing.assert_allclose(scaled[:, 0, 0], 0.25 + 0.5 * np.arange(9) / 8.0, atol=1e-6)
+    wider = resample_grid(linear, 9, scale=[2.0, 1.0, 1.0])  # twice as wide: outside the source is 0
+    assert wider[0, 4, 4] == 0.0 and wider[4, 4, 4] == pytest.approx(0.5)
+
+
+def test_the_prior_closes_a_hollow_no_camera_saw_into():
+    """A slab whose inside drifted below the iso level and opens onto the unseen bottom face: filling the
+    cavities cannot close it (it reaches a face), the prior's solid slab can, and only where nothing was seen."""
+    from prenom_warp.mesh import fill_unobserved_from_prior
+
+    R = 33
+    i = np.arange(R)
+    x, y, z = np.meshgrid(i, i, i, indexing="ij")
+    slab = (x >= 4) & (x <= 28) & (y >= 4) & (y <= 28) & (z <= 12)
+    field = np.where(slab, 50.0, 0.0).astype(np.float32)
+    field[8:25, 8:25, 0:9] = 0.0  # the hollow, open at the bottom face (z = 0)
+    prior = np.where(slab, 30.0, 0.0).astype(np.float32)
+    hidden = slab  # the cameras saw the air above the slab, nothing under its top
+    raw = trimesh_area(*mesh_density_grid(field, 2.0))
+    filled_vertices, filled_faces = mesh_density_grid(fill_unobserved_from_prior(field, prior, hidden), 2.0)
+    solid = trimesh_area(*mesh_density_grid(prior, 2.0))
+    assert raw > 1.3 * solid  # the hollow's walls and ceiling (the slab's bottom face is open in both)
+    # The slab's outer surface only: its area (the iso level sits a little differently between 50 and 30)
+    # and no vertex deep inside it.
+    assert trimesh_area(filled_vertices, filled_faces) == pytest.approx(solid, rel=0.01)
+    deep = np.all((filled_vertices * (R - 1) > [6, 6, 1]) & (filled_vertices * (R - 1) < [26, 26, 10]), axis=1)
+    assert not deep.any()
+    # Seen from below as well (seen free, so not hidden), the hollow is real and stays.
+    hollow = (x >= 8) & (x <= 24) & (y >= 8) & (y <= 24) & (z <= 8)
+    kept = trimesh_area(*mesh_density_grid(fill_unobserved_from_prior(field, prior, slab & ~hollow), 2.0))
+    assert kept == pytest.approx(raw, rel=1e-6)
+
+
+def trimesh_area(vertices, faces) -> float:
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())

@@ -92,6 +92,16 @@ class MapperConfig:
             fraction per axis (0: the prior's own unit cube, which priors
             are trained in; the reported size is always the unpadded box).
         mesh_resolution, mesh_threshold: marching cubes (raw density).
+        mesh_prior_fill: for objects with a prior, grid vertices that the
+            keyframes saw only behind a surface (never as free space) take
+            the larger of the field's and the prior's density before
+            marching cubes (``mesh.observed_space``,
+            ``mesh.fill_unobserved_from_prior``): nothing trains a field
+            behind the surfaces its rays end on, and a solid prior's inside
+            drifts below the iso level into internal surfaces (docs/mapping.md).
+        mesh_free_margin: metres; a vertex is free in a keyframe when its
+            depth lies this much beyond the vertex, behind a surface when
+            this much before it.
         min_output_observations: tracks seen fewer times are spurious
             detections and are dropped at the end.
         seed: seeds the association subsets, the fields and the trainers.
@@ -136,6 +146,8 @@ class MapperConfig:
     nerf_padding: float = 0.0
     mesh_resolution: int = 128
     mesh_threshold: float = 2.0
+    mesh_prior_fill: bool = True
+    mesh_free_margin: float = 0.004
     min_output_observations: int = 3
     seed: int = 0
     checkpoint_every: int = 25  # acts only for a Mapper given a checkpoint path
@@ -157,6 +169,8 @@ class MapperConfig:
             value = getattr(self, name)
             if value is not None and not value >= 0:
                 raise InputValueError(f"mapper.{name}: expected None or a number of seconds >= 0, got {value!r}")
+        if isinstance(self.mesh_free_margin, bool) or not isinstance(self.mesh_free_margin, (int, float)) or not self.mesh_free_margin >= 0:
+            raise InputValueError(f"mapper.mesh_free_margin: expected metres >= 0, got {self.mesh_free_margin!r}")
         if not 0.0 <= self.min_viewpoint_range_deg <= 360.0:
             raise InputValueError("mapper.min_viewpoint_range_deg: expected degrees in [0, 360]")
         if not self.nerf_padding >= 0.0:
@@ -713,11 +727,22 @@ class Mapper:
         )
 
     def _mesh(self, obj: MappedObject):
-        from ..mesh import extract_mesh
+        from ..mesh import extract_mesh, observed_space
 
+        fill = {}
+        if self.config.mesh_prior_fill and obj.prior is not None and obj.keyframes:
+            _, hidden = observed_space([k.view for k in obj.keyframes], obj.trainer.state, self.config.mesh_resolution,
+                                       self.config.mesh_free_margin)
+            # Closed at the box's sides and top: a tight box touches the object there, and where the prior fills
+            # the hidden inside up to a face the grid's border alone would leave that side open. The bottom stays
+            # open as without the fill (a table-top object's bottom is never seen).
+            fill = dict(prior_grid=obj.prior.density_grid, hidden=hidden, close_box_faces="except_bottom",
+                        prior_scale=np.asarray(obj.trainer.state.size) / np.asarray(obj.state.size))
+            obj.info["mesh_hidden_fraction"] = float(hidden.mean())
         try:
             return extract_mesh(
-                obj.trainer.field, self.config.mesh_resolution, self.config.mesh_threshold, obj.trainer.state, world=True
+                obj.trainer.field, self.config.mesh_resolution, self.config.mesh_threshold, obj.trainer.state, world=True,
+                **fill,
             )
         except InputValueError as error:
             warnings.warn(f"object {obj.id} ({obj.category}): no mesh: {error}", MapperWarning, stacklevel=3)
