@@ -62,6 +62,8 @@ class DemoConfig:
             come from the test split).
         iterations, n_rays: per-object training budget and rays per step.
         mesh_resolution: marching cubes grid.
+        mesh_prior_fill: the mapper's hidden-space fill from the prior
+            (``MapperConfig.mesh_prior_fill``).
         eval_samples, eval_emd: surface samples and EMD points of the evaluation.
         image_px: side of each per-object picture.
     """
@@ -74,9 +76,14 @@ class DemoConfig:
     iterations: int = 150
     n_rays: int = 1024
     mesh_resolution: int = 64
+    mesh_prior_fill: bool = True
     eval_samples: int = 50_000
     eval_emd: int = 1024
     image_px: int = 192
+
+    def __post_init__(self):
+        if not isinstance(self.mesh_prior_fill, bool):
+            raise InputValueError(f"demo.mesh_prior_fill: expected true or false, got {self.mesh_prior_fill!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -404,7 +411,7 @@ def _map(cfg: DemoConfig, scene_dir: pathlib.Path, map_dir: pathlib.Path, device
     sequence = open_sequence(scene_dir)
     config = MapperConfig(
         trainer=TrainerConfig(n_rays=cfg.n_rays, seed=seed), device=device, offline=True,
-        iterations=cfg.iterations, mesh_resolution=cfg.mesh_resolution, seed=seed,
+        iterations=cfg.iterations, mesh_resolution=cfg.mesh_resolution, mesh_prior_fill=cfg.mesh_prior_fill, seed=seed,
     )
     mapper = Mapper(config)
     for frame in tqdm(sequence, desc="associate", unit="frame", total=len(sequence)):

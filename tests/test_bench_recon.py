@@ -55,6 +55,12 @@ def bench(tmp_path_factory):
     stdout = io.StringIO()
     with pytest.MonkeyPatch.context() as patch, contextlib.redirect_stdout(stdout):
         patch.setitem(sys.modules, "open3d", None)  # "import open3d" raises ImportError
+        # Only the tiny mug prior: the shipped collection (which has a book prior) is not searched, so
+        # the book takes the no-prior path whatever the package ships.
+        from prenom_warp.priors import collection
+
+        patch.setattr(collection, "DATA_DIR", root / "no_shipped_priors")
+        patch.delenv(collection.PRIOR_PATH_ENV, raising=False)
         assert main(argv) == 0
     return out, stdout.getvalue()
 

@@ -22,6 +22,15 @@ def test_categories_with_and_without_priors():
     assert choose_categories(1, ["mug"]) == ["book"]
 
 
+def test_demo_config_checks_the_mesh_prior_fill_switch():
+    from prenom_warp.demo import DemoConfig
+    from prenom_warp.errors import InputValueError
+
+    assert DemoConfig(mesh_prior_fill=False).to_dict()["mesh_prior_fill"] is False
+    with pytest.raises(InputValueError, match="mesh_prior_fill"):
+        DemoConfig(mesh_prior_fill="no")
+
+
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     from prenom_warp.cli import main

@@ -730,6 +730,10 @@ def test_mapper_config_checks_the_mesh_free_margin():
 
     with pytest.raises(InputValueError, match="mesh_free_margin"):
         MapperConfig(mesh_free_margin=-0.01)
+    with pytest.raises(InputValueError, match="mesh_prior_fill"):
+        MapperConfig(mesh_prior_fill="no")  # a YAML/JSON string must not read as true
+    with pytest.raises(InputValueError, match="box_hypotheses"):
+        canon.CanonicalisationConfig(box_hypotheses="off")
 
 
 @pytest.mark.slow

@@ -184,6 +184,8 @@ class CanonicalisationConfig:
         for name in ("icp_max_distance", "max_translation", "max_yaw_deg"):
             if not getattr(self, name) > 0:
                 raise InputValueError(f"canonicalisation.{name}: expected a positive number")
+        if not isinstance(self.box_hypotheses, bool):
+            raise InputValueError(f"canonicalisation.box_hypotheses: expected true or false, got {self.box_hypotheses!r}")
         ratio = self.long_side_ratio
         if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not (ratio == 0 or ratio > 1.0):
             raise InputValueError(f"canonicalisation.long_side_ratio: expected 0 (off) or a ratio > 1, got {ratio!r}")

@@ -169,6 +169,8 @@ class MapperConfig:
             value = getattr(self, name)
             if value is not None and not value >= 0:
                 raise InputValueError(f"mapper.{name}: expected None or a number of seconds >= 0, got {value!r}")
+        if not isinstance(self.mesh_prior_fill, bool):
+            raise InputValueError(f"mapper.mesh_prior_fill: expected true or false, got {self.mesh_prior_fill!r}")
         if isinstance(self.mesh_free_margin, bool) or not isinstance(self.mesh_free_margin, (int, float)) or not self.mesh_free_margin >= 0:
             raise InputValueError(f"mapper.mesh_free_margin: expected metres >= 0, got {self.mesh_free_margin!r}")
         if not 0.0 <= self.min_viewpoint_range_deg <= 360.0:
