@@ -123,7 +123,8 @@ def fill_enclosed_cavities(grid: np.ndarray, threshold: float, seal_gaps: int = 
     return out
 
 
-def observed_space(views, state: ObjectState, resolution: int, margin: float = 0.004) -> tuple[np.ndarray, np.ndarray]:
+def observed_space(views, state: ObjectState, resolution: int, margin: float = 0.004, device=None,
+                   max_views: Optional[int] = None) -> tuple[np.ndarray, np.ndarray]:
     """What the views saw of the object's grid: (free, hidden), each (R, R, R) bool.
 
     A vertex (``(i, j, k) / (R - 1)`` in the normalised frame, placed by
@@ -143,33 +144,53 @@ def observed_space(views, state: ObjectState, resolution: int, margin: float = 0
         resolution: R.
         margin: metres; depth noise, and the band around the observed
             surface that is left to the field.
+        device: torch device of the projections; None: the CPU.
+        max_views: use at most this many views, evenly spread over the
+            sequence given (None: all). Each view projects all R^3 vertices:
+            50 keyframes of a 96^3 grid cost seconds per object on a 2-core
+            CPU, and a few views from around the object see the same space.
     """
     if not isinstance(state, ObjectState):
         raise InputTypeError(f"state: expected an ObjectState, got {type(state).__name__}")
     resolution = _check_resolution(resolution)
     if not (isinstance(margin, (int, float)) and not isinstance(margin, bool) and np.isfinite(margin) and margin >= 0):
         raise InputValueError(f"margin: expected metres >= 0, got {margin!r}")
-    axis = np.arange(resolution, dtype=np.float64) / (resolution - 1)
-    normalised = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
-    world = object_to_world(normalised_to_object(normalised, state.size), state.T_world_object)
-    free = np.zeros(len(world), dtype=bool)
-    behind = np.zeros(len(world), dtype=bool)
+    views = list(views)
+    if max_views is not None:
+        if isinstance(max_views, bool) or not isinstance(max_views, (int, np.integer)) or max_views < 1:
+            raise InputValueError(f"max_views: expected None or an integer >= 1, got {max_views!r}")
+        if len(views) > max_views:
+            views = [views[int(i)] for i in np.round(np.linspace(0, len(views) - 1, int(max_views)))]
+    device = torch.device("cpu") if device is None else torch.device(device)
+    axis = torch.arange(resolution, dtype=torch.float64) / (resolution - 1)
+    normalised = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), dim=-1).reshape(-1, 3)
+    size = torch.as_tensor(np.asarray(state.size, dtype=np.float64))
+    # Object-frame metres (normalised_to_object), float32 on the device: micrometre round-off.
+    object_points = ((normalised - 0.5) * size).to(dtype=torch.float32, device=device)
+    T_wo = np.asarray(state.T_world_object, dtype=np.float64)
+    n = object_points.shape[0]
+    free = torch.zeros(n, dtype=torch.bool, device=device)
+    behind = torch.zeros(n, dtype=torch.bool, device=device)
     for view in views:
         K = view.intrinsics
-        T_cw = np.linalg.inv(np.asarray(view.T_world_camera, dtype=np.float64))
-        camera = world @ T_cw[:3, :3].T + T_cw[:3, 3]
+        T_co = np.linalg.inv(np.asarray(view.T_world_camera, dtype=np.float64)) @ T_wo  # object to camera, on the host
+        R = torch.as_tensor(T_co[:3, :3], dtype=torch.float32, device=device)
+        t = torch.as_tensor(T_co[:3, 3], dtype=torch.float32, device=device)
+        camera = object_points @ R.T + t
         z = camera[:, 2]
         in_front = z > 1e-6
-        safe_z = np.where(in_front, z, 1.0)
-        u = np.rint(K.fx * camera[:, 0] / safe_z + K.cx)
-        v = np.rint(K.fy * camera[:, 1] / safe_z + K.cy)
-        index = np.flatnonzero(in_front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height))
-        depth = view.depth[v[index].astype(np.int64), u[index].astype(np.int64)]
-        valid = depth > 0
-        free[index[valid & (z[index] < depth - margin)]] = True
-        behind[index[valid & (z[index] > depth + margin)]] = True
+        safe_z = torch.where(in_front, z, torch.ones_like(z))
+        u = torch.round(K.fx * camera[:, 0] / safe_z + K.cx)
+        v = torch.round(K.fy * camera[:, 1] / safe_z + K.cy)
+        inside = in_front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+        depth_image = torch.as_tensor(np.ascontiguousarray(view.depth, dtype=np.float32), device=device)
+        # Gather at clamped pixels, then mask: no data-dependent shapes (no host sync on CUDA).
+        depth = depth_image[v.clamp(0, K.height - 1).long(), u.clamp(0, K.width - 1).long()]
+        seen = inside & (depth > 0)
+        free |= seen & (z < depth - margin)
+        behind |= seen & (z > depth + margin)
     shape = (resolution,) * 3
-    return free.reshape(shape), (behind & ~free).reshape(shape)
+    return free.reshape(shape).cpu().numpy(), (behind & ~free).reshape(shape).cpu().numpy()
 
 
 def fill_unobserved_from_prior(grid: np.ndarray, prior_grid: np.ndarray, hidden: np.ndarray) -> np.ndarray:

@@ -274,6 +274,13 @@ def test_observed_space_is_free_in_front_of_the_depth_and_hidden_behind_it():
     assert not any(m.any() for m in observed_space([away], state, 9))
     with pytest.raises(InputValueError, match="margin"):
         observed_space([view], state, 9, margin=-1.0)
+    # max_views: the views evenly spread over the sequence (first and last kept).
+    view.depth[:] = 2.0
+    only_far = observed_space([far, view, view, far], state, 9, margin=0.01, max_views=2)
+    np.testing.assert_array_equal(only_far[0], free2)
+    assert not only_far[1].any()  # the two kept are the far view's: nothing hidden
+    with pytest.raises(InputValueError, match="max_views"):
+        observed_space([view], state, 9, max_views=0)
 
 
 def test_fill_unobserved_from_prior_takes_the_prior_only_where_hidden():

@@ -102,6 +102,9 @@ class MapperConfig:
         mesh_free_margin: metres; a vertex is free in a keyframe when its
             depth lies this much beyond the vertex, behind a surface when
             this much before it.
+        mesh_visibility_views: at most this many of the object's keyframes,
+            evenly spread, decide what was seen (each projects the whole
+            mesh grid).
         min_output_observations: tracks seen fewer times are spurious
             detections and are dropped at the end.
         seed: seeds the association subsets, the fields and the trainers.
@@ -148,6 +151,7 @@ class MapperConfig:
     mesh_threshold: float = 2.0
     mesh_prior_fill: bool = True
     mesh_free_margin: float = 0.004
+    mesh_visibility_views: int = 16
     min_output_observations: int = 3
     seed: int = 0
     checkpoint_every: int = 25  # acts only for a Mapper given a checkpoint path
@@ -157,7 +161,8 @@ class MapperConfig:
     def __post_init__(self):
         if isinstance(self.checkpoint_every, bool) or not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
             raise InputValueError(f"mapper.checkpoint_every: expected an integer >= 0 (frames), got {self.checkpoint_every!r}")
-        for name in ("min_observations", "max_keyframes", "mesh_resolution", "min_output_observations", "view_flush_every"):
+        for name in ("min_observations", "max_keyframes", "mesh_resolution", "min_output_observations", "view_flush_every",
+                     "mesh_visibility_views"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise InputValueError(f"mapper.{name}: expected an integer >= 1, got {value!r}")
@@ -734,7 +739,8 @@ class Mapper:
         fill = {}
         if self.config.mesh_prior_fill and obj.prior is not None and obj.keyframes:
             _, hidden = observed_space([k.view for k in obj.keyframes], obj.trainer.state, self.config.mesh_resolution,
-                                       self.config.mesh_free_margin)
+                                       self.config.mesh_free_margin, device=obj.trainer.field.device,
+                                       max_views=self.config.mesh_visibility_views)
             # Closed at the box's sides and top: a tight box touches the object there, and where the prior fills
             # the hidden inside up to a face the grid's border alone would leave that side open. The bottom stays
             # open as without the fill (a table-top object's bottom is never seen).
