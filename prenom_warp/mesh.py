@@ -161,12 +161,12 @@ def observed_space(views, state: ObjectState, resolution: int, margin: float = 0
             raise InputValueError(f"max_views: expected None or an integer >= 1, got {max_views!r}")
         if len(views) > max_views:
             views = [views[int(i)] for i in np.round(np.linspace(0, len(views) - 1, int(max_views)))]
+    from .ops.density_grid import density_grid_points
+
     device = torch.device("cpu") if device is None else torch.device(device)
-    axis = torch.arange(resolution, dtype=torch.float64) / (resolution - 1)
-    normalised = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), dim=-1).reshape(-1, 3)
-    size = torch.as_tensor(np.asarray(state.size, dtype=np.float64))
+    size = torch.as_tensor(np.asarray(state.size, dtype=np.float32), device=device)
     # Object-frame metres (normalised_to_object), float32 on the device: micrometre round-off.
-    object_points = ((normalised - 0.5) * size).to(dtype=torch.float32, device=device)
+    object_points = (density_grid_points(resolution, device) - 0.5) * size
     T_wo = np.asarray(state.T_world_object, dtype=np.float64)
     n = object_points.shape[0]
     free = torch.zeros(n, dtype=torch.bool, device=device)
@@ -272,6 +272,8 @@ def mesh_density_grid(
     grid = np.asarray(grid)
     if grid.ndim != 3 or len(set(grid.shape)) != 1 or grid.shape[0] < 2:
         raise InputValueError(f"grid: expected an (R, R, R) array with R >= 2, got shape {grid.shape}")
+    if close_box_faces not in (True, False, "except_bottom"):
+        raise InputValueError(f"close_box_faces: expected True, False or 'except_bottom', got {close_box_faces!r}")
     resolution = grid.shape[0]
     threshold = float(threshold)
     low, high = float(grid.min()), float(grid.max())
@@ -290,8 +292,6 @@ def mesh_density_grid(
                 " inside it (untrained field?)"
             )
     spacing = 1.0 / (resolution - 1)
-    if close_box_faces not in (True, False, "except_bottom"):
-        raise InputValueError(f"close_box_faces: expected True, False or 'except_bottom', got {close_box_faces!r}")
     bottom_pad = 0 if close_box_faces == "except_bottom" else 1
     if close_box_faces:
         # Empty outside the box (the density grid's convention); "except_bottom" pads no layer below the

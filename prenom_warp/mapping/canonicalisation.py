@@ -607,7 +607,7 @@ def canonicalise(
             sources = ["sweep"] * len(yaws)
             if config.box_hypotheses:
                 for yaw in box_turns(state_yaw(state, R_wg)):
-                    # One sweep step apart counts as the same yaw (refit and ICP would repeat the work).
+                    # Within half a sweep step counts as the same yaw (refit and ICP would repeat the work).
                     if all(abs(_wrap(yaw - other)) > np.pi / config.n_yaws for other in yaws):
                         yaws.append(yaw)
                         sources.append("box")
