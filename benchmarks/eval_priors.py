@@ -41,7 +41,7 @@ from _timing import environment, synchronize, write_json  # noqa: E402
 
 from prenom_warp.errors import InputValueError  # noqa: E402
 from prenom_warp.field import ObjectField  # noqa: E402
-from prenom_warp.mesh import extract_mesh  # noqa: E402
+from prenom_warp.mesh import extract_mesh, observed_space  # noqa: E402
 from prenom_warp.meta_learning import TaskPool  # noqa: E402
 from prenom_warp.metrics import reconstruction_metrics  # noqa: E402
 from prenom_warp.priors import contact_sheet, find_prior  # noqa: E402
@@ -53,7 +53,10 @@ CLAIM = 0.20  # mean relative CD reduction the prior must reach (issue 5)
 # What the runs did before these options existed.
 # Arguments that older runs lack, as those runs had them (before session 6: the CDF for
 # both and open meshes; before session 10: no uniform share in the prior's CDF).
-_MISSING_ARGUMENTS = {"random_sampling": "cdf", "prior_sampling": "cdf", "close_box_faces": False, "cdf_uniform_mix": 0.0}
+_MISSING_ARGUMENTS = {"random_sampling": "cdf", "prior_sampling": "cdf", "close_box_faces": False, "cdf_uniform_mix": 0.0,
+                      "mesh_prior_fill": False}
+# The mapper's visibility settings for the hidden-space fill (MapperConfig's defaults).
+FILL_MARGIN_M, FILL_VIEWS = 0.004, 16
 
 
 def _run_config(prior, category: str, preset: str) -> PriorRunConfig:
@@ -77,13 +80,16 @@ def _mix_note(args) -> str:
     return f" (uniform mix {mix:g})" if getattr(args, "prior_sampling", "cdf") == "cdf" and mix else ""
 
 
-def _score(field, prepared, args) -> dict:
-    """CD (mm) and completion ratios of the field's mesh against the task's ground truth."""
+def _score(field, prepared, args, fill=None) -> dict:
+    """CD (mm) and completion ratios of the field's mesh against the task's ground truth.
+
+    ``fill``: {"prior_grid", "hidden"} for extract_mesh (the mapper's hidden-space fill), or None.
+    """
     task = prepared.task
     gt = task.mesh.copy().apply_transform(task.T_world_object)
     try:
         mesh = extract_mesh(field, resolution=args.mesh_resolution, state=prepared.state, world=True,
-                            close_box_faces=getattr(args, "close_box_faces", False))
+                            close_box_faces=getattr(args, "close_box_faces", False), **(fill or {}))
         scores = reconstruction_metrics(mesh, gt, n_samples=args.n_samples, seed=0, thresholds_cm=(0.4, 1.0), n_emd=None)
     except InputValueError:  # no surface crosses the threshold yet
         return {"cd_mm": 1000.0 * float(np.linalg.norm(task.size)), "cr_04": 0.0, "cr_1": 0.0, "failed": True}
@@ -104,6 +110,13 @@ def _reconstruct(prior, prepared, init: str, trainer_config, device, args) -> li
         if args.random_sampling == "uniform":  # as the mapper treats an object without a prior
             trainer_config = dataclasses.replace(trainer_config, sampling="uniform")
     trainer = ObjectTrainer(field, prepared.views, prepared.state, trainer_config, density_grid=grid)
+    fill = None
+    if init == "prior" and getattr(args, "mesh_prior_fill", False):
+        # As the mapper meshes an object with a prior: the prior's density where the views saw only
+        # surfaces in front. The views and the box do not change while training: computed once.
+        _, hidden = observed_space(prepared.views, prepared.state, args.mesh_resolution, FILL_MARGIN_M,
+                                   device=field.device, max_views=FILL_VIEWS)
+        fill = {"prior_grid": prior.density_grid, "hidden": hidden}
     rows, done, seconds = [], 0, 0.0
     for budget in args.budgets:
         synchronize(device)
@@ -113,6 +126,9 @@ def _reconstruct(prior, prepared, init: str, trainer_config, device, args) -> li
         seconds += time.perf_counter() - start
         done = budget
         rows.append({"init": init, "iterations": budget, "train_seconds": seconds, **_score(field, prepared, args)})
+        if fill is not None:  # the same field meshed with the fill: its own rows, init "prior+fill"
+            rows.append({"init": "prior+fill", "iterations": budget, "train_seconds": seconds,
+                         "hidden_fraction": float(fill["hidden"].mean()), **_score(field, prepared, args, fill)})
     return rows
 
 
@@ -142,6 +158,11 @@ def evaluate_category(category: str, prior, device, args) -> dict:
             "cr1_prior": float(np.mean(pick("prior", "cr_1"))), "cr1_random": float(np.mean(pick("random", "cr_1"))),
             "failed_prior": int(sum(pick("prior", "failed"))), "failed_random": int(sum(pick("random", "failed"))),
         })
+        if pick("prior+fill", "cd_mm"):
+            cd_f = float(np.mean(pick("prior+fill", "cd_mm")))
+            table[-1].update({"cd_prior_fill_mm": cd_f, "cd_reduction_fill": (cd_r - cd_f) / cd_r,
+                              "cr04_prior_fill": float(np.mean(pick("prior+fill", "cr_04"))),
+                              "failed_prior_fill": int(sum(pick("prior+fill", "failed")))})
     return {"category": category, "table": table, "runs": runs, "prior_provenance": prior.provenance,
             "architecture": prior.architecture.to_dict(), "trainer": trainer_config.to_dict(),
             "task_pool": pool.describe()}
@@ -177,6 +198,31 @@ def _markdown(results: list, summary: dict, env: dict, args) -> str:
     lines += ["", f"Mean over budgets and categories: {100 * summary['mean_reduction']:+.1f}% ({verdict} the"
               f" {100 * CLAIM:.0f}% claim; categories: {', '.join(summary['categories'])};"
               f" missing priors: {', '.join(summary['missing']) or 'none'}).", ""]
+    if "mean_reduction_fill" in summary:
+        lines += [
+            "## The prior's runs meshed with the hidden-space fill (`--mesh-prior-fill`)",
+            "",
+            "The same fields as above, meshed as the mapper meshes an object with a prior: where the training views"
+            f" saw only surfaces in front of a grid vertex (at most {FILL_VIEWS} views, margin {1000 * FILL_MARGIN_M:g} mm),"
+            " the prior's density when it is the larger (`mesh.observed_space`, `mesh.fill_unobserved_from_prior`)."
+            " The random start has no prior to fill from: its column is the one above.",
+            "",
+            "| category | iterations | CD prior+fill (mm) | CD random (mm) | reduction | CR<0.4cm prior+fill | hidden share of the grid | no surface |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        ]
+        for result in results:
+            hidden = [r["hidden_fraction"] for r in result["runs"] if r["init"] == "prior+fill"]
+            for r in result["table"]:
+                lines.append(
+                    f"| {r['category']} | {r['iterations']} | {r['cd_prior_fill_mm']:.2f} | {r['cd_random_mm']:.2f} |"
+                    f" {100 * r['cd_reduction_fill']:+.1f}% | {r['cr04_prior_fill']:.3f} | {np.mean(hidden):.3f} |"
+                    f" {r['failed_prior_fill']} |"
+                )
+        lines += ["", "| iterations | mean CD reduction over categories, with the fill |", "| ---: | ---: |"]
+        lines += [f"| {b} | {100 * v:+.1f}% |" for b, v in summary["mean_reduction_fill_per_budget"].items()]
+        verdict = "meets" if summary["passes_fill"] else "does not meet"
+        lines += ["", f"Mean over budgets and categories, with the fill: {100 * summary['mean_reduction_fill']:+.1f}%"
+                  f" ({verdict} the {100 * CLAIM:.0f}% claim).", ""]
     return "\n".join(lines)
 
 
@@ -192,6 +238,12 @@ def _summary(results: list, missing: list, budgets: list, seconds: float) -> dic
         "seconds": seconds,
     }
     summary["passes"] = summary["mean_reduction"] >= CLAIM
+    if results and all("cd_reduction_fill" in r for res in results for r in res["table"]):
+        fill = {b: float(np.mean([r["cd_reduction_fill"] for res in results for r in res["table"] if r["iterations"] == b]))
+                for b in budgets}
+        summary["mean_reduction_fill_per_budget"] = fill
+        summary["mean_reduction_fill"] = float(np.mean(list(fill.values())))
+        summary["passes_fill"] = summary["mean_reduction_fill"] >= CLAIM
     return summary
 
 
@@ -216,7 +268,7 @@ def merge(folders: list, out: str) -> int:
     args.out, args.merged_from = out, [str(f) for f in folders]
     for other in runs[1:]:
         for key in ("preset", "budgets", "n_test_tasks", "mesh_resolution", "n_samples", "seed", "n_rays", "random_sampling",
-                    "prior_sampling", "cdf_uniform_mix", "close_box_faces"):
+                    "prior_sampling", "cdf_uniform_mix", "close_box_faces", "mesh_prior_fill"):
             # Older runs lack the newer keys: read as those runs had them (_MISSING_ARGUMENTS).
             a, b = (run["arguments"].get(key, _MISSING_ARGUMENTS.get(key)) for run in (first, other))
             if a != b:
@@ -256,6 +308,9 @@ def main(argv=None) -> int:
                         help="mesh without closing the object at its box's faces (the evaluations before session 6);"
                              " by default the mesh is closed there: the task's box is tight, so the object touches it"
                              " on all six faces, and the ground-truth mesh is closed")
+    parser.add_argument("--mesh-prior-fill", action="store_true",
+                        help="also mesh each prior run as the mapper does (MapperConfig.mesh_prior_fill): the prior's"
+                             " density where the training views saw only surfaces in front; a second table")
     parser.add_argument("--out", default="build/eval_priors")
     parser.add_argument("--merge", nargs="+", metavar="DIR", help="only merge the eval_priors.json of these runs into --out")
     args = parser.parse_args(argv)
