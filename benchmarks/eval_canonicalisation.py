@@ -13,7 +13,11 @@ four maxima, each ICP-refined, the one closest to the prior mesh kept;
 ``--box-hypotheses on`` adds the coarse box's yaw and its quarter turns,
 ``--long-side-ratios`` the long-side check, both the defaults since session
 12; ``--coarse zero`` fits the coarse box at yaw 0 as sessions 1-11 did,
-``estimate`` (the default) at the mapper's yaw from the cloud). The error is the
+``estimate`` (the default) at the mapper's yaw from the cloud; ``--free-space
+on`` gives canonicalise the views, so that each hypothesis is also charged for
+how far the views saw past the prior mesh placed at it, as the mapper does
+since session 13; the views' pixels that miss the shape are taken as seeing
+far: a scene would show the room behind). The error is the
 difference between the estimated and the true yaw, in (-180, 180]; a
 result counts as wrong when it is more than 30 degrees off (beyond what the
 ICP step may correct).
@@ -33,6 +37,8 @@ import pathlib
 import sys
 import time
 
+import types
+
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -49,6 +55,9 @@ from prenom_warp.render import RaycastRenderer, RenderObject, intrinsics_from_fo
 from prenom_warp.shapes import CATEGORY_NAMES  # noqa: E402
 
 WRONG_DEG = 30.0  # beyond the ICP step's acceptance range (CanonicalisationConfig.max_yaw_deg)
+# Depth (metres) given to the views' pixels that miss the shape: free space up to the room behind,
+# beyond any shape here (CanonicalisationConfig.free_space_cap clips what it can add).
+FAR_DEPTH_M = 10.0
 
 
 def _wrap_deg(angle: float) -> float:
@@ -56,7 +65,11 @@ def _wrap_deg(angle: float) -> float:
 
 
 def observe(mesh, yaw: float, arc_deg: float, rng: np.random.Generator, n_views: int, width: int, height: int, device: str):
-    """(n_points, 3) world cloud of ``mesh`` at ``yaw`` (radians) seen by ``n_views`` cameras over ``arc_deg`` of azimuth."""
+    """``mesh`` at ``yaw`` (radians) seen by ``n_views`` cameras over ``arc_deg`` of azimuth.
+
+    Returns the (n_points, 3) world cloud and the views (``depth``, ``intrinsics``,
+    ``T_world_camera``; pixels that miss the shape at ``FAR_DEPTH_M``).
+    """
     T = np.eye(4)
     T[:3, :3] = yaw_rotation(yaw)
     T[:3, 3] = (0.0, 0.0, float(mesh.extents[2]) / 2.0)  # standing on the ground plane z = 0
@@ -74,7 +87,9 @@ def observe(mesh, yaw: float, arc_deg: float, rng: np.random.Generator, n_views:
     renderer = RaycastRenderer([RenderObject(mesh, T, 1, "object")], device=device)
     result = renderer.render(intrinsics, poses, face_index=False)
     clouds = [backproject(result.depth[i], intrinsics, poses[i], result.instance_mask[i] == 1) for i in range(n_views)]
-    return np.concatenate(clouds, axis=0)
+    views = [types.SimpleNamespace(depth=np.where(result.instance_mask[i] == 1, result.depth[i], FAR_DEPTH_M).astype(np.float32),
+                                   intrinsics=intrinsics, T_world_camera=poses[i]) for i in range(n_views)]
+    return np.concatenate(clouds, axis=0), views
 
 
 def evaluate_category(category: str, prior, args) -> dict:
@@ -88,20 +103,20 @@ def evaluate_category(category: str, prior, args) -> dict:
         for arc in args.arcs:
             rng = np.random.default_rng([args.seed, k, int(arc)])
             yaw = rng.uniform(-np.pi, np.pi)
-            points = observe(mesh, yaw, arc, rng, args.views, args.width, args.height, args.device)
+            points, views = observe(mesh, yaw, arc, rng, args.views, args.width, args.height, args.device)
             if len(points) > args.max_points:  # the mapper's clouds are voxel-thinned; a random subset keeps the density
                 points = points[rng.choice(len(points), args.max_points, replace=False)]
             coarse_yaw = estimate_yaw(points, [], StateConfig())[0] if args.coarse == "estimate" else 0.0
             coarse = box_from_points(points, coarse_yaw, StateConfig())
             for method in _methods(args):
-                score, n_hypotheses, box, ratio = method
+                score, n_hypotheses, box, ratio, free = method
                 cfg = CanonicalisationConfig(sweep_score=score, n_hypotheses=n_hypotheses, icp=not args.no_icp,
                                              icp_backend=args.icp_backend, box_hypotheses=box, long_side_ratio=ratio)
                 t0 = time.perf_counter()
-                result = canonicalise(points, coarse, prior, cfg, device=args.sweep_device)
+                result = canonicalise(points, coarse, prior, cfg, device=args.sweep_device, views=views if free else None)
                 rows.append({
                     "instance": instance, "arc_deg": float(arc), "method": _label(*method), "score": score,
-                    "n_hypotheses": n_hypotheses, "box_hypotheses": box, "long_side_ratio": ratio,
+                    "n_hypotheses": n_hypotheses, "box_hypotheses": box, "long_side_ratio": ratio, "free_space": free,
                     "seconds": time.perf_counter() - t0, "n_points": int(len(points)),
                     "coarse_yaw_deg": float(np.degrees(coarse_yaw)),
                     "true_yaw_deg": float(np.degrees(yaw)),
@@ -123,20 +138,21 @@ def evaluate_category(category: str, prior, args) -> dict:
 
 
 def _methods(args) -> list:
-    """(sweep_score, n_hypotheses, box_hypotheses, long_side_ratio) evaluated; box and long side need n > 1."""
+    """(sweep_score, n_hypotheses, box_hypotheses, long_side_ratio, free_space) evaluated; all but the score need n > 1."""
     methods = []
     for n in args.hypotheses:
         for score in args.scores:
             if n == 1:
-                methods.append((score, 1, False, 0.0))
+                methods.append((score, 1, False, 0.0, False))
                 continue
             for box in args.box_hypotheses:
                 for ratio in args.long_side_ratios:
-                    methods.append((score, n, box == "on", float(ratio)))
+                    for free in args.free_space:
+                        methods.append((score, n, box == "on", float(ratio), free == "on"))
     return methods
 
 
-def _label(score: str, n_hypotheses: int, box: bool = False, ratio: float = 0.0) -> str:
+def _label(score: str, n_hypotheses: int, box: bool = False, ratio: float = 0.0, free: bool = False) -> str:
     if n_hypotheses == 1:
         return score
     label = f"{score}, {n_hypotheses} hypotheses"
@@ -144,6 +160,8 @@ def _label(score: str, n_hypotheses: int, box: bool = False, ratio: float = 0.0)
         label += " + box turns"
     if ratio:
         label += f", long side {ratio:g}"
+    if free:
+        label += ", free space"
     return label
 
 
@@ -195,6 +213,9 @@ def main(argv=None) -> int:
                         help="add the coarse box's yaw and its quarter turns to the hypotheses (canonicalisation.box_hypotheses)")
     parser.add_argument("--long-side-ratios", type=float, nargs="+", default=[CanonicalisationConfig().long_side_ratio],
                         help="canonicalisation.long_side_ratio values (0: no long-side check)")
+    parser.add_argument("--free-space", nargs="+", choices=("on", "off"), default=["on"],
+                        help="give canonicalise the views: hypotheses are charged for where the views saw past the prior mesh"
+                             " (canonicalisation.free_space_weight; the mapper passes its keyframes)")
     parser.add_argument("--coarse", choices=("estimate", "zero"), default="estimate",
                         help="coarse box yaw: the mapper's estimate from the cloud (PCA or footprint; no image lines here), "
                              "or 0 (sessions 1-11)")

@@ -172,25 +172,47 @@ def observed_space(views, state: ObjectState, resolution: int, margin: float = 0
     free = torch.zeros(n, dtype=torch.bool, device=device)
     behind = torch.zeros(n, dtype=torch.bool, device=device)
     for view in views:
-        K = view.intrinsics
-        T_co = np.linalg.inv(np.asarray(view.T_world_camera, dtype=np.float64)) @ T_wo  # object to camera, on the host
-        R = torch.as_tensor(T_co[:3, :3], dtype=torch.float32, device=device)
-        t = torch.as_tensor(T_co[:3, 3], dtype=torch.float32, device=device)
-        camera = object_points @ R.T + t
-        z = camera[:, 2]
-        in_front = z > 1e-6
-        safe_z = torch.where(in_front, z, torch.ones_like(z))
-        u = torch.round(K.fx * camera[:, 0] / safe_z + K.cx)
-        v = torch.round(K.fy * camera[:, 1] / safe_z + K.cy)
-        inside = in_front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
-        depth_image = torch.as_tensor(np.ascontiguousarray(view.depth, dtype=np.float32), device=device)
-        # Gather at clamped pixels, then mask: no data-dependent shapes (no host sync on CUDA).
-        depth = depth_image[v.clamp(0, K.height - 1).long(), u.clamp(0, K.width - 1).long()]
-        seen = inside & (depth > 0)
+        z, depth, seen = depths_in_view(object_points, T_wo, view)
         free |= seen & (z < depth - margin)
         behind |= seen & (z > depth + margin)
     shape = (resolution,) * 3
     return free.reshape(shape).cpu().numpy(), (behind & ~free).reshape(shape).cpu().numpy()
+
+
+def depths_in_view(points: torch.Tensor, T_world_points: np.ndarray, view) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Where ``points`` fall in ``view``: (z, depth, seen), each (n,), on the points' device.
+
+    Args:
+        points: (n, 3) float32 torch points in the frame that ``T_world_points``
+            ((4, 4) float64, that frame to the world) places.
+        view: an object with ``depth`` ((H, W) float32 camera-z metres, 0
+            invalid; numpy or torch), ``intrinsics`` and ``T_world_camera``
+            (OpenCV axes).
+
+    Returns:
+        z: camera-z of each point (metres); depth: the view's depth at the
+        nearest pixel (metres); seen: the point is in front of the camera,
+        inside the image, on a valid depth.
+    """
+    device = points.device
+    K = view.intrinsics
+    T_cp = np.linalg.inv(np.asarray(view.T_world_camera, dtype=np.float64)) @ np.asarray(T_world_points, dtype=np.float64)
+    R = torch.as_tensor(T_cp[:3, :3], dtype=torch.float32, device=device)
+    t = torch.as_tensor(T_cp[:3, 3], dtype=torch.float32, device=device)
+    camera = points @ R.T + t
+    z = camera[:, 2]
+    in_front = z > 1e-6
+    safe_z = torch.where(in_front, z, torch.ones_like(z))
+    u = torch.round(K.fx * camera[:, 0] / safe_z + K.cx)
+    v = torch.round(K.fy * camera[:, 1] / safe_z + K.cy)
+    inside = in_front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+    if isinstance(view.depth, torch.Tensor):
+        depth_image = view.depth.to(device=device, dtype=torch.float32)
+    else:
+        depth_image = torch.as_tensor(np.ascontiguousarray(view.depth, dtype=np.float32), device=device)
+    # Gather at clamped pixels, then mask: no data-dependent shapes (no host sync on CUDA).
+    depth = depth_image[v.clamp(0, K.height - 1).long(), u.clamp(0, K.width - 1).long()]
+    return z, depth, inside & (depth > 0)
 
 
 def fill_unobserved_from_prior(grid: np.ndarray, prior_grid: np.ndarray, hidden: np.ndarray) -> np.ndarray:

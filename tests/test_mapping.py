@@ -796,8 +796,8 @@ def test_yaw_recheck_restarts_an_object_only_when_its_yaw_moved_beyond_the_icp_r
     assert first["viewpoint_range_deg"] >= mapper.config.min_viewpoint_range_deg
     real = canon.canonicalise
 
-    def moved(points, state, prior, config, state_config, device=None):  # the sweep of the grown cloud finds another yaw
-        result = real(points, state, prior, config, state_config, device)
+    def moved(points, state, prior, config, state_config, device=None, views=None):  # the grown cloud's sweep finds another yaw
+        result = real(points, state, prior, config, state_config, device, views)
         T = _yaw_pose(first["yaw_deg"] + moved_deg, state.T_world_object[:3, 3])
         result.state = ObjectState(T, result.state.size)
         result.yaw_deg = result.sweep_yaw_deg = first["yaw_deg"] + moved_deg
@@ -896,3 +896,75 @@ def test_eval_canonicalisation_script_runs_at_tiny_size(tmp_path):
     assert {r["n_hypotheses"] for r in result["rows"]} == {1, 4}
     assert all(-180.0 <= r["error_deg"] <= 180.0 and r["n_points"] > 100 for r in result["rows"])
     assert "| laptop | 360 |" in (tmp_path / "eval_canonicalisation.md").read_text()
+
+
+# --------------------------------------------------------------------------- free space against the hypotheses
+
+
+def test_free_space_violation_is_how_far_a_view_saw_past_the_points():
+    from prenom_warp.frames import CameraIntrinsics
+
+    K = CameraIntrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
+    wall = SimpleNamespace(depth=np.full((48, 64), 2.0, np.float32), intrinsics=K, T_world_camera=np.eye(4))
+    near = np.array([[0.0, 0.0, 1.9], [0.1, 0.05, 1.95]])  # 10 and 5 cm before the wall the camera saw
+    assert canon.free_space_violation(near, [wall], margin=0.01, cap=0.5) == pytest.approx((0.09 + 0.04) / 2, abs=1e-6)
+    assert canon.free_space_violation(near, [wall], margin=0.01, cap=0.06) == pytest.approx((0.06 + 0.04) / 2, abs=1e-6)
+    behind = np.array([[0.0, 0.0, 2.3], [0.0, 0.0, 2.005]])  # hidden by the wall, or on it within the margin
+    assert canon.free_space_violation(behind, [wall], margin=0.01, cap=0.5) == 0.0
+    outside = np.array([[5.0, 0.0, 1.0], [0.0, 0.0, -1.0]])  # outside the image; behind the camera
+    assert canon.free_space_violation(outside, [wall], margin=0.01, cap=0.5) == 0.0
+    # The largest over the views; invalid depth (0) tells nothing.
+    blind = SimpleNamespace(depth=np.zeros((48, 64), np.float32), intrinsics=K, T_world_camera=np.eye(4))
+    assert canon.free_space_violation(near[:1], [blind], 0.01, 0.5) == 0.0
+    assert canon.free_space_violation(near[:1], [blind, wall], 0.01, 0.5) == pytest.approx(0.09, abs=1e-6)
+    # window: the neighbourhood's smallest depth. A point on a near object's silhouette (the object's depth
+    # 1.9 left of column 32, the wall's 2.0 right of it) is not seen past at the next pixel.
+    edge = SimpleNamespace(depth=wall.depth.copy(), intrinsics=K, T_world_camera=np.eye(4))
+    edge.depth[:, :32] = 1.9
+    on_silhouette = np.array([[(32 - 31.5) / 40.0 * 1.9, 0.0, 1.9]])  # projects to column 32, the wall's
+    assert canon.free_space_violation(on_silhouette, [edge], 0.01, 0.5, window=1) == pytest.approx(0.09, abs=1e-6)
+    assert canon.free_space_violation(on_silhouette, [edge], 0.01, 0.5, window=3) == 0.0
+    assert canon.free_space_violation(np.zeros((0, 3)), [wall], 0.01, 0.5) == 0.0
+
+
+def test_free_space_charges_the_hypotheses_whose_prior_mesh_stands_where_the_views_saw_through():
+    """A mug seen from all around, its own mesh as the prior: at the right yaw the placed mesh keeps out of
+    the space the views saw empty (within a pixel of the silhouettes); turned, its handle does not."""
+    from prenom_warp.datasets.fusion import backproject
+    from prenom_warp.render import RaycastRenderer, RenderObject, intrinsics_from_fov, look_at
+
+    prior, mesh = _mesh_prior(resolution=48)
+    lo, hi = mesh.bounds
+    centred = mesh.copy()
+    centred.apply_translation(-(lo + hi) / 2)
+    T = _yaw_pose(30.0, [0.1, 0.2, float(mesh.extents[2]) / 2])
+    poses = np.stack([look_at(T[:3, 3] + 0.4 * np.array([np.cos(a) * np.cos(0.5), np.sin(a) * np.cos(0.5), np.sin(0.5)]), T[:3, 3])
+                      for a in np.radians(np.arange(0, 360, 45))])
+    K = intrinsics_from_fov(128, 96, 50.0)
+    render = RaycastRenderer([RenderObject(centred, T, 1, "mug")], device="cpu").render(K, poses, face_index=False)
+    points = np.concatenate([backproject(render.depth[i], K, poses[i], render.instance_mask[i] == 1) for i in range(len(poses))])
+    # Pixels off the mug see far (a room behind it).
+    views = [SimpleNamespace(depth=np.where(render.instance_mask[i] == 1, render.depth[i], 3.0).astype(np.float32),
+                             intrinsics=K, T_world_camera=poses[i]) for i in range(len(poses))]
+    coarse = ostate.box_from_points(points, np.radians(120.0))  # a quarter turn off: the box turns join
+    config = canon.CanonicalisationConfig(free_space_window=3)
+    result = canon.canonicalise(points, coarse, prior, config, views=views)
+    assert abs((result.yaw_deg - 30.0 + 180.0) % 360.0 - 180.0) < 4.0
+    kept = [h for h in result.hypotheses if h["long_side"] == "ok"]
+    assert [h["score_m"] for h in kept] == sorted(h["score_m"] for h in kept)
+    for h in kept:
+        assert h["score_m"] == pytest.approx(h["mesh_distance_m"] + h["free_space_m"])
+        wrong = abs((h["yaw_deg"] - 30.0 + 180.0) % 360.0 - 180.0) > 30.0
+        # 1 mm: silhouette round-off; the turned handles stand 1.5-2.5 cm into seen space (ad hoc run).
+        assert (h["free_space_m"] > 0.01) if wrong else (h["free_space_m"] < 0.001), h
+    assert any(abs((h["yaw_deg"] - 30.0 + 180.0) % 360.0 - 180.0) > 30.0 for h in kept)
+    # Without views nothing is charged.
+    plain = canon.canonicalise(points, coarse, prior, config)
+    assert all(h["free_space_m"] is None for h in plain.hypotheses)
+
+
+def test_canonicalisation_config_rejects_bad_free_space_settings():
+    for bad in (dict(free_space_weight=-1.0), dict(free_space_margin=float("nan")), dict(free_space_cap=0.0),
+                dict(free_space_views=0), dict(free_space_window=4), dict(free_space_window=True)):
+        with pytest.raises(InputValueError, match="free_space"):
+            canon.CanonicalisationConfig(**bad)

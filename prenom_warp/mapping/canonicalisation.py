@@ -36,6 +36,12 @@ Two steps, for objects whose category has a prior:
    hypothesis whose refit box is clearly longer along the other axis is
    dropped (unless every one would be). The prior's normalised frame scales
    every box to the unit cube, so the mesh distance cannot see the aspect.
+6. **Free space** (ours): given the views the cloud came from, a
+   hypothesis's score adds how far those views saw past the prior mesh
+   placed at it (``free_space_violation``). The cloud-to-mesh distance is
+   one-sided (a partial cloud must not be charged for sides not yet seen),
+   so it cannot tell a display from the same display turned back to front,
+   whose stand then stands where the cameras saw the room behind.
 
 The sweep's rotation convention: ``yaw_sweep_scores`` rotates the *points* by
 ``Rz(g)``; points of an object with yaw psi are ``Rz(psi) P_object``, so the
@@ -48,13 +54,14 @@ normalised object frame ``[0, 1]^3`` (docs/design.md).
 from __future__ import annotations
 
 import dataclasses
+import types
 from typing import Optional
 
 import numpy as np
 import torch
 
 from ..errors import InputValueError
-from ..mesh import DEFAULT_MESH_THRESHOLD
+from ..mesh import DEFAULT_MESH_THRESHOLD, depths_in_view
 from ..rays import ObjectState, normalised_to_object, object_to_world
 from .object_state import StateConfig, box_from_points, gravity_rotation, yaw_rotation
 
@@ -147,6 +154,25 @@ class CanonicalisationConfig:
             has a long horizontal side when its x / y ratio (or y / x) is at
             least this, and a hypothesis's refit box is "clearly longer along
             the other axis" at this ratio too. 0 turns the check off.
+        free_space_weight: with views given to :func:`canonicalise`, each
+            hypothesis is scored by its cloud-to-mesh distance plus this times
+            its free-space violation (:func:`free_space_violation`, metres):
+            how far the views saw past the prior mesh placed at it. The
+            one-sided distance does not charge a mesh for parts where the
+            cloud has nothing, so a display turned back to front (its stand
+            in front of the screen, where the cameras saw the room behind)
+            scores about as well as the right yaw; the violation charges
+            it. 0 turns it off.
+        free_space_margin: metres a view must see past a mesh point before
+            it counts (depth noise, and the prior's mean shape differing
+            from the instance's).
+        free_space_cap: metres; a point's violation is clipped here, so the
+            few mesh points that project onto a silhouette's far background
+            do not outweigh the rest.
+        free_space_views: at most this many views, evenly spread over those
+            given.
+        free_space_window: odd pixel width of the depth neighbourhood whose
+            minimum a point is compared with (1: its pixel alone).
     """
 
     n_yaws: int = 180
@@ -166,6 +192,11 @@ class CanonicalisationConfig:
     recheck_until_deg: float = 180.0
     box_hypotheses: bool = True
     long_side_ratio: float = 1.15
+    free_space_weight: float = 1.0
+    free_space_margin: float = 0.01
+    free_space_cap: float = 0.05
+    free_space_views: int = 16
+    free_space_window: int = 5
 
     def __post_init__(self):
         if isinstance(self.n_yaws, bool) or not isinstance(self.n_yaws, int) or self.n_yaws < 1:
@@ -189,6 +220,18 @@ class CanonicalisationConfig:
         ratio = self.long_side_ratio
         if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not (ratio == 0 or ratio > 1.0):
             raise InputValueError(f"canonicalisation.long_side_ratio: expected 0 (off) or a ratio > 1, got {ratio!r}")
+        for name in ("free_space_weight", "free_space_margin", "free_space_cap"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (np.isfinite(value) and value >= 0):
+                raise InputValueError(f"canonicalisation.{name}: expected a number >= 0, got {value!r}")
+        if not self.free_space_cap > 0:
+            raise InputValueError(f"canonicalisation.free_space_cap: expected metres > 0, got {self.free_space_cap!r}")
+        views = self.free_space_views
+        if isinstance(views, bool) or not isinstance(views, int) or views < 1:
+            raise InputValueError(f"canonicalisation.free_space_views: expected an integer >= 1, got {views!r}")
+        window = self.free_space_window
+        if isinstance(window, bool) or not isinstance(window, int) or window < 1 or window % 2 == 0:
+            raise InputValueError(f"canonicalisation.free_space_window: expected an odd integer >= 1, got {window!r}")
         for name in ("recheck_every_deg", "recheck_until_deg"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 360.0:
@@ -212,9 +255,10 @@ class CanonicalisationResult:
             score (None: the raw sum, or no sweep).
         hypotheses: one dict per yaw hypothesis tried (``source``: "sweep"
             or "box", ``sweep_yaw_deg``, ``yaw_deg``, ``icp``, ``box_size_m``,
-            ``long_side``: "ok" or "conflict", ``mesh_distance_m``: None for a
-            dropped conflict), the chosen one first, the dropped ones last;
-            empty when only one was tried.
+            ``long_side``: "ok" or "conflict", ``mesh_distance_m`` and
+            ``free_space_m`` (None without views): None for a dropped
+            conflict; ``score_m``: what chose), the chosen one first, the
+            dropped ones last; empty when only one was tried.
     """
 
     state: ObjectState
@@ -337,6 +381,47 @@ def mesh_distance(points: np.ndarray, state: ObjectState, mesh_vertices: np.ndar
     reference = reference_points(mesh_vertices, mesh_faces, state, n_reference, seed)
     distance, _ = cKDTree(reference).query(np.asarray(points, dtype=np.float64))
     return float(np.mean(distance))
+
+
+def free_space_violation(points: np.ndarray, views, margin: float, cap: float, device=None, window: int = 1) -> float:
+    """Mean over ``points`` of how far (metres) a view saw past them.
+
+    A point whose nearest pixel holds a valid depth ``d`` beyond its own
+    camera-z ``z`` lies in space that view saw empty, by ``d - z``. Per point:
+    the largest ``d - z - margin`` over the views, clipped to ``[0, cap]``;
+    points no view sees (outside every image, behind a camera, on invalid
+    depth) add 0. ``d`` is the smallest depth in a ``window`` x ``window``
+    neighbourhood of the pixel (invalid if any of it is): a point on an
+    object's silhouette projects, give or take a pixel, onto the background
+    behind it, and must not count as seen past.
+
+    Args:
+        points: (n, 3) world points (e.g. the prior mesh placed at a hypothesis).
+        views: objects with ``depth``, ``intrinsics`` and ``T_world_camera``
+            (``trainer.TrainingView``).
+        margin, cap: metres.
+        device: torch device of the projections (None: the CPU).
+    """
+    device = torch.device("cpu") if device is None else torch.device(device)
+    world = torch.as_tensor(np.asarray(points, dtype=np.float32), device=device).reshape(-1, 3)
+    if world.shape[0] == 0:
+        return 0.0
+    worst = torch.zeros(world.shape[0], dtype=torch.float32, device=device)
+    for view in views:
+        if window > 1:  # the neighbourhood's minimum (max-pool of the negated depth; an invalid 0 wins)
+            depth_image = torch.as_tensor(np.ascontiguousarray(view.depth, dtype=np.float32), device=device)
+            eroded = -torch.nn.functional.max_pool2d(-depth_image[None, None], window, stride=1, padding=window // 2)[0, 0]
+            view = types.SimpleNamespace(depth=eroded, intrinsics=view.intrinsics, T_world_camera=view.T_world_camera)
+        z, depth, seen = depths_in_view(world, np.eye(4), view)
+        worst = torch.maximum(worst, torch.where(seen, depth - z - margin, torch.zeros_like(z)))
+    return float(worst.clamp(0.0, cap).mean())
+
+
+def _spread(views: list, n: int) -> list:
+    """At most ``n`` of ``views``, evenly spread over the sequence."""
+    if len(views) <= n:
+        return views
+    return [views[int(i)] for i in np.round(np.linspace(0, len(views) - 1, n))]
 
 
 def sweep_density_clip(prior, config: CanonicalisationConfig):
@@ -574,12 +659,15 @@ def canonicalise(
     config: CanonicalisationConfig = CanonicalisationConfig(),
     state_config: StateConfig = StateConfig(),
     device=None,
+    views=None,
 ) -> CanonicalisationResult:
     """Canonicalise a coarse state with a prior (yaw sweep unless symmetric, then ICP).
 
     With ``config.n_hypotheses > 1`` the sweep's best separated maxima are
     each refit and refined, and the one closest to the prior mesh is
-    returned (its ``hypotheses`` list what was tried).
+    returned (its ``hypotheses`` list what was tried); with ``views``, "closest"
+    adds ``config.free_space_weight`` times the hypothesis's free-space
+    violation (:func:`free_space_violation`).
 
     Args:
         points: (n_points, 3) the object's fused world cloud.
@@ -590,6 +678,9 @@ def canonicalise(
             ``symmetric`` (priors.CategoryPrior); its ``training["mesh_threshold"]``
             if any sets the sweep's density clip.
         device: torch device of the sweep (and of the torch ICP backend).
+        views: None, or the RGB-D views the cloud came from (objects with
+            ``depth``, ``intrinsics``, ``T_world_camera``: a mapper's keyframe
+            ``TrainingView``); at most ``config.free_space_views`` are used.
     """
     R_wg = gravity_rotation(state_config.up)
     vertices = getattr(prior, "mesh_vertices", None)
@@ -631,14 +722,21 @@ def canonicalise(
     if all(conflicts):  # the check drops hypotheses, never all of them
         conflicts = [False] * len(candidates)
     kept = [i for i, conflict in enumerate(conflicts) if not conflict]
-    distances = {i: mesh_distance(points, candidates[i].state, vertices, prior.mesh_faces, config.n_reference_points, config.seed)
-                 for i in kept}
-    order = sorted(kept, key=lambda i: distances[i])  # stable: ties keep the sweep's order
+    distances, free_space = {}, {}
+    used_views = _spread(list(views), config.free_space_views) if views is not None and config.free_space_weight > 0 else []
+    for i in kept:
+        distances[i] = mesh_distance(points, candidates[i].state, vertices, prior.mesh_faces, config.n_reference_points, config.seed)
+        if used_views:
+            reference = reference_points(vertices, prior.mesh_faces, candidates[i].state, config.n_reference_points, config.seed)
+            free_space[i] = free_space_violation(reference, used_views, config.free_space_margin, config.free_space_cap, device,
+                                                 config.free_space_window)
+    scores = {i: distances[i] + config.free_space_weight * free_space.get(i, 0.0) for i in kept}
+    order = sorted(kept, key=lambda i: scores[i])  # stable: ties keep the sweep's order
     best = candidates[order[0]]
     best.hypotheses = [
         dict(source=sources[i], sweep_yaw_deg=candidates[i].sweep_yaw_deg, yaw_deg=candidates[i].yaw_deg, icp=candidates[i].icp,
              box_size_m=[float(v) for v in candidates[i].state.size], long_side="conflict" if conflicts[i] else "ok",
-             mesh_distance_m=distances.get(i))
+             mesh_distance_m=distances.get(i), free_space_m=free_space.get(i), score_m=scores.get(i))
         for i in order + [i for i in range(len(candidates)) if conflicts[i]]
     ]
     return best

@@ -554,7 +554,8 @@ class Mapper:
             initialisation=self._initialisation(prior),
         )
         if prior is not None:
-            result = canonicalise(points, state, prior, cfg.canonicalisation, self._state_config, self.device)
+            result = canonicalise(points, state, prior, cfg.canonicalisation, self._state_config, self.device,
+                                  views=[k.view for k in obj.keyframes])
             state = result.state
             info["canonicalisation"] = dict(result.info(), viewpoint_range_deg=obj.track.viewpoint_range(self._state_config.up))
         obj.prior, obj.info = prior, info
@@ -597,7 +598,8 @@ class Mapper:
         cfg = self.config
         points = obj.track.points()
         coarse, _ = coarse_state(points, [k.lines for k in obj.keyframes], self._state_config)
-        result = canonicalise(points, coarse, obj.prior, cfg.canonicalisation, self._state_config, self.device)
+        result = canonicalise(points, coarse, obj.prior, cfg.canonicalisation, self._state_config, self.device,
+                              views=[k.view for k in obj.keyframes])
         previous = obj.info["canonicalisation"]
         change = float((result.yaw_deg - previous["yaw_deg"] + 180.0) % 360.0 - 180.0)
         restart = abs(change) > cfg.canonicalisation.max_yaw_deg
