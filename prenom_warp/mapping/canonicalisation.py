@@ -407,14 +407,31 @@ def free_space_violation(points: np.ndarray, views, margin: float, cap: float, d
     if world.shape[0] == 0:
         return 0.0
     worst = torch.zeros(world.shape[0], dtype=torch.float32, device=device)
-    for view in views:
-        if window > 1:  # the neighbourhood's minimum (max-pool of the negated depth; an invalid 0 wins)
-            depth_image = torch.as_tensor(np.ascontiguousarray(view.depth, dtype=np.float32), device=device)
-            eroded = -torch.nn.functional.max_pool2d(-depth_image[None, None], window, stride=1, padding=window // 2)[0, 0]
-            view = types.SimpleNamespace(depth=eroded, intrinsics=view.intrinsics, T_world_camera=view.T_world_camera)
+    for view in eroded_views(views, window, device):
         z, depth, seen = depths_in_view(world, np.eye(4), view)
         worst = torch.maximum(worst, torch.where(seen, depth - z - margin, torch.zeros_like(z)))
     return float(worst.clamp(0.0, cap).mean())
+
+
+def eroded_views(views, window: int, device=None) -> list:
+    """``views`` with each depth replaced by its ``window`` x ``window`` neighbourhood minimum, a torch tensor on ``device``.
+
+    An invalid pixel (0) anywhere in the neighbourhood makes it invalid (the
+    minimum of the negated max-pool). Views already eroded pass as they are:
+    :func:`canonicalise` erodes once and scores every hypothesis against the
+    same images (a 640 x 480 max-pool per view and hypothesis cost the CPU
+    room's initialisation tens of seconds).
+    """
+    device = torch.device("cpu") if device is None else torch.device(device)
+    out = []
+    for view in views:
+        if window > 1 and not getattr(view, "eroded", False):
+            depth = view.depth if isinstance(view.depth, torch.Tensor) else torch.as_tensor(np.ascontiguousarray(view.depth, dtype=np.float32))
+            depth = depth.to(device=device, dtype=torch.float32)
+            depth = -torch.nn.functional.max_pool2d(-depth[None, None], window, stride=1, padding=window // 2)[0, 0]
+            view = types.SimpleNamespace(depth=depth, intrinsics=view.intrinsics, T_world_camera=view.T_world_camera, eroded=True)
+        out.append(view)
+    return out
 
 
 def _spread(views: list, n: int) -> list:
@@ -723,7 +740,9 @@ def canonicalise(
         conflicts = [False] * len(candidates)
     kept = [i for i, conflict in enumerate(conflicts) if not conflict]
     distances, free_space = {}, {}
-    used_views = _spread(list(views), config.free_space_views) if views is not None and config.free_space_weight > 0 else []
+    used_views = []
+    if views is not None and config.free_space_weight > 0:
+        used_views = eroded_views(_spread(list(views), config.free_space_views), config.free_space_window, device)
     for i in kept:
         distances[i] = mesh_distance(points, candidates[i].state, vertices, prior.mesh_faces, config.n_reference_points, config.seed)
         if used_views:
