@@ -54,7 +54,7 @@ CLAIM = 0.20  # mean relative CD reduction the prior must reach (issue 5)
 # Arguments that older runs lack, as those runs had them (before session 6: the CDF for
 # both and open meshes; before session 10: no uniform share in the prior's CDF).
 _MISSING_ARGUMENTS = {"random_sampling": "cdf", "prior_sampling": "cdf", "close_box_faces": False, "cdf_uniform_mix": 0.0,
-                      "mesh_prior_fill": False}
+                      "mesh_prior_fill": False, "fill_inset": 0}
 # The mapper's visibility settings for the hidden-space fill (MapperConfig's defaults).
 FILL_MARGIN_M, FILL_VIEWS = 0.004, 16
 
@@ -116,7 +116,7 @@ def _reconstruct(prior, prepared, init: str, trainer_config, device, args) -> li
         # surfaces in front. The views and the box do not change while training: computed once.
         _, hidden = observed_space(prepared.views, prepared.state, args.mesh_resolution, FILL_MARGIN_M,
                                    device=field.device, max_views=FILL_VIEWS)
-        fill = {"prior_grid": prior.density_grid, "hidden": hidden}
+        fill = {"prior_grid": prior.density_grid, "hidden": hidden, "fill_inset": args.fill_inset}
     rows, done, seconds = [], 0, 0.0
     for budget in args.budgets:
         synchronize(device)
@@ -132,6 +132,37 @@ def _reconstruct(prior, prepared, init: str, trainer_config, device, args) -> li
     return rows
 
 
+# What the random start's runs depend on: with these equal, an earlier run's random rows are this run's.
+_RANDOM_RUN_KEYS = ("preset", "budgets", "n_test_tasks", "n_rays", "mesh_resolution", "n_samples", "seed", "random_sampling",
+                    "close_box_faces", "device")
+
+
+def _reused_random_rows(args, category: str) -> dict:
+    """{task: rows} of the random start from ``--reuse-random``'s run (empty without it).
+
+    The random start does not depend on the prior's parameters, grid or the
+    fill, only on the architecture, the task and the settings in
+    ``_RANDOM_RUN_KEYS`` (the CPU runs are deterministic: the prior rows of
+    session 13's run repeated session 11's to the digit), so a run that
+    changes only the prior's side need not train it again.
+    """
+    if not getattr(args, "reuse_random", None):
+        return {}
+    earlier = json.loads((pathlib.Path(args.reuse_random) / "eval_priors.json").read_text())
+    for key in _RANDOM_RUN_KEYS:
+        a, b = earlier["arguments"].get(key, _MISSING_ARGUMENTS.get(key)), getattr(args, key)
+        if a != b:
+            raise SystemExit(f"--reuse-random: the earlier run differs in {key}: {a!r} vs {b!r}")
+    (result,) = [r for r in earlier["results"] if r["category"] == category] or [None]
+    if result is None:
+        return {}
+    rows = {}
+    for r in result["runs"]:
+        if r["init"] == "random":
+            rows.setdefault(r["task"], []).append(r)
+    return {"architecture": result["architecture"], "rows": rows}
+
+
 def evaluate_category(category: str, prior, device, args) -> dict:
     config = _run_config(prior, category, args.preset)
     trainer_config = config.trainer if args.n_rays is None else dataclasses.replace(config.trainer, n_rays=args.n_rays)
@@ -139,10 +170,19 @@ def evaluate_category(category: str, prior, device, args) -> dict:
     pool = TaskPool(make_source(config), args.n_test_tasks, split="test", split_seed=config.split_seed,
                     seed=args.seed, config=config.tasks, device=warp_device)
     runs = []
+    reused = _reused_random_rows(args, category)
+    if reused and reused["architecture"] != prior.architecture.to_dict():
+        raise SystemExit(f"--reuse-random: {category}'s earlier run had another architecture")
     for k in range(len(pool)):
         prepared = pool[k]
         cfg = dataclasses.replace(trainer_config, seed=args.seed * 1000 + k)  # the same rays for both inits
         for init in ("prior", "random"):
+            earlier = reused.get("rows", {}).get(k) if init == "random" else None
+            if earlier is not None:
+                if earlier[0]["instance"] != prepared.task.instance_id:
+                    raise SystemExit(f"--reuse-random: {category} task {k} was {earlier[0]['instance']}, now {prepared.task.instance_id}")
+                runs.extend(dict(r, reused=True) for r in earlier)
+                continue
             for row in _reconstruct(prior, prepared, init, cfg, device, args):
                 runs.append({"task": k, "instance": prepared.task.instance_id, **row})
         print(f"  {category} task {k} ({prepared.task.instance_id}): " + ", ".join(
@@ -178,7 +218,8 @@ def _markdown(results: list, summary: dict, env: dict, args) -> str:
         f" prior with {getattr(args, 'prior_sampling', 'cdf')} sampling"
         f"{_mix_note(args)}, random initialisation with"
         f" {getattr(args, 'random_sampling', 'cdf')} sampling; meshes"
-        f" {'closed' if getattr(args, 'close_box_faces', False) else 'open'} at the box's faces.",
+        f" {'closed' if getattr(args, 'close_box_faces', False) else 'open'} at the box's faces"
+        + (f"; the random start's rows from `{args.reuse_random}`." if getattr(args, "reuse_random", None) else "."),
         "CD: Chamfer distance (mm, lower is better); CR: completion ratio < 0.4 cm / < 1 cm (higher is better);"
         " reduction = (CD_random - CD_prior) / CD_random.",
         "",
@@ -204,7 +245,8 @@ def _markdown(results: list, summary: dict, env: dict, args) -> str:
             "",
             "The same fields as above, meshed as the mapper meshes an object with a prior: where the training views"
             f" saw only surfaces in front of a grid vertex (at most {FILL_VIEWS} views, margin {1000 * FILL_MARGIN_M:g} mm),"
-            " the prior's density when it is the larger (`mesh.observed_space`, `mesh.fill_unobserved_from_prior`)."
+            " the prior's density when it is the larger (`mesh.observed_space`, `mesh.fill_unobserved_from_prior`,"
+            f" {getattr(args, 'fill_inset', 0)} vertices inside the hidden region's border)."
             " The random start has no prior to fill from: its column is the one above.",
             "",
             "| category | iterations | CD prior+fill (mm) | CD random (mm) | reduction | CR<0.4cm prior+fill | hidden share of the grid | no surface |",
@@ -268,7 +310,7 @@ def merge(folders: list, out: str) -> int:
     args.out, args.merged_from = out, [str(f) for f in folders]
     for other in runs[1:]:
         for key in ("preset", "budgets", "n_test_tasks", "mesh_resolution", "n_samples", "seed", "n_rays", "random_sampling",
-                    "prior_sampling", "cdf_uniform_mix", "close_box_faces", "mesh_prior_fill"):
+                    "prior_sampling", "cdf_uniform_mix", "close_box_faces", "mesh_prior_fill", "fill_inset"):
             # Older runs lack the newer keys: read as those runs had them (_MISSING_ARGUMENTS).
             a, b = (run["arguments"].get(key, _MISSING_ARGUMENTS.get(key)) for run in (first, other))
             if a != b:
@@ -311,6 +353,12 @@ def main(argv=None) -> int:
     parser.add_argument("--mesh-prior-fill", action="store_true",
                         help="also mesh each prior run as the mapper does (MapperConfig.mesh_prior_fill): the prior's"
                              " density where the training views saw only surfaces in front; a second table")
+    parser.add_argument("--fill-inset", type=int, default=2,
+                        help="with --mesh-prior-fill: extract_mesh's fill_inset (MapperConfig.mesh_fill_inset; 0: the"
+                             " fill up to the hidden region's border, session 13's first run)")
+    parser.add_argument("--reuse-random", metavar="DIR",
+                        help="take the random start's rows from this earlier run's eval_priors.json (same settings of"
+                             " the random side, checked) instead of training them again")
     parser.add_argument("--out", default="build/eval_priors")
     parser.add_argument("--merge", nargs="+", metavar="DIR", help="only merge the eval_priors.json of these runs into --out")
     args = parser.parse_args(argv)

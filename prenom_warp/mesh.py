@@ -215,8 +215,8 @@ def depths_in_view(points: torch.Tensor, T_world_points: np.ndarray, view) -> tu
     return z, depth, inside & (depth > 0)
 
 
-def fill_unobserved_from_prior(grid: np.ndarray, prior_grid: np.ndarray, hidden: np.ndarray) -> np.ndarray:
-    """``grid``, with the larger of ``grid`` and ``prior_grid`` where ``hidden``.
+def fill_unobserved_from_prior(grid: np.ndarray, prior_grid: np.ndarray, hidden: np.ndarray, inset: int = 2) -> np.ndarray:
+    """``grid``, with the larger of ``grid`` and ``prior_grid`` where ``hidden``, at least ``inset`` vertices inside.
 
     Rays end at the first surface, so nothing trains the density behind it:
     a field started from a solid prior (a book) drifts below the iso level
@@ -232,6 +232,14 @@ def fill_unobserved_from_prior(grid: np.ndarray, prior_grid: np.ndarray, hidden:
         prior_grid: (R, R, R) the prior's densities at the same vertices (the
             normalised frames coincide).
         hidden: (R, R, R) bool, :func:`observed_space`.
+        inset: the hidden region is first eroded by this many vertices (0:
+            none). ``observed_space``'s margin runs along each view's ray, so
+            a grazing view calls a vertex a voxel under the surface hidden,
+            and a prior density there (often orders above the iso level)
+            pulls marching cubes' crossing out to the next vertex: on
+            held-out mice a whole voxel too far out everywhere (CD 0.61 ->
+            0.80 mm; 0.58 with 2, docs/mapping.md). The fill is for the
+            inside, where internal surfaces grow.
 
     Returns:
         A float32 copy.
@@ -244,6 +252,12 @@ def fill_unobserved_from_prior(grid: np.ndarray, prior_grid: np.ndarray, hidden:
             f"fill_unobserved_from_prior: expected grid, prior_grid (float) and hidden (bool) of one (R, R, R) shape,"
             f" got {grid.shape}, {prior_grid.shape} and {hidden.shape} {hidden.dtype}"
         )
+    if isinstance(inset, bool) or not isinstance(inset, (int, np.integer)) or inset < 0:
+        raise InputValueError(f"fill_unobserved_from_prior: inset: expected an integer >= 0 (vertices), got {inset!r}")
+    if inset:
+        from scipy.ndimage import binary_erosion
+
+        hidden = binary_erosion(hidden, iterations=int(inset))  # outside the grid counts as not hidden
     return np.where(hidden, np.maximum(grid, prior_grid), grid).astype(np.float32)
 
 
@@ -343,6 +357,7 @@ def extract_mesh(
     prior_grid=None,
     hidden: Optional[np.ndarray] = None,
     prior_scale=None,
+    fill_inset: int = 2,
 ):
     """Marching cubes on the field's density grid, vertex colours from the field.
 
@@ -375,6 +390,7 @@ def extract_mesh(
         hidden: (resolution,)^3 bool, :func:`observed_space`'s second grid.
         prior_scale: (3,) the field's box over the prior's box when the
             field's is padded (:func:`resample_grid`); None: the same box.
+        fill_inset: :func:`fill_unobserved_from_prior`'s ``inset`` (vertices).
 
     Returns:
         trimesh.Trimesh with per-vertex RGBA colours (uint8), faces wound so
@@ -396,7 +412,8 @@ def extract_mesh(
         raise InputValueError("extract_mesh: prior_grid and hidden go together (both or neither)")
     grid = field_density_grid(field, resolution, chunk).cpu().numpy()
     if prior_grid is not None:
-        grid = fill_unobserved_from_prior(grid, resample_grid(prior_grid, resolution, field.device, prior_scale), hidden)
+        grid = fill_unobserved_from_prior(grid, resample_grid(prior_grid, resolution, field.device, prior_scale), hidden,
+                                          fill_inset)
     vertices, faces = mesh_density_grid(grid, threshold, fill_cavities=fill_cavities, close_box_faces=close_box_faces)
     points = torch.as_tensor(vertices, dtype=torch.float32, device=field.device).contiguous()
     rgb = torch.cat(_evaluate_chunked(lambda p: field(p)[0], points, chunk)).cpu().numpy()

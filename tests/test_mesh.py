@@ -289,9 +289,21 @@ def test_fill_unobserved_from_prior_takes_the_prior_only_where_hidden():
     rng = np.random.default_rng(0)
     grid, prior = rng.uniform(0, 5, (6, 6, 6)).astype(np.float32), rng.uniform(0, 5, (6, 6, 6)).astype(np.float32)
     hidden = rng.uniform(size=(6, 6, 6)) < 0.5
-    out = fill_unobserved_from_prior(grid, prior, hidden)
+    out = fill_unobserved_from_prior(grid, prior, hidden, inset=0)
     np.testing.assert_array_equal(out[~hidden], grid[~hidden])
     np.testing.assert_array_equal(out[hidden], np.maximum(grid, prior)[hidden])
+    # inset: only vertices at least that many steps (6-neighbourhood) inside the hidden region, never its border.
+    block = np.zeros((9, 9, 9), bool)
+    block[1:8, 1:8, 1:8] = True  # a hidden 7^3 block: inset 2 leaves its 3^3 core
+    big = np.full((9, 9, 9), 1e4, np.float32)
+    inner = fill_unobserved_from_prior(np.zeros((9, 9, 9), np.float32), big, block)  # the default inset, 2
+    core = np.zeros_like(block)
+    core[3:6, 3:6, 3:6] = True
+    np.testing.assert_array_equal(inner > 0, core)
+    np.testing.assert_array_equal(fill_unobserved_from_prior(np.zeros((9, 9, 9), np.float32), big, block, inset=1) > 0,
+                                  np.pad(np.ones((5, 5, 5), bool), 2))
+    with pytest.raises(InputValueError, match="inset"):
+        fill_unobserved_from_prior(grid, prior, hidden, inset=-1)
     with pytest.raises(InputValueError, match="one \\(R, R, R\\) shape"):
         fill_unobserved_from_prior(grid, prior[:5], hidden)
     with pytest.raises(InputValueError, match="bool"):

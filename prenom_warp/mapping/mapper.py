@@ -105,6 +105,9 @@ class MapperConfig:
         mesh_visibility_views: at most this many of the object's keyframes,
             evenly spread, decide what was seen (each projects the whole
             mesh grid).
+        mesh_fill_inset: the fill keeps this many grid vertices inside the
+            hidden region's border (``mesh.fill_unobserved_from_prior``'s
+            ``inset``; 0: up to it).
         min_output_observations: tracks seen fewer times are spurious
             detections and are dropped at the end.
         seed: seeds the association subsets, the fields and the trainers.
@@ -152,6 +155,7 @@ class MapperConfig:
     mesh_prior_fill: bool = True
     mesh_free_margin: float = 0.004
     mesh_visibility_views: int = 16
+    mesh_fill_inset: int = 2
     min_output_observations: int = 3
     seed: int = 0
     checkpoint_every: int = 25  # acts only for a Mapper given a checkpoint path
@@ -174,6 +178,8 @@ class MapperConfig:
             value = getattr(self, name)
             if value is not None and not value >= 0:
                 raise InputValueError(f"mapper.{name}: expected None or a number of seconds >= 0, got {value!r}")
+        if isinstance(self.mesh_fill_inset, bool) or not isinstance(self.mesh_fill_inset, int) or self.mesh_fill_inset < 0:
+            raise InputValueError(f"mapper.mesh_fill_inset: expected an integer >= 0 (grid vertices), got {self.mesh_fill_inset!r}")
         if not isinstance(self.mesh_prior_fill, bool):
             raise InputValueError(f"mapper.mesh_prior_fill: expected true or false, got {self.mesh_prior_fill!r}")
         if isinstance(self.mesh_free_margin, bool) or not isinstance(self.mesh_free_margin, (int, float)) or not self.mesh_free_margin >= 0:
@@ -747,7 +753,8 @@ class Mapper:
             # the hidden inside up to a face the grid's border alone would leave that side open. The bottom stays
             # open as without the fill (a table-top object's bottom is never seen).
             fill = dict(prior_grid=obj.prior.density_grid, hidden=hidden, close_box_faces="except_bottom",
-                        prior_scale=np.asarray(obj.trainer.state.size) / np.asarray(obj.state.size))
+                        prior_scale=np.asarray(obj.trainer.state.size) / np.asarray(obj.state.size),
+                        fill_inset=self.config.mesh_fill_inset)
             obj.info["mesh_hidden_fraction"] = float(hidden.mean())
         try:
             return extract_mesh(
