@@ -732,6 +732,9 @@ def test_mapper_config_checks_the_mesh_free_margin():
         MapperConfig(mesh_free_margin=-0.01)
     with pytest.raises(InputValueError, match="mesh_prior_fill"):
         MapperConfig(mesh_prior_fill="no")  # a YAML/JSON string must not read as true
+    for bad in (-1, 1.5, True):
+        with pytest.raises(InputValueError, match="mesh_fill_inset"):
+            MapperConfig(mesh_fill_inset=bad)
     with pytest.raises(InputValueError, match="box_hypotheses"):
         canon.CanonicalisationConfig(box_hypotheses="off")
 
