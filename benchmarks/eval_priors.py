@@ -233,12 +233,9 @@ def _markdown(results: list, summary: dict, env: dict, args) -> str:
                 f" {r['cr04_prior']:.3f} / {r['cr04_random']:.3f} | {r['cr1_prior']:.3f} / {r['cr1_random']:.3f} |"
                 f" {r['failed_prior']} / {r['failed_random']} |"
             )
-    lines += ["", "| iterations | mean CD reduction over categories |", "| ---: | ---: |"]
-    lines += [f"| {b} | {100 * v:+.1f}% |" for b, v in summary["mean_reduction_per_budget"].items()]
-    verdict = "meets" if summary["passes"] else "does not meet"
-    lines += ["", f"Mean over budgets and categories: {100 * summary['mean_reduction']:+.1f}% ({verdict} the"
-              f" {100 * CLAIM:.0f}% claim; categories: {', '.join(summary['categories'])};"
-              f" missing priors: {', '.join(summary['missing']) or 'none'}).", ""]
+    lines += _per_budget_lines(summary["mean_reduction_per_budget"], summary["mean_reduction"], summary["passes"], "",
+                               f"; categories: {', '.join(summary['categories'])};"
+                               f" missing priors: {', '.join(summary['missing']) or 'none'}")
     if "mean_reduction_fill" in summary:
         lines += [
             "## The prior's runs meshed with the hidden-space fill (`--mesh-prior-fill`)",
@@ -260,12 +257,17 @@ def _markdown(results: list, summary: dict, env: dict, args) -> str:
                     f" {100 * r['cd_reduction_fill']:+.1f}% | {r['cr04_prior_fill']:.3f} | {np.mean(hidden):.3f} |"
                     f" {r['failed_prior_fill']} |"
                 )
-        lines += ["", "| iterations | mean CD reduction over categories, with the fill |", "| ---: | ---: |"]
-        lines += [f"| {b} | {100 * v:+.1f}% |" for b, v in summary["mean_reduction_fill_per_budget"].items()]
-        verdict = "meets" if summary["passes_fill"] else "does not meet"
-        lines += ["", f"Mean over budgets and categories, with the fill: {100 * summary['mean_reduction_fill']:+.1f}%"
-                  f" ({verdict} the {100 * CLAIM:.0f}% claim).", ""]
+        lines += _per_budget_lines(summary["mean_reduction_fill_per_budget"], summary["mean_reduction_fill"],
+                                   summary["passes_fill"], ", with the fill", "")
     return "\n".join(lines)
+
+
+def _per_budget_lines(per_budget: dict, mean: float, passes: bool, label: str, note: str) -> list:
+    """The table of mean reductions per budget and the verdict line."""
+    lines = ["", f"| iterations | mean CD reduction over categories{label} |", "| ---: | ---: |"]
+    lines += [f"| {b} | {100 * v:+.1f}% |" for b, v in per_budget.items()]
+    verdict = "meets" if passes else "does not meet"
+    return lines + ["", f"Mean over budgets and categories{label}: {100 * mean:+.1f}% ({verdict} the {100 * CLAIM:.0f}% claim{note}).", ""]
 
 
 def _summary(results: list, missing: list, budgets: list, seconds: float) -> dict:
