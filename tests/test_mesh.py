@@ -337,7 +337,7 @@ def test_the_prior_closes_a_hollow_no_camera_saw_into():
     prior = np.where(slab, 30.0, 0.0).astype(np.float32)
     hidden = slab  # the cameras saw the air above the slab, nothing under its top
     raw = trimesh_area(*mesh_density_grid(field, 2.0))
-    filled_vertices, filled_faces = mesh_density_grid(fill_unobserved_from_prior(field, prior, hidden), 2.0)
+    filled_vertices, filled_faces = mesh_density_grid(fill_unobserved_from_prior(field, prior, hidden, inset=0), 2.0)
     solid = trimesh_area(*mesh_density_grid(prior, 2.0))
     assert raw > 1.3 * solid  # the hollow's walls and ceiling (the slab's bottom face is open in both)
     # The slab's outer surface only: its area (the iso level sits a little differently between 50 and 30)
@@ -345,6 +345,12 @@ def test_the_prior_closes_a_hollow_no_camera_saw_into():
     assert trimesh_area(filled_vertices, filled_faces) == pytest.approx(solid, rel=0.01)
     deep = np.all((filled_vertices * (R - 1) > [6, 6, 1]) & (filled_vertices * (R - 1) < [26, 26, 10]), axis=1)
     assert not deep.any()
+    # The default inset (2) keeps the fill 2 vertices inside the hidden region, the grid's border included
+    # (scipy's erosion counts outside the grid as not hidden): the hollow is closed above z = 2, and only
+    # its 2-vertex rim at the open bottom face stays.
+    inset_vertices, inset_faces = mesh_density_grid(fill_unobserved_from_prior(field, prior, hidden), 2.0)
+    assert solid < trimesh_area(inset_vertices, inset_faces) < 0.5 * (raw + solid)
+    assert not np.all((inset_vertices * (R - 1) > [6, 6, 3]) & (inset_vertices * (R - 1) < [26, 26, 10]), axis=1).any()
     # Seen from below as well (seen free, so not hidden), the hollow is real and stays.
     hollow = (x >= 8) & (x <= 24) & (y >= 8) & (y <= 24) & (z <= 8)
     kept = trimesh_area(*mesh_density_grid(fill_unobserved_from_prior(field, prior, slab & ~hollow), 2.0))
