@@ -159,8 +159,7 @@ def observed_space(views, state: ObjectState, resolution: int, margin: float = 0
     if max_views is not None:
         if isinstance(max_views, bool) or not isinstance(max_views, (int, np.integer)) or max_views < 1:
             raise InputValueError(f"max_views: expected None or an integer >= 1, got {max_views!r}")
-        if len(views) > max_views:
-            views = [views[int(i)] for i in np.round(np.linspace(0, len(views) - 1, int(max_views)))]
+        views = evenly_spread(views, int(max_views))
     from .ops.density_grid import density_grid_points
 
     device = torch.device("cpu") if device is None else torch.device(device)
@@ -177,6 +176,13 @@ def observed_space(views, state: ObjectState, resolution: int, margin: float = 0
         behind |= seen & (z > depth + margin)
     shape = (resolution,) * 3
     return free.reshape(shape).cpu().numpy(), (behind & ~free).reshape(shape).cpu().numpy()
+
+
+def evenly_spread(items: list, n: int) -> list:
+    """At most ``n`` of ``items``, evenly spread over the sequence (first and last kept)."""
+    if len(items) <= n:
+        return items
+    return [items[int(i)] for i in np.round(np.linspace(0, len(items) - 1, n))]
 
 
 def depths_in_view(points: torch.Tensor, T_world_points: np.ndarray, view) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -61,7 +61,7 @@ import numpy as np
 import torch
 
 from ..errors import InputValueError
-from ..mesh import DEFAULT_MESH_THRESHOLD, depths_in_view
+from ..mesh import DEFAULT_MESH_THRESHOLD, depths_in_view, evenly_spread
 from ..rays import ObjectState, normalised_to_object, object_to_world
 from .object_state import StateConfig, box_from_points, gravity_rotation, yaw_rotation
 
@@ -417,28 +417,23 @@ def eroded_views(views, window: int, device=None) -> list:
     """``views`` with each depth replaced by its ``window`` x ``window`` neighbourhood minimum, a torch tensor on ``device``.
 
     An invalid pixel (0) anywhere in the neighbourhood makes it invalid (the
-    minimum of the negated max-pool). Views already eroded pass as they are:
-    :func:`canonicalise` erodes once and scores every hypothesis against the
-    same images (a 640 x 480 max-pool per view and hypothesis cost the CPU
-    room's initialisation tens of seconds).
+    minimum of the negated max-pool; ``window`` 1: the depth as it is, moved
+    to the device). Views this made already pass as they are:
+    :func:`canonicalise` prepares them once and scores every hypothesis
+    against the same images (a 640 x 480 max-pool per view and hypothesis
+    cost the CPU room's initialisation tens of seconds).
     """
     device = torch.device("cpu") if device is None else torch.device(device)
     out = []
     for view in views:
-        if window > 1 and not getattr(view, "eroded", False):
+        if not getattr(view, "eroded", False):
             depth = view.depth if isinstance(view.depth, torch.Tensor) else torch.as_tensor(np.ascontiguousarray(view.depth, dtype=np.float32))
             depth = depth.to(device=device, dtype=torch.float32)
-            depth = -torch.nn.functional.max_pool2d(-depth[None, None], window, stride=1, padding=window // 2)[0, 0]
+            if window > 1:
+                depth = -torch.nn.functional.max_pool2d(-depth[None, None], window, stride=1, padding=window // 2)[0, 0]
             view = types.SimpleNamespace(depth=depth, intrinsics=view.intrinsics, T_world_camera=view.T_world_camera, eroded=True)
         out.append(view)
     return out
-
-
-def _spread(views: list, n: int) -> list:
-    """At most ``n`` of ``views``, evenly spread over the sequence."""
-    if len(views) <= n:
-        return views
-    return [views[int(i)] for i in np.round(np.linspace(0, len(views) - 1, n))]
 
 
 def sweep_density_clip(prior, config: CanonicalisationConfig):
@@ -742,7 +737,7 @@ def canonicalise(
     distances, free_space = {}, {}
     used_views = []
     if views is not None and config.free_space_weight > 0:
-        used_views = eroded_views(_spread(list(views), config.free_space_views), config.free_space_window, device)
+        used_views = eroded_views(evenly_spread(list(views), config.free_space_views), config.free_space_window, device)
     for i in kept:
         distances[i] = mesh_distance(points, candidates[i].state, vertices, prior.mesh_faces, config.n_reference_points, config.seed)
         if used_views:
