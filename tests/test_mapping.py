@@ -546,6 +546,22 @@ def test_torch_icp_computes_the_numpy_fit(device, max_points):
     assert fit_torch == pytest.approx(fit_np, abs=1e-12)
 
 
+def test_torch_nearest_matches_the_kd_tree_in_chunks(monkeypatch):
+    rng = np.random.default_rng(3)
+    target = rng.uniform(-0.1, 0.1, (700, 3)) + [2.0, -1.0, 0.5]  # metres, away from the origin
+    moved = target[rng.choice(700, 300)] + rng.normal(0.0, 0.004, (300, 3))
+    d_ref, i_ref = canon._KDTreeNearest(target, 0.006)(moved)
+    monkeypatch.setattr(canon._AllPairsNearest, "_MAX_ENTRIES", 7 * 700)  # 43 chunks of 7 points
+    d, i = canon._AllPairsNearest(target, 0.006)(moved)
+    matched = np.isfinite(d_ref)
+    assert 0.3 < matched.mean() < 0.95  # the trimming distance cuts some matches and keeps most
+    np.testing.assert_array_equal(np.isfinite(d), matched)
+    np.testing.assert_array_equal(i[matched], i_ref[matched])
+    np.testing.assert_allclose(d[matched], d_ref[matched], rtol=0, atol=1e-9)
+    empty_d, empty_i = canon._AllPairsNearest(target, 0.006)(np.empty((0, 3)))
+    assert empty_d.shape == empty_i.shape == (0,)
+
+
 def test_reference_points_are_sampled_once_per_mesh_and_placed_per_state():
     prior, _ = _mesh_prior()
     a_state = ObjectState(_yaw_pose(20.0, [0.1, 0.0, 0.4]), np.array([0.1, 0.12, 0.08]))

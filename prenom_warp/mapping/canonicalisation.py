@@ -528,18 +528,45 @@ class _KDTreeNearest:
 
 class _AllPairsNearest:
     """Nearest target points from all source-to-target distances on a torch device (the torch backend):
-    a few kernels on a GPU where a KD-tree query of 2000 points costs about 1.3 ms on this CPU."""
+    a few kernels on a GPU where a KD-tree query of 2000 points costs about 1.3 ms on this CPU.
+
+    Squared distances come from one matrix product, |p|^2 + |q|^2 - 2 p.q,
+    in float64 about the target's centroid (coordinates of a few decimetres:
+    the cancellation error is about 1e-17 m^2, far below any match distance).
+    torch.cdist's exact mode ("donot_use_mm_for_euclid_dist") would give the
+    same matches but launches one thread block per point pair on CUDA: 10 ms
+    for 2000 x 5000 points on an H100, which made the room's 96 ICPs 39 s of
+    its 57 s mapping (session 14, results/gpu/a8aa4b2).
+    """
+
+    _MAX_ENTRIES = 1 << 23  # distance-matrix entries per chunk of source points (64 MiB of float64)
 
     def __init__(self, target: np.ndarray, max_distance: float, device=None):
         self.max_distance = max_distance
         self._device = torch.device(device) if device is not None else torch.device("cpu")
-        self._target = torch.as_tensor(target, dtype=torch.float64, device=self._device)
+        target = np.asarray(target, dtype=np.float64)
+        self._centre = target.mean(axis=0) if len(target) else np.zeros(3)
+        centred = torch.as_tensor(target - self._centre, dtype=torch.float64, device=self._device)
+        self._target_t = centred.T.contiguous()  # (3, M)
+        self._target_sq = (centred * centred).sum(dim=1)  # (M,)
 
     def __call__(self, moved: np.ndarray):
-        points = torch.as_tensor(moved, dtype=torch.float64, device=self._device)
-        distance, index = torch.cdist(points, self._target, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1)
+        if len(moved) == 0:
+            return np.empty(0), np.empty(0, dtype=np.int64)
+        points = torch.as_tensor(moved - self._centre, dtype=torch.float64, device=self._device)
+        chunk = max(1, self._MAX_ENTRIES // max(1, self._target_sq.numel()))
+        best, index = [], []
+        for start in range(0, len(points), chunk):
+            p = points[start : start + chunk]
+            d2 = torch.addmm(self._target_sq, p, self._target_t, alpha=-2.0).add_((p * p).sum(dim=1, keepdim=True))
+            b, i = d2.min(dim=1)
+            best.append(b)
+            index.append(i)
+        distance = torch.cat(best).clamp_min_(0.0).sqrt_()
         distance = torch.where(distance < self.max_distance, distance, torch.inf)
-        return distance.cpu().numpy(), index.cpu().numpy()
+        # One device-to-host copy per iteration: indices below 2^53 are exact in float64.
+        both = torch.stack([distance, torch.cat(index).to(torch.float64)]).cpu().numpy()
+        return both[0], both[1].astype(np.int64)
 
 
 def _icp_numpy(source: np.ndarray, target: np.ndarray, max_distance: float, iterations: int) -> tuple[np.ndarray, float]:
