@@ -548,18 +548,44 @@ def test_torch_icp_computes_the_numpy_fit(device, max_points):
 
 def test_torch_nearest_matches_the_kd_tree_in_chunks(monkeypatch):
     rng = np.random.default_rng(3)
-    target = rng.uniform(-0.1, 0.1, (700, 3)) + [2.0, -1.0, 0.5]  # metres, away from the origin
-    moved = target[rng.choice(700, 300)] + rng.normal(0.0, 0.004, (300, 3))
-    d_ref, i_ref = canon._KDTreeNearest(target, 0.006)(moved)
-    monkeypatch.setattr(canon._AllPairsNearest, "_MAX_ENTRIES", 7 * 700)  # 43 chunks of 7 points
-    d, i = canon._AllPairsNearest(target, 0.006)(moved)
+    # Two targets of different sizes (the smaller one padded) and trimming distances, metres, away from the origin.
+    targets = [rng.uniform(-0.1, 0.1, (700, 3)) + [2.0, -1.0, 0.5], rng.uniform(-0.05, 0.05, (450, 3)) + [2.1, -1.0, 0.5]]
+    limits = [0.006, 0.004]
+    moved = np.stack([t[rng.choice(len(t), 300)] + rng.normal(0.0, 0.004, (300, 3)) for t in targets])
+    d_ref, i_ref = canon._KDTreeNearest(targets, limits)(moved, [0, 1])
+    monkeypatch.setattr(canon._AllPairsNearest, "_MAX_ENTRIES", 7 * 2 * 700)  # 43 chunks of 7 points
+    nearest = canon._AllPairsNearest(targets, limits)
+    d, i = nearest(moved, [0, 1])
     matched = np.isfinite(d_ref)
-    assert 0.3 < matched.mean() < 0.95  # the trimming distance cuts some matches and keeps most
+    assert 0.3 < matched.mean() < 0.95  # the trimming distances cut some matches and keep most
     np.testing.assert_array_equal(np.isfinite(d), matched)
     np.testing.assert_array_equal(i[matched], i_ref[matched])
     np.testing.assert_allclose(d[matched], d_ref[matched], rtol=0, atol=1e-9)
-    empty_d, empty_i = canon._AllPairsNearest(target, 0.006)(np.empty((0, 3)))
-    assert empty_d.shape == empty_i.shape == (0,)
+    # A subset of the loops (the others converged) against the same targets.
+    d1, i1 = nearest(moved[1:], [1])
+    np.testing.assert_array_equal(i1[0][matched[1]], i_ref[1][matched[1]])
+    empty_d, empty_i = nearest(np.empty((2, 0, 3)), [0, 1])
+    assert empty_d.shape == empty_i.shape == (2, 0)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_batched_icp_gives_each_alignment_as_alone(backend):
+    prior, mesh = _mesh_prior()
+    truth = _yaw_pose(37.0, [0.3, -0.1, 0.5])
+    points = _seen_cloud(mesh, truth)
+    # Hypotheses 8 deg off, 3 deg off, and a quarter turn (which ICP does not undo: it stays a quarter turn off).
+    starts = [ostate.box_from_points(points, np.radians(37.0 + d)) for d in (8.0, -3.0, 90.0)]
+    config = canon.CanonicalisationConfig(icp_backend=backend, n_reference_points=1500)
+    together = canon.refine_with_icp_batch(points, starts, prior.mesh_vertices, prior.mesh_faces, config)
+    alone = [canon.refine_with_icp(points, s, prior.mesh_vertices, prior.mesh_faces, config) for s in starts]
+    assert [info["icp"] for _, info in together] == [info["icp"] for _, info in alone]
+    assert together[0][1]["icp"] == "accepted"
+    yaws = [np.degrees(canon.state_yaw(state, ostate.gravity_rotation(ostate.StateConfig().up))) for state, _ in together]
+    assert abs((yaws[2] - yaws[0] + 180.0) % 360.0 - 180.0) > 45.0  # each loop kept its own hypothesis
+    for (state_b, info_b), (state_a, info_a) in zip(together, alone):
+        np.testing.assert_allclose(state_b.T_world_object, state_a.T_world_object, atol=1e-12)
+        np.testing.assert_allclose(state_b.size, state_a.size, atol=1e-12)
+        assert info_b["icp_yaw_deg"] == pytest.approx(info_a["icp_yaw_deg"], abs=1e-9)
 
 
 def test_reference_points_are_sampled_once_per_mesh_and_placed_per_state():

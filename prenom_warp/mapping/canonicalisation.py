@@ -487,118 +487,147 @@ def _yaw_translation_fit(source: np.ndarray, target: np.ndarray) -> tuple[float,
     return float(yaw), mt - R @ ms
 
 
-def _icp_yaw_translation_loop(source: np.ndarray, target: np.ndarray, iterations: int, nearest) -> tuple[np.ndarray, float]:
-    """Yaw + translation ICP in the gravity frame (point-to-point, trimmed).
+def _icp_yaw_translation_loops(source: np.ndarray, targets: list, iterations: int, nearest) -> list:
+    """Yaw + translation ICP in the gravity frame (point-to-point, trimmed), one loop per target.
 
-    ``nearest(moved)`` -> (distance, index) of each moved source point's
-    nearest point of ``target``, distance inf where none is closer than the
-    trimming distance (cKDTree.query's ``distance_upper_bound`` convention).
-    The numpy and torch backends differ only in ``nearest``.
+    The loops are independent (each one the same as run alone) but stepped
+    together, so that ``nearest`` can match the still-running loops' moved
+    clouds in one go: ``nearest(moved, which)`` -> (distance, index), each
+    (len(which), n_source), of each moved source point's nearest point of
+    ``targets[which[k]]``, distance inf where none is closer than that
+    loop's trimming distance (cKDTree.query's ``distance_upper_bound``
+    convention). The numpy and torch backends differ only in ``nearest``.
+
+    Returns:
+        [(T (4, 4), fitness)] per target.
     """
-    T = np.eye(4)
-    fitness = 0.0
+    transforms = [np.eye(4) for _ in targets]
+    fitness = [0.0] * len(targets)
+    running = list(range(len(targets)))
     for _ in range(iterations):
-        moved = source @ T[:3, :3].T + T[:3, 3]
-        distance, index = nearest(moved)
-        matched = np.isfinite(distance)
-        fitness = float(matched.mean())
-        if matched.sum() < 3:
+        if not running:
             break
-        yaw, t = _yaw_translation_fit(source[matched], target[index[matched]])
-        T_new = np.eye(4)
-        T_new[:3, :3], T_new[:3, 3] = yaw_rotation(yaw), t
-        converged = np.abs(T_new - T).max() < 1e-7
-        T = T_new
-        if converged:
-            break
-    return T, fitness
+        moved = np.stack([source @ transforms[b][:3, :3].T + transforms[b][:3, 3] for b in running])
+        distance, index = nearest(moved, running)
+        still_running = []
+        for k, b in enumerate(running):
+            matched = np.isfinite(distance[k])
+            fitness[b] = float(matched.mean()) if matched.size else 0.0
+            if matched.sum() < 3:
+                continue
+            yaw, t = _yaw_translation_fit(source[matched], targets[b][index[k][matched]])
+            T_new = np.eye(4)
+            T_new[:3, :3], T_new[:3, 3] = yaw_rotation(yaw), t
+            converged = np.abs(T_new - transforms[b]).max() < 1e-7
+            transforms[b] = T_new
+            if not converged:
+                still_running.append(b)
+        running = still_running
+    return list(zip(transforms, fitness))
 
 
 class _KDTreeNearest:
-    """Nearest target points from a SciPy KD tree (the numpy backend)."""
+    """Nearest target points from one SciPy KD tree per target (the numpy backend)."""
 
-    def __init__(self, target: np.ndarray, max_distance: float):
+    def __init__(self, targets: list, max_distances):
         from scipy.spatial import cKDTree
 
-        self.max_distance, self._tree = max_distance, cKDTree(target)
+        self._trees = [cKDTree(target) for target in targets]
+        self._max_distances = [float(d) for d in max_distances]
 
-    def __call__(self, moved: np.ndarray):
-        return self._tree.query(moved, distance_upper_bound=self.max_distance)
+    def __call__(self, moved: np.ndarray, which):
+        results = [self._trees[b].query(cloud, distance_upper_bound=self._max_distances[b]) for cloud, b in zip(moved, which)]
+        return np.stack([r[0] for r in results]), np.stack([r[1] for r in results])
 
 
 class _AllPairsNearest:
     """Nearest target points from all source-to-target distances on a torch device (the torch backend):
-    a few kernels on a GPU where a KD-tree query of 2000 points costs about 1.3 ms on this CPU.
+    a few kernels for all running loops together, where a KD-tree query of 2000 points costs about
+    1.3 ms on this CPU.
 
-    Squared distances come from one matrix product, |p|^2 + |q|^2 - 2 p.q,
-    in float64 about the target's centroid (coordinates of a few decimetres:
-    the cancellation error is about 1e-17 m^2, far below any match distance).
-    torch.cdist's exact mode ("donot_use_mm_for_euclid_dist") would give the
-    same matches but launches one thread block per point pair on CUDA: 10 ms
-    for 2000 x 5000 points on an H100, which made the room's 96 ICPs 39 s of
-    its 57 s mapping (session 14, results/gpu/a8aa4b2).
+    Squared distances come from one batched matrix product, |p|^2 + |q|^2 -
+    2 p.q, in float64 about the targets' centroid (coordinates of a few
+    decimetres: the cancellation error is about 1e-17 m^2, far below any
+    match distance). torch.cdist's exact mode ("donot_use_mm_for_euclid_dist")
+    would give the same matches but launches one thread block per point pair
+    on CUDA: 10 ms for 2000 x 5000 points on an H100, which made the room's
+    96 ICPs 39 s of its 57 s mapping (session 14, results/gpu/a8aa4b2).
+    Targets of different sizes are padded with points at infinite distance.
     """
 
-    _MAX_ENTRIES = 1 << 23  # distance-matrix entries per chunk of source points (64 MiB of float64)
+    _MAX_ENTRIES = 1 << 23  # distance-matrix entries per chunk (64 MiB of float64)
 
-    def __init__(self, target: np.ndarray, max_distance: float, device=None):
-        self.max_distance = max_distance
+    def __init__(self, targets: list, max_distances, device=None):
         self._device = torch.device(device) if device is not None else torch.device("cpu")
-        target = np.asarray(target, dtype=np.float64)
-        self._centre = target.mean(axis=0) if len(target) else np.zeros(3)
-        centred = torch.as_tensor(target - self._centre, dtype=torch.float64, device=self._device)
-        self._target_t = centred.T.contiguous()  # (3, M)
-        self._target_sq = (centred * centred).sum(dim=1)  # (M,)
+        targets = [np.asarray(t, dtype=np.float64).reshape(-1, 3) for t in targets]
+        everything = np.concatenate(targets) if targets else np.zeros((0, 3))
+        self._centre = everything.mean(axis=0) if len(everything) else np.zeros(3)
+        width = max([len(t) for t in targets] + [1])
+        padded = np.zeros((len(targets), width, 3))
+        squared = np.full((len(targets), width), np.inf)
+        for b, target in enumerate(targets):
+            centred = target - self._centre
+            padded[b, : len(target)] = centred
+            squared[b, : len(target)] = (centred * centred).sum(axis=1)
+        self._targets_t = torch.as_tensor(padded, device=self._device).transpose(1, 2).contiguous()  # (B, 3, M)
+        self._squared = torch.as_tensor(squared, device=self._device)  # (B, M)
+        self._max_distances = torch.as_tensor(np.asarray(max_distances, dtype=np.float64), device=self._device)
 
-    def __call__(self, moved: np.ndarray):
-        if len(moved) == 0:
-            return np.empty(0), np.empty(0, dtype=np.int64)
-        points = torch.as_tensor(moved - self._centre, dtype=torch.float64, device=self._device)
-        chunk = max(1, self._MAX_ENTRIES // max(1, self._target_sq.numel()))
+    def __call__(self, moved: np.ndarray, which):
+        n_loops, n_points = moved.shape[:2]
+        if n_points == 0:
+            return np.empty((n_loops, 0)), np.empty((n_loops, 0), dtype=np.int64)
+        which_t = torch.as_tensor(np.asarray(which, dtype=np.int64), device=self._device)
+        points = torch.as_tensor(moved - self._centre, dtype=torch.float64, device=self._device)  # (b, N, 3)
+        targets_t, squared = self._targets_t[which_t], self._squared[which_t]
+        chunk = max(1, self._MAX_ENTRIES // max(1, n_loops * squared.shape[1]))
         best, index = [], []
-        for start in range(0, len(points), chunk):
-            p = points[start : start + chunk]
-            d2 = torch.addmm(self._target_sq, p, self._target_t, alpha=-2.0).add_((p * p).sum(dim=1, keepdim=True))
-            b, i = d2.min(dim=1)
+        for start in range(0, n_points, chunk):
+            p = points[:, start : start + chunk]
+            d2 = torch.baddbmm(squared[:, None, :], p, targets_t, alpha=-2.0).add_((p * p).sum(dim=2, keepdim=True))
+            b, i = d2.min(dim=2)
             best.append(b)
             index.append(i)
-        distance = torch.cat(best).clamp_min_(0.0).sqrt_()
-        distance = torch.where(distance < self.max_distance, distance, torch.inf)
+        distance = torch.cat(best, dim=1).clamp_min_(0.0).sqrt_()
+        distance = torch.where(distance < self._max_distances[which_t][:, None], distance, torch.inf)
         # One device-to-host copy per iteration: indices below 2^53 are exact in float64.
-        both = torch.stack([distance, torch.cat(index).to(torch.float64)]).cpu().numpy()
+        both = torch.stack([distance, torch.cat(index, dim=1).to(torch.float64)]).cpu().numpy()
         return both[0], both[1].astype(np.int64)
 
 
-def _icp_numpy(source: np.ndarray, target: np.ndarray, max_distance: float, iterations: int) -> tuple[np.ndarray, float]:
-    return _icp_yaw_translation_loop(source, target, iterations, _KDTreeNearest(target, max_distance))
+def _icp_numpy(source: np.ndarray, targets: list, max_distances, iterations: int) -> list:
+    return _icp_yaw_translation_loops(source, targets, iterations, _KDTreeNearest(targets, max_distances))
 
 
-def _icp_torch(
-    source: np.ndarray, target: np.ndarray, max_distance: float, iterations: int, device=None
-) -> tuple[np.ndarray, float]:
-    """_icp_numpy's fit with exact nearest neighbours computed on ``device``."""
-    return _icp_yaw_translation_loop(source, target, iterations, _AllPairsNearest(target, max_distance, device))
+def _icp_torch(source: np.ndarray, targets: list, max_distances, iterations: int, device=None) -> list:
+    """_icp_numpy's fits with exact nearest neighbours computed on ``device``, all targets' loops together."""
+    return _icp_yaw_translation_loops(source, targets, iterations, _AllPairsNearest(targets, max_distances, device))
 
 
-def _icp_open3d(source: np.ndarray, target: np.ndarray, max_distance: float, iterations: int) -> tuple[np.ndarray, float]:
-    """open3d's point-to-point ICP (6-DoF), projected to yaw + translation about the source centroid."""
+def _icp_open3d(source: np.ndarray, targets: list, max_distances, iterations: int) -> list:
+    """open3d's point-to-point ICP (6-DoF) per target, projected to yaw + translation about the source centroid."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    src, tgt = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
+    src = o3d.geometry.PointCloud()
     src.points = o3d.utility.Vector3dVector(source)
-    tgt.points = o3d.utility.Vector3dVector(target)
-    result = reg.registration_icp(
-        src, tgt, max_distance, np.eye(4), reg.TransformationEstimationPointToPoint(), reg.ICPConvergenceCriteria(max_iteration=iterations)
-    )
-    T6 = np.asarray(result.transformation)
-    yaw = np.arctan2(T6[1, 0], T6[0, 0])
-    # Keep where the source centroid goes; drop the tilt (ground-parallel objects).
     centroid = source.mean(axis=0)
-    T = np.eye(4)
-    T[:3, :3] = yaw_rotation(yaw)
-    T[:3, 3] = T6[:3, :3] @ centroid + T6[:3, 3] - T[:3, :3] @ centroid
-    return T, float(result.fitness)
+    results = []
+    for target, max_distance in zip(targets, max_distances):
+        tgt = o3d.geometry.PointCloud()
+        tgt.points = o3d.utility.Vector3dVector(target)
+        result = reg.registration_icp(
+            src, tgt, float(max_distance), np.eye(4), reg.TransformationEstimationPointToPoint(),
+            reg.ICPConvergenceCriteria(max_iteration=iterations),
+        )
+        T6 = np.asarray(result.transformation)
+        yaw = np.arctan2(T6[1, 0], T6[0, 0])
+        # Keep where the source centroid goes; drop the tilt (ground-parallel objects).
+        T = np.eye(4)
+        T[:3, :3] = yaw_rotation(yaw)
+        T[:3, 3] = T6[:3, :3] @ centroid + T6[:3, 3] - T[:3, :3] @ centroid
+        results.append((T, float(result.fitness)))
+    return results
 
 
 def _resolve_backend(backend: str, device=None) -> str:
@@ -611,6 +640,52 @@ def _resolve_backend(backend: str, device=None) -> str:
     except ImportError:
         return "numpy"
     return "open3d"
+
+
+def icp_yaw_translation_batch(
+    source: np.ndarray,
+    targets: list,
+    R_world_gravity: np.ndarray,
+    max_distances,
+    iterations: int = 50,
+    backend: str = "auto",
+    max_points: int = 0,
+    seed: int = 0,
+    device=None,
+) -> list:
+    """Rigid yaw-about-up + translation aligning ``source`` to each of ``targets`` (world points).
+
+    Each alignment is the one :func:`icp_yaw_translation` would give alone;
+    the torch backend matches all of them in the same launches (a
+    canonicalisation's yaw hypotheses: one loop of batched matrix products
+    instead of one loop per hypothesis).
+
+    Args:
+        source: (N, 3) world points.
+        targets: list of (M_b, 3) world points.
+        max_distances: (len(targets),) trimming distance per target (metres).
+        iterations, backend, max_points, seed, device: as :func:`icp_yaw_translation`.
+
+    Returns:
+        [(T (4, 4) world transform with ``T @ source ~ target``, fitness)] per target.
+    """
+    backend = _resolve_backend(backend, device)
+    if backend not in _ICP_BACKENDS[1:]:
+        raise InputValueError(f"icp backend: expected one of {_ICP_BACKENDS}, got {backend!r}")
+    max_distances = [float(d) for d in np.broadcast_to(np.asarray(max_distances, dtype=np.float64), (len(targets),))]
+    if not targets:
+        return []
+    if backend == "torch":
+        fit = lambda *args: _icp_torch(*args, device=device)  # noqa: E731
+    else:
+        fit = _icp_open3d if backend == "open3d" else _icp_numpy
+    if max_points and len(source) > max_points:
+        source = source[np.random.default_rng(seed).choice(len(source), int(max_points), replace=False)]
+    # Work in the gravity frame (the yaw axis is +z there).
+    G = np.eye(4)
+    G[:3, :3] = R_world_gravity
+    fits = fit(source @ R_world_gravity, [np.asarray(t) @ R_world_gravity for t in targets], max_distances, iterations)
+    return [(G @ T_g @ np.linalg.inv(G), fitness) for T_g, fitness in fits]
 
 
 def icp_yaw_translation(
@@ -638,21 +713,8 @@ def icp_yaw_translation(
         fraction of source points with a correspondence within
         ``max_distance`` at the end).
     """
-    backend = _resolve_backend(backend, device)
-    if backend not in _ICP_BACKENDS[1:]:
-        raise InputValueError(f"icp backend: expected one of {_ICP_BACKENDS}, got {backend!r}")
-    if backend == "torch":
-        fit = lambda *args: _icp_torch(*args, device=device)  # noqa: E731
-    else:
-        fit = _icp_open3d if backend == "open3d" else _icp_numpy
-    if max_points and len(source) > max_points:
-        source = source[np.random.default_rng(seed).choice(len(source), int(max_points), replace=False)]
-    # Work in the gravity frame (the yaw axis is +z there).
-    s, t = source @ R_world_gravity, target @ R_world_gravity
-    T_g, fitness = fit(s, t, max_distance, iterations)
-    G = np.eye(4)
-    G[:3, :3] = R_world_gravity
-    return G @ T_g @ np.linalg.inv(G), fitness
+    return icp_yaw_translation_batch(source, [target], R_world_gravity, [max_distance], iterations, backend, max_points, seed,
+                                     device)[0]
 
 
 def refine_with_icp(
@@ -673,22 +735,39 @@ def refine_with_icp(
         ``icp_yaw_deg``, ``icp_translation`` (metres, of the box centre) and
         ``icp_fitness``.
     """
+    return refine_with_icp_batch(points, [state], mesh_vertices, mesh_faces, config, state_config, device)[0]
+
+
+def refine_with_icp_batch(
+    points: np.ndarray,
+    states: list,
+    mesh_vertices: np.ndarray,
+    mesh_faces: np.ndarray,
+    config: CanonicalisationConfig = CanonicalisationConfig(),
+    state_config: StateConfig = StateConfig(),
+    device=None,
+) -> list:
+    """:func:`refine_with_icp` for each of ``states`` (the same results), the ICPs run together
+    (:func:`icp_yaw_translation_batch`). Returns [(state, info)] in the order of ``states``."""
     R_wg = gravity_rotation(state_config.up)
-    diagonal = float(np.linalg.norm(state.size))
-    reference = reference_points(mesh_vertices, mesh_faces, state, config.n_reference_points, config.seed)
-    T, fitness = icp_yaw_translation(
-        np.asarray(points, dtype=np.float64), reference, R_wg, config.icp_max_distance * diagonal, config.icp_iterations, config.icp_backend,
-        config.icp_max_points, config.seed, device,
+    diagonals = [float(np.linalg.norm(state.size)) for state in states]
+    references = [reference_points(mesh_vertices, mesh_faces, state, config.n_reference_points, config.seed) for state in states]
+    fits = icp_yaw_translation_batch(
+        np.asarray(points, dtype=np.float64), references, R_wg, [config.icp_max_distance * d for d in diagonals],
+        config.icp_iterations, config.icp_backend, config.icp_max_points, config.seed, device,
     )
-    # The cloud moved by T fits the reference, so the object sits at T^-1 of the box.
-    T_new = np.linalg.inv(T) @ state.T_world_object
-    translation = float(np.linalg.norm(T_new[:3, 3] - state.T_world_object[:3, 3]))
-    yaw_change = _wrap(state_yaw(ObjectState(T_new, state.size), R_wg) - state_yaw(state, R_wg))
-    info = dict(icp_yaw_deg=float(np.degrees(yaw_change)), icp_translation=translation, icp_fitness=fitness)
-    if translation > config.max_translation * diagonal or abs(np.degrees(yaw_change)) > config.max_yaw_deg:
-        return state, dict(info, icp="rejected")
-    refined = box_from_points(points, state_yaw(state, R_wg) + yaw_change, state_config)
-    return refined, dict(info, icp="accepted")
+    refined = []
+    for state, diagonal, (T, fitness) in zip(states, diagonals, fits):
+        # The cloud moved by T fits the reference, so the object sits at T^-1 of the box.
+        T_new = np.linalg.inv(T) @ state.T_world_object
+        translation = float(np.linalg.norm(T_new[:3, 3] - state.T_world_object[:3, 3]))
+        yaw_change = _wrap(state_yaw(ObjectState(T_new, state.size), R_wg) - state_yaw(state, R_wg))
+        info = dict(icp_yaw_deg=float(np.degrees(yaw_change)), icp_translation=translation, icp_fitness=fitness)
+        if translation > config.max_translation * diagonal or abs(np.degrees(yaw_change)) > config.max_yaw_deg:
+            refined.append((state, dict(info, icp="rejected")))
+        else:
+            refined.append((box_from_points(points, state_yaw(state, R_wg) + yaw_change, state_config), dict(info, icp="accepted")))
+    return refined
 
 
 def canonicalise(
@@ -741,18 +820,18 @@ def canonicalise(
                     if all(abs(_wrap(yaw - other)) > np.pi / config.n_yaws for other in yaws):
                         yaws.append(yaw)
                         sources.append("box")
-    candidates = []
-    for yaw in yaws:
-        start = box_from_points(points, yaw, state_config) if searched else state
-        result = CanonicalisationResult(start, searched, float(np.degrees(yaw)), float(np.degrees(yaw)), scores,
-                                        sweep_density_clip=clip)
-        if config.icp and has_mesh:
-            result.state, info = refine_with_icp(points, start, vertices, prior.mesh_faces, config, state_config, device)
-            result.icp = info["icp"]
+    candidates = [
+        CanonicalisationResult(box_from_points(points, yaw, state_config) if searched else state, searched, float(np.degrees(yaw)),
+                               float(np.degrees(yaw)), scores, sweep_density_clip=clip)
+        for yaw in yaws
+    ]
+    if config.icp and has_mesh:  # every hypothesis's ICP in one batched loop
+        refined = refine_with_icp_batch(points, [c.state for c in candidates], vertices, prior.mesh_faces, config, state_config, device)
+        for result, (refined_state, info) in zip(candidates, refined):
+            result.state, result.icp = refined_state, info["icp"]
             result.icp_yaw_deg, result.icp_translation, result.icp_fitness = info["icp_yaw_deg"], info["icp_translation"], info["icp_fitness"]
             if result.icp == "accepted":
                 result.yaw_deg = float(np.degrees(state_yaw(result.state, R_wg)))
-        candidates.append(result)
     if len(candidates) == 1:
         return candidates[0]
     category_axis = category_long_axis(getattr(prior, "category", None), config.long_side_ratio)
