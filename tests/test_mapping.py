@@ -287,6 +287,23 @@ def test_box_from_points_recovers_a_yawed_box():
     assert np.allclose(state.T_world_object[:3, :3], T[:3, :3])
 
 
+def test_boxes_from_a_cloud_without_its_isolated_points_are_the_boxes_from_the_cloud():
+    rng = np.random.default_rng(5)
+    size = np.array([0.3, 0.2, 0.1])
+    T = _yaw_pose(17.0, [0.5, -0.2, 0.3])
+    p, _ = _box_surface(size, 8000)
+    flying = rng.uniform(-0.4, 0.4, (30, 3))  # isolated points well outside the box: they would widen it
+    cloud = np.concatenate([p, flying]) @ T[:3, :3].T + T[:3, 3]
+    kept = ostate.without_isolated(cloud)
+    assert len(cloud) - 30 <= len(kept) < len(cloud)
+    for yaw_deg in (17.0, 40.0, -75.0, 160.0):
+        once = ostate.box_from_points(kept, np.radians(yaw_deg), isolated_removed=True)
+        every_time = ostate.box_from_points(cloud, np.radians(yaw_deg))
+        np.testing.assert_allclose(once.T_world_object, every_time.T_world_object, atol=1e-12)
+        np.testing.assert_allclose(once.size, every_time.size, atol=1e-12)
+    assert np.allclose(ostate.box_from_points(kept, np.radians(17.0), isolated_removed=True).size, size, atol=3e-3)
+
+
 def _edge_lines(T_box, size, T_cam, rng, n_clutter=10) -> ostate.LineObservation:
     """LineObservation of a box's 12 edges seen by one camera, plus random clutter segments."""
     corners = assoc.box_corners(T_box, size)

@@ -63,7 +63,7 @@ import torch
 from ..errors import InputValueError
 from ..mesh import DEFAULT_MESH_THRESHOLD, depths_in_view, evenly_spread
 from ..rays import ObjectState, normalised_to_object, object_to_world
-from .object_state import StateConfig, box_from_points, gravity_rotation, yaw_rotation
+from .object_state import StateConfig, box_from_points, gravity_rotation, without_isolated, yaw_rotation
 
 __all__ = [
     "CanonicalisationConfig",
@@ -717,6 +717,14 @@ def icp_yaw_translation(
                                      device)[0]
 
 
+def _box_at(points: np.ndarray, box_points: np.ndarray, yaw: float, state_config: StateConfig) -> ObjectState:
+    """box_from_points(points, yaw) from the cloud's isolated points found once (``box_points``);
+    the plain call where too few points are left for that (its own error then names them)."""
+    if len(box_points) < 4:
+        return box_from_points(points, yaw, state_config)
+    return box_from_points(box_points, yaw, state_config, isolated_removed=True)
+
+
 def refine_with_icp(
     points: np.ndarray,
     state: ObjectState,
@@ -746,9 +754,13 @@ def refine_with_icp_batch(
     config: CanonicalisationConfig = CanonicalisationConfig(),
     state_config: StateConfig = StateConfig(),
     device=None,
+    box_points: Optional[np.ndarray] = None,
 ) -> list:
     """:func:`refine_with_icp` for each of ``states`` (the same results), the ICPs run together
-    (:func:`icp_yaw_translation_batch`). Returns [(state, info)] in the order of ``states``."""
+    (:func:`icp_yaw_translation_batch`). Returns [(state, info)] in the order of ``states``.
+
+    ``box_points``: ``without_isolated(points, state_config)`` if the caller has it (the
+    refined boxes are fitted to it; computed here otherwise)."""
     R_wg = gravity_rotation(state_config.up)
     diagonals = [float(np.linalg.norm(state.size)) for state in states]
     references = [reference_points(mesh_vertices, mesh_faces, state, config.n_reference_points, config.seed) for state in states]
@@ -757,6 +769,8 @@ def refine_with_icp_batch(
         config.icp_iterations, config.icp_backend, config.icp_max_points, config.seed, device,
     )
     refined = []
+    if box_points is None:
+        box_points = without_isolated(points, state_config)
     for state, diagonal, (T, fitness) in zip(states, diagonals, fits):
         # The cloud moved by T fits the reference, so the object sits at T^-1 of the box.
         T_new = np.linalg.inv(T) @ state.T_world_object
@@ -766,7 +780,8 @@ def refine_with_icp_batch(
         if translation > config.max_translation * diagonal or abs(np.degrees(yaw_change)) > config.max_yaw_deg:
             refined.append((state, dict(info, icp="rejected")))
         else:
-            refined.append((box_from_points(points, state_yaw(state, R_wg) + yaw_change, state_config), dict(info, icp="accepted")))
+            box = _box_at(points, box_points, state_yaw(state, R_wg) + yaw_change, state_config)
+            refined.append((box, dict(info, icp="accepted")))
     return refined
 
 
@@ -820,13 +835,15 @@ def canonicalise(
                     if all(abs(_wrap(yaw - other)) > np.pi / config.n_yaws for other in yaws):
                         yaws.append(yaw)
                         sources.append("box")
+    box_points = without_isolated(points, state_config)  # once for every hypothesis's boxes
     candidates = [
-        CanonicalisationResult(box_from_points(points, yaw, state_config) if searched else state, searched, float(np.degrees(yaw)),
-                               float(np.degrees(yaw)), scores, sweep_density_clip=clip)
+        CanonicalisationResult(_box_at(points, box_points, yaw, state_config) if searched else state, searched,
+                               float(np.degrees(yaw)), float(np.degrees(yaw)), scores, sweep_density_clip=clip)
         for yaw in yaws
     ]
     if config.icp and has_mesh:  # every hypothesis's ICP in one batched loop
-        refined = refine_with_icp_batch(points, [c.state for c in candidates], vertices, prior.mesh_faces, config, state_config, device)
+        refined = refine_with_icp_batch(points, [c.state for c in candidates], vertices, prior.mesh_faces, config, state_config, device,
+                                        box_points)
         for result, (refined_state, info) in zip(candidates, refined):
             result.state, result.icp = refined_state, info["icp"]
             result.icp_yaw_deg, result.icp_translation, result.icp_fitness = info["icp_yaw_deg"], info["icp_translation"], info["icp_fitness"]

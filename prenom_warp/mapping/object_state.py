@@ -34,7 +34,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from ..datasets.fusion import fit_box
+from ..datasets.fusion import fit_box, remove_isolated
 from ..errors import InputValueError
 from ..frames import CameraIntrinsics
 from ..rays import ObjectState
@@ -51,6 +51,7 @@ __all__ = [
     "principal_yaw",
     "estimate_yaw",
     "box_from_points",
+    "without_isolated",
     "coarse_state",
 ]
 
@@ -348,15 +349,29 @@ def estimate_yaw(
     return footprint_yaw(points, R_wg, yaws), "footprint", best
 
 
-def box_from_points(points: np.ndarray, yaw: float, config: StateConfig = StateConfig()) -> ObjectState:
-    """The ground-parallel box with ``yaw`` around the cloud: extents after yaw, centred on them."""
+def box_from_points(points: np.ndarray, yaw: float, config: StateConfig = StateConfig(), *,
+                    isolated_removed: bool = False) -> ObjectState:
+    """The ground-parallel box with ``yaw`` around the cloud: extents after yaw, centred on them.
+
+    ``isolated_removed``: ``points`` is already :func:`without_isolated`'s
+    cloud (many yaws of one cloud: its isolated points do not depend on the
+    yaw, so they are found once instead of once per box).
+    """
     if len(points) < 4:
         raise InputValueError(f"box_from_points: needs at least 4 points, got {len(points)}")
     T = np.eye(4)
     T[:3, :3] = yaw_rotation(yaw, gravity_rotation(config.up))
-    T, size = fit_box(points, T, tail=config.extent_tail, isolated_radius=config.isolated_radius)
+    T, size = fit_box(points, T, tail=config.extent_tail, isolated_radius=None if isolated_removed else config.isolated_radius)
     # A flat cloud (a single visible face) has no thickness: keep the box non-degenerate.
     return ObjectState(T, np.maximum(size, 1e-3))
+
+
+def without_isolated(points: np.ndarray, config: StateConfig = StateConfig()) -> np.ndarray:
+    """The cloud less the points :func:`box_from_points` drops as isolated (fewer than 3 others
+    within ``config.isolated_radius``); a rigid motion keeps the neighbour counts, so one call
+    serves boxes at every yaw (``box_from_points(..., isolated_removed=True)``)."""
+    points = np.asarray(points, dtype=np.float64)
+    return points if config.isolated_radius is None else remove_isolated(points, config.isolated_radius, 3)
 
 
 def coarse_state(
