@@ -48,10 +48,12 @@ pack() {  # everything under $W into <= 15 MB parts: at most 8 files come back
 }
 
 map_room() {  # $1: priors (those in $PRIORS, then the shipped ones), none, warmup (priors with
-  # PRENOM_WARMUP=1) or cold (priors, an empty Warp kernel cache: a first run's compiles);
+  # PRENOM_WARMUP=1), cold (priors, an empty Warp kernel cache: a first run's compiles) or
+  # synced (priors, MapperConfig.sync_timings: each stage's timing waits for its GPU work);
   # $2: log lines to show. Timed, evaluated.
   local p="$1" s w=0 pr=(--priors "$PRIORS") cache="$WARP_CACHE_PATH"
   [ "$p" = none ] && pr=(--no-priors)
+  [ "$p" = synced ] && pr=(--priors "$PRIORS" --config benchmarks/configs/map_sync_timings.json)
   [ "$p" = warmup ] && w=1
   [ "$p" = cold ] && cache="$(mktemp -d)"
   stamp "map room ($p)"

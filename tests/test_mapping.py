@@ -796,6 +796,24 @@ def test_mapper_config_checks_the_mesh_free_margin():
             MapperConfig(mesh_fill_inset=bad)
     with pytest.raises(InputValueError, match="box_hypotheses"):
         canon.CanonicalisationConfig(box_hypotheses="off")
+    with pytest.raises(InputValueError, match="sync_timings"):
+        MapperConfig(sync_timings="yes")
+
+
+@pytest.mark.parametrize("sync", [False, True])
+def test_mapper_stage_timings_wait_for_the_device_only_when_asked(monkeypatch, sync):
+    import time
+
+    from prenom_warp.mapping import Mapper, MapperConfig
+
+    mapper = Mapper(MapperConfig(device="cpu", sync_timings=sync))
+    waits = []
+    monkeypatch.setattr(mapper, "_synchronise", lambda: waits.append(time.perf_counter()))
+    start = time.perf_counter()
+    mapper._charge("association", start)
+    mapper._charge("association", start)
+    assert len(waits) == (2 if sync else 0)
+    assert mapper.timings["association"] > 0.0 and mapper.timings["training"] == 0.0
 
 
 @pytest.mark.slow

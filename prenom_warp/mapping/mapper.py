@@ -129,6 +129,12 @@ class MapperConfig:
             every this many of its iterations (1: at once). Each join
             rebuilds the pixel pool and re-captures the CUDA-graph step
             (about 4 eager steps), which made keyframes costly at 64 a track.
+        sync_timings: synchronise the device at the end of every timed stage,
+            so that :attr:`Mapper.timings` charge each stage its own GPU work
+            (by default a training slice stays queued while the next frame is
+            associated, and its device time lands in whichever stage next
+            waits on the GPU, e.g. a canonicalisation's ICP). Costs that
+            overlap; for profiling, not for timing runs.
     """
 
     association: AssociationConfig = AssociationConfig()
@@ -161,6 +167,7 @@ class MapperConfig:
     checkpoint_every: int = 25  # acts only for a Mapper given a checkpoint path
     view_flush_every: int = 25
     sampling_without_prior: str = "uniform"
+    sync_timings: bool = False
 
     def __post_init__(self):
         if isinstance(self.checkpoint_every, bool) or not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
@@ -180,6 +187,8 @@ class MapperConfig:
                 raise InputValueError(f"mapper.{name}: expected None or a number of seconds >= 0, got {value!r}")
         if isinstance(self.mesh_fill_inset, bool) or not isinstance(self.mesh_fill_inset, int) or self.mesh_fill_inset < 0:
             raise InputValueError(f"mapper.mesh_fill_inset: expected an integer >= 0 (grid vertices), got {self.mesh_fill_inset!r}")
+        if not isinstance(self.sync_timings, bool):
+            raise InputValueError(f"mapper.sync_timings: expected true or false, got {self.sync_timings!r}")
         if not isinstance(self.mesh_prior_fill, bool):
             raise InputValueError(f"mapper.mesh_prior_fill: expected true or false, got {self.mesh_prior_fill!r}")
         if isinstance(self.mesh_free_margin, bool) or not isinstance(self.mesh_free_margin, (int, float)) or not self.mesh_free_margin >= 0:
@@ -429,11 +438,11 @@ class Mapper:
             else:
                 observations.append(observation)
         results = self.associator.associate(observations)
-        self.timings["association"] += time.perf_counter() - start
+        self._charge("association", start)
         start = time.perf_counter()
         self._collect_keyframes(frame, step, results)
         self._merge_tracks()
-        self.timings["keyframes"] += time.perf_counter() - start
+        self._charge("keyframes", start)
         if not self.config.offline:
             seen = {track.id for _, track, _ in results}
             for obj in list(self.objects.values()):
@@ -566,7 +575,7 @@ class Mapper:
             info["canonicalisation"] = dict(result.info(), viewpoint_range_deg=obj.track.viewpoint_range(self._state_config.up))
         obj.prior, obj.info = prior, info
         self._start_training(obj, state)
-        self.timings["initialisation"] += time.perf_counter() - start
+        self._charge("initialisation", start)
 
     def _start_training(self, obj: MappedObject, state: ObjectState) -> None:
         """Set the object's state and give it a fresh field (its prior's, else random) and trainer."""
@@ -626,7 +635,7 @@ class Mapper:
         else:
             obj.info["canonicalisation"] = dict(previous, viewpoint_range_deg=viewpoint_range_deg)
         obj.info["yaw_rechecks"] = checks
-        self.timings["initialisation"] += time.perf_counter() - start
+        self._charge("initialisation", start)
 
     def trainer_config(self, object_id: int, with_prior: bool = True) -> TrainerConfig:
         """The TrainerConfig of one object: the mapper's, with a seed of its own
@@ -680,8 +689,14 @@ class Mapper:
         # Otherwise the slice stays queued on the GPU while this thread associates the
         # next frame (CPU work): "training" then counts launch time, and the device's
         # share shows up wherever the next synchronisation happens.
-        self.timings["training"] += time.perf_counter() - start
+        self._charge("training", start)
         return n_steps
+
+    def _charge(self, stage: str, start: float) -> None:
+        """Add the host time since ``start`` to ``timings[stage]`` (after a device sync with ``sync_timings``)."""
+        if self.config.sync_timings:
+            self._synchronise()
+        self.timings[stage] += time.perf_counter() - start
 
     def _synchronise(self) -> None:
         if self.device.type == "cuda":
@@ -713,12 +728,12 @@ class Mapper:
             while obj.budget_left(cfg):
                 obj.step(cfg.view_flush_every)
             self._synchronise()
-            self.timings["training"] += time.perf_counter() - start
+            self._charge("training", start)
             if trained and cfg.checkpoint_every:
                 self._checkpoint()  # an interrupted finish redoes one object's training at most
             start = time.perf_counter()
             obj.mesh = self._mesh(obj)
-            self.timings["meshing"] += time.perf_counter() - start
+            self._charge("meshing", start)
             if progress is not None:
                 progress(obj)
         self.wait_for_checkpoint()  # the last checkpoint is on disk (or its error raised) when finish returns
