@@ -1043,6 +1043,33 @@ def test_free_space_charges_the_hypotheses_whose_prior_mesh_stands_where_the_vie
     assert all(h["free_space_m"] is None for h in plain.hypotheses)
 
 
+def test_eroded_depths_are_cached_per_source_array_and_never_stale():
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(2)
+    def view(depth):
+        return SimpleNamespace(depth=depth, intrinsics=None, T_world_camera=np.eye(4))
+
+    def eroded_by_hand(depth, window):
+        pad = window // 2
+        padded = np.pad(depth, pad, constant_values=np.inf)
+        windows = np.lib.stride_tricks.sliding_window_view(padded, (window, window))
+        return windows.min(axis=(2, 3))
+
+    first = rng.uniform(0.5, 3.0, (24, 32)).astype(np.float32)
+    first[5, 7] = 0.0  # an invalid pixel spreads over its 5 x 5 neighbourhood
+    a = canon.eroded_views([view(first)], 5)[0].depth
+    again = canon.eroded_views([view(first)], 5)[0].depth
+    assert again is a  # the second canonicalisation of the same keyframe reuses the erosion
+    np.testing.assert_array_equal(a.numpy(), eroded_by_hand(first, 5))
+    assert float(a[5, 7]) == 0.0 and float(a[7, 9]) == 0.0 and float(a[8, 10]) > 0.0
+    assert canon.eroded_views([view(first)], 3)[0].depth is not a  # another window, another entry
+    del first, a, again
+    for _ in range(20):  # new arrays, some at a freed array's address: never the old erosion
+        other = rng.uniform(0.5, 3.0, (24, 32)).astype(np.float32)
+        np.testing.assert_array_equal(canon.eroded_views([view(other)], 5)[0].depth.numpy(), eroded_by_hand(other, 5))
+
+
 def test_canonicalisation_config_rejects_bad_free_space_settings():
     for bad in (dict(free_space_weight=-1.0), dict(free_space_margin=float("nan")), dict(free_space_cap=0.0),
                 dict(free_space_views=0), dict(free_space_window=4), dict(free_space_window=True)):

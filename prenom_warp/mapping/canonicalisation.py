@@ -53,8 +53,10 @@ normalised object frame ``[0, 1]^3`` (docs/design.md).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import types
+import weakref
 from typing import Optional
 
 import numpy as np
@@ -427,13 +429,41 @@ def eroded_views(views, window: int, device=None) -> list:
     out = []
     for view in views:
         if not getattr(view, "eroded", False):
-            depth = view.depth if isinstance(view.depth, torch.Tensor) else torch.as_tensor(np.ascontiguousarray(view.depth, dtype=np.float32))
-            depth = depth.to(device=device, dtype=torch.float32)
-            if window > 1:
-                depth = -torch.nn.functional.max_pool2d(-depth[None, None], window, stride=1, padding=window // 2)[0, 0]
-            view = types.SimpleNamespace(depth=depth, intrinsics=view.intrinsics, T_world_camera=view.T_world_camera, eroded=True)
+            view = types.SimpleNamespace(depth=_eroded_depth(view.depth, window, device), intrinsics=view.intrinsics,
+                                         T_world_camera=view.T_world_camera, eroded=True)
         out.append(view)
     return out
+
+
+# Eroded keyframe depths, kept while their source arrays live: a mapper canonicalises an object
+# again as its views grow (re-checks) and mostly from the same keyframes (the CPU room: 192
+# erosions of 54 distinct depths, 2.1 s). Keyed by the source array's identity, so a depth
+# array must not be changed in place once eroded (keyframes never are). 64 entries: about
+# 77 MB at 640 x 480.
+_ERODED_CACHE: "collections.OrderedDict[tuple, tuple]" = collections.OrderedDict()
+_ERODED_CACHE_SIZE = 64
+
+
+def _eroded_depth(depth, window: int, device: torch.device) -> torch.Tensor:
+    """``depth`` ((H, W) metres, numpy or torch) as a float32 tensor on ``device``, eroded by ``window`` (cached)."""
+    key = (id(depth), int(window), str(device))
+    cached = _ERODED_CACHE.get(key)
+    if cached is not None and cached[0]() is depth:
+        _ERODED_CACHE.move_to_end(key)
+        return cached[1]
+    tensor = depth if isinstance(depth, torch.Tensor) else torch.as_tensor(np.ascontiguousarray(depth, dtype=np.float32))
+    tensor = tensor.to(device=device, dtype=torch.float32)
+    if window > 1:
+        tensor = -torch.nn.functional.max_pool2d(-tensor[None, None], window, stride=1, padding=window // 2)[0, 0]
+    try:
+        source = weakref.ref(depth)
+    except TypeError:  # an object without weak references: not cached
+        return tensor
+    _ERODED_CACHE[key] = (source, tensor)
+    _ERODED_CACHE.move_to_end(key)
+    while len(_ERODED_CACHE) > _ERODED_CACHE_SIZE:
+        _ERODED_CACHE.popitem(last=False)
+    return tensor
 
 
 def sweep_density_clip(prior, config: CanonicalisationConfig):
