@@ -14,6 +14,8 @@
 #   map     the room mapped with and without priors, timed, evaluated, and profiled
 #   apps    room mapping, demo, eval of the new priors (and of the previously
 #           shipped mug and mouse ones), bench-recon tables      (~5 min)
+#   eval    the held-out check of the shipped priors at GPU size, TASKS test tasks per
+#           category (default 10), with the hidden-space fill, five processes side by side
 # Expects warp-lang, trimesh, pymoo, dask from /tmp/site (benchmarks/
 # stage_warp_cuda.sh prints the two staging calls) and, for "apps", the Cube
 # Diorama room in $ROOM (default /tmp/room: carry a copy in the priors call;
@@ -172,6 +174,26 @@ apps)
   py benchmarks/eval_priors.py --merge $(for j in $(seq 0 $((k - 1))); do echo "$W/eval_priors_$j"; done) --out "$W/eval_priors" \
     > "$W/eval_priors.log" 2>&1
   for f in eval_priors eval_priors_authors_arch bench_recon; do echo "== $f"; tail -14 "$W/$f.log"; done | tee -a "$log"
+  stamp "done"
+  pack
+  ;;
+eval)
+  # Issue 5's held-out check of the shipped priors (prenom_warp/priors/data in the tree),
+  # paper preset, the fill as a second table; session 14 ran it with 3 tasks in 79 s.
+  eq=(--n-test-tasks "${TASKS:-10}" --mesh-prior-fill); [ "$DRY" = 1 ] && eq=(--preset cpu --n-test-tasks 1 --budgets 5 10 --mesh-prior-fill)
+  groups=("display laptop" "chair mug" "ball keyboard" "mouse book" "plant"); [ "$DRY" = 1 ] && groups=("mug" "book")
+  stamp "eval_priors, ${TASKS:-10} tasks per category"
+  k=0
+  for g in "${groups[@]}"; do
+    # shellcheck disable=SC2086
+    py benchmarks/eval_priors.py --device "$dev" --categories $g "${eq[@]}" --out "$W/eval_priors_$k" > "$W/eval_priors_$k.log" 2>&1 &
+    k=$((k + 1))
+  done
+  wait
+  py benchmarks/eval_priors.py --merge $(for j in $(seq 0 $((k - 1))); do echo "$W/eval_priors_$j"; done) --out "$W/eval_priors" \
+    > "$W/eval_priors.log" 2>&1
+  grep -A5 "^| iterations" "$W/eval_priors/eval_priors.md" | tee -a "$log"
+  grep "^Mean" "$W/eval_priors/eval_priors.md" | tee -a "$log"
   stamp "done"
   pack
   ;;
