@@ -748,8 +748,9 @@ def icp_yaw_translation(
 
 
 def _box_at(points: np.ndarray, box_points: np.ndarray, yaw: float, state_config: StateConfig) -> ObjectState:
-    """box_from_points(points, yaw) from the cloud's isolated points found once (``box_points``);
-    the plain call where too few points are left for that (its own error then names them)."""
+    """box_from_points(points, yaw), fitted to ``box_points`` (``points`` less its isolated points,
+    found once by the caller); the plain call where too few points are left for that (its own error
+    then names them)."""
     if len(box_points) < 4:
         return box_from_points(points, yaw, state_config)
     return box_from_points(box_points, yaw, state_config, isolated_removed=True)
@@ -799,8 +800,6 @@ def refine_with_icp_batch(
         config.icp_iterations, config.icp_backend, config.icp_max_points, config.seed, device,
     )
     refined = []
-    if box_points is None:
-        box_points = without_isolated(points, state_config)
     for state, diagonal, (T, fitness) in zip(states, diagonals, fits):
         # The cloud moved by T fits the reference, so the object sits at T^-1 of the box.
         T_new = np.linalg.inv(T) @ state.T_world_object
@@ -810,6 +809,8 @@ def refine_with_icp_batch(
         if translation > config.max_translation * diagonal or abs(np.degrees(yaw_change)) > config.max_yaw_deg:
             refined.append((state, dict(info, icp="rejected")))
         else:
+            if box_points is None:  # once, and only if some correction is accepted
+                box_points = without_isolated(points, state_config)
             box = _box_at(points, box_points, state_yaw(state, R_wg) + yaw_change, state_config)
             refined.append((box, dict(info, icp="accepted")))
     return refined
