@@ -82,7 +82,15 @@ def environment(device: torch.device) -> dict:
         "ray_block_dim": _kernel_setting("ray_block_dim"),
         # Compositing kernels, "loop" or "tiled" (prenom_warp.ops.set_render_kernels).
         "render_kernels": _kernel_setting("render_kernels"),
+        # The fields' MLP, "auto" (fused on CUDA), "fused" or "torch" (prenom_warp.ops.mlp.set_mlp_backend).
+        "mlp_backend": _mlp_backend(),
     }
+
+
+def _mlp_backend() -> str:
+    from prenom_warp.ops.mlp import mlp_backend
+
+    return mlp_backend()
 
 
 def _kernel_setting(name: str):

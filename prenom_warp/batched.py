@@ -36,6 +36,7 @@ import torch
 from .errors import InputTypeError, InputValueError
 from .field import MAX_LOG_DENSITY, ObjectField
 from .ops.hash_encoding import HashGridConfig
+from .ops.mlp import mlp_forward_batched, uses_fused_mlp
 from .rays import ObjectState
 from .trainer import ObjectTrainer, TrainerConfig, TrainingView, _CapturedStep, graph_step, graphs_usable, training_ops
 
@@ -94,8 +95,13 @@ class StackedFields(torch.nn.Module):
         return hash_grid_encode_batched(points, self.tables, self.config)
 
     def raw_outputs(self, points: torch.Tensor) -> torch.Tensor:
-        """(K, n_points, 3) float32 -> (K, n_points, 4) MLP outputs before activation."""
+        """(K, n_points, 3) float32 -> (K, n_points, 4) MLP outputs before activation
+        (the fused kernels for all K objects at once where ObjectField would use
+        them, else the batched torch layers)."""
         h = self._encode(points)
+        arch = self.architecture
+        if not self.use_reference and uses_fused_mlp(h.device, h.shape[-1], arch.n_neurons, arch.n_hidden_layers):
+            return mlp_forward_batched(h, list(self.weights))
         for weight in self.weights[:-1]:
             h = torch.relu(batched_linear(h, weight))
         return batched_linear(h, self.weights[-1])

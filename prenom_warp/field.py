@@ -22,6 +22,7 @@ import torch
 from .configs import check_known_keys
 from .errors import InputTypeError, InputValueError
 from .ops.hash_encoding import HashGridConfig, HashGridEncoding
+from .ops.mlp import mlp_forward, uses_fused_mlp
 
 __all__ = ["NeRFArchitecture", "ObjectField", "MAX_LOG_DENSITY"]
 
@@ -170,8 +171,16 @@ class ObjectField(torch.nn.Module):
         return sum(p.numel() for p in self.parameters())
 
     def raw_outputs(self, points: torch.Tensor) -> torch.Tensor:
-        """(n_points, 3) float32 -> (n_points, 4) MLP outputs before activation."""
+        """(n_points, 3) float32 -> (n_points, 4) MLP outputs before activation.
+
+        The MLP runs as one fused Warp kernel per pass where
+        :func:`prenom_warp.ops.mlp.uses_fused_mlp` says so (CUDA by default),
+        else as torch layers (the twin; always with ``use_reference``).
+        """
         h = self.encoding(points)
+        arch = self.architecture
+        if not self.use_reference and uses_fused_mlp(h.device, h.shape[-1], arch.n_neurons, arch.n_hidden_layers):
+            return mlp_forward(h, [layer.weight for layer in self.layers])
         for layer in self.layers[:-1]:
             h = torch.relu(layer(h))
         return self.layers[-1](h)

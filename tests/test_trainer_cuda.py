@@ -21,8 +21,16 @@ pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a C
 
 def _run(cuda_graph: bool, sampling: str, steps: int):
     field = ObjectField(TINY, seed=3, device=torch.device("cuda"))
+    # Adam's eps 1e-8, not the authors' 1e-15: with 1e-15 a table entry whose
+    # gradient sums to nearly zero (contributions that cancel) moves by a full
+    # learning rate in the direction of its rounding noise, so the order of
+    # the atomic sums (which differs from run to run, graph or not) sets such
+    # entries 2 lr apart; the H200 of session 15 showed 6 % of the tiny
+    # architecture's entries apart by up to 0.0075 after 25 steps (entrywise
+    # check, eps 1e-15), with the losses equal to 1e-3. A larger eps damps
+    # the updates of near-zero gradients.
     config = TrainerConfig(n_rays=512, sampling=sampling, seed=9, grid_resolution=16, grid_refresh_every=10,
-                           cuda_graph=cuda_graph)  # fmt: skip
+                           cuda_graph=cuda_graph, adam_eps=1e-8)  # fmt: skip
     trainer = ObjectTrainer(field, make_views(6), object_state(), config)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -44,8 +52,17 @@ def test_cuda_graph_step_matches_eager_step(sampling):
     # Same kernels in the same order; only the hash backward's atomic sums (order)
     # differs between runs (~1e-7 relative), carried through 25 Adam steps.
     torch.testing.assert_close(graph_losses, eager_losses, rtol=1e-3, atol=1e-6)
-    for a, b in zip(graph_trainer.field.parameters(), eager_trainer.field.parameters()):
-        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-5)
+    # Parameters: the two runs' difference against how far training moved them.
+    # Adam turns the atomic sums' rounding noise into updates of up to a
+    # fraction of the learning rate on entries whose gradient nearly cancels
+    # (see _run), so entrywise closeness is not expected; a graph replaying
+    # stale rays, skipping the update or reading old parameters would leave
+    # a difference of the order of the movement itself.
+    initial = ObjectField(TINY, seed=3, device=torch.device("cuda")).parameters()
+    for a, b, start in zip(graph_trainer.field.parameters(), eager_trainer.field.parameters(), initial):
+        moved = float((b - start).norm())
+        assert moved > 0
+        assert float((a - b).norm()) < 1e-2 * moved, (float((a - b).norm()), moved)
     # Training happened (the replayed graph updates the parameters).
     assert float(graph_losses[-1, 0]) < float(graph_losses[0, 0])
 

@@ -213,7 +213,14 @@ def launch_compositing(loop_kernel, n_rays: int, inputs: list, device: torch.dev
 
 
 def launch(
-    kernel, dim, inputs: list, device: torch.device, *, per_ray: bool = False, tiled_rays: bool = False
+    kernel,
+    dim,
+    inputs: list,
+    device: torch.device,
+    *,
+    per_ray: bool = False,
+    tiled_rays: bool = False,
+    tile_threads: Optional[int] = None,
 ) -> None:
     """Launch ``kernel`` over ``dim`` threads on ``device`` (torch's current stream on CUDA).
 
@@ -222,6 +229,9 @@ def launch(
     ``tiled_rays=True`` marks a kernel with one block per ray (``dim`` is the
     ray count): it runs ``TILE_LANES`` threads per ray on CUDA and one on the
     CPU, where Warp runs each block as a single thread.
+    ``tile_threads=T`` marks a kernel of tile operations launched with
+    ``wp.launch_tiled`` (one block of T threads per entry of ``dim``; one
+    thread per block on the CPU).
     """
     wp = warp()
     if (isinstance(dim, int) and dim == 0) or (not isinstance(dim, int) and 0 in tuple(dim)):
@@ -233,7 +243,10 @@ def launch(
     stream = None
     if device.type == "cuda":
         stream = wp.stream_from_torch(torch.cuda.current_stream(device))
-    if tiled_rays:
+    if tile_threads is not None:
+        threads = int(tile_threads) if device.type == "cuda" else 1
+        wp.launch_tiled(kernel, dim=dim, inputs=inputs, device=wp_device, stream=stream, block_dim=threads)
+    elif tiled_rays:
         lanes = TILE_LANES if device.type == "cuda" else 1
         wp.launch(kernel, dim=(dim, lanes), inputs=inputs, device=wp_device, stream=stream, block_dim=lanes)
     elif per_ray and device.type == "cuda":

@@ -1,0 +1,112 @@
+"""Time the fused MLP (prenom_warp.ops.mlp) against its torch twin, forward and
+forward + backward, per network shape, with the values checked.
+
+Inputs are what the training step feeds the MLP: 4096 rays x 32 samples of
+the hash encoding's 32 features in its feature-major layout (a transposed
+view), per object; K objects batched for ``--objects``. Shapes: the shipped
+priors' (16x1, 32x1, 32x2, 32x3: neurons x hidden layers) and the default
+architecture's 64x1. ``--threads`` sweeps the CUDA block size (Warp compiles
+a module per block size). Medians after warm-up, the device synchronised
+around every repeat; the fused results are compared with the twin's before
+timing (max abs difference recorded; a mismatch fails the run).
+
+    python benchmarks/bench_mlp.py --device cuda --out build/bench/mlp_cuda.json
+    python benchmarks/bench_mlp.py --device cpu --rows 8192 --repeats 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _timing import environment, time_median_ms, write_json  # noqa: E402
+
+from prenom_warp.ops import mlp as fused  # noqa: E402
+from prenom_warp.reference import mlp as twin  # noqa: E402
+
+SHAPES = ((16, 1), (32, 1), (32, 2), (32, 3), (64, 1))
+
+
+def _inputs(n_objects: int, n_rows: int, n_in: int, width: int, n_hidden: int, device):
+    gen = torch.Generator(device="cpu").manual_seed(0)
+    x = torch.rand(n_objects, n_in, n_rows, generator=gen).to(device).transpose(1, 2).requires_grad_()
+    widths = [n_in] + [width] * n_hidden + [4]
+    weights = [
+        (torch.randn(n_objects, o, i, generator=gen) * (2.0 / (i + o)) ** 0.5).to(device).requires_grad_()
+        for i, o in zip(widths[:-1], widths[1:])
+    ]
+    cotangent = torch.randn(n_objects, n_rows, 4, generator=gen).to(device)
+    return x, weights, cotangent
+
+
+def _passes(op, x, weights, cotangent):
+    forward = lambda: op(x, weights)  # noqa: E731
+
+    def both():
+        out = op(x, weights)
+        return torch.autograd.grad(out, [x, *weights], cotangent)
+
+    return forward, both
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--rows", type=int, default=4096 * 32, help="samples per object (rays x samples)")
+    parser.add_argument("--objects", type=int, nargs="+", default=[1, 8], help="object counts K")
+    parser.add_argument("--threads", type=int, nargs="+", default=[128], help="CUDA threads per block")
+    parser.add_argument("--repeats", type=int, default=None, help="timed repeats (default 50 on CUDA, 5 on CPU)")
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--out", default="build/bench/mlp.json")
+    args = parser.parse_args(argv)
+    device = torch.device(args.device)
+    repeats = args.repeats or (50 if device.type == "cuda" else 5)
+    rows = []
+    print(f"== {environment(device)['device_name']} ({device}), median of {repeats} after {args.warmup} warm-up ==")
+    print(f"{'shape':>6} {'K':>3} {'threads':>7}  {'fused fwd':>9} {'twin fwd':>9}  {'fused f+b':>9} {'twin f+b':>9}"
+          f"  {'f+b x':>6}  {'G samples/s f+b':>15}  max |diff|")  # fmt: skip
+    failed = False
+    for width, n_hidden in SHAPES:
+        for n_objects in args.objects:
+            x, weights, cotangent = _inputs(n_objects, args.rows, 32, width, n_hidden, device)
+            twin_forward, twin_both = _passes(twin.mlp_forward_batched, x, weights, cotangent)
+            twin_fwd_ms = time_median_ms(twin_forward, device, args.warmup, repeats)
+            twin_both_ms = time_median_ms(twin_both, device, args.warmup, repeats)
+            want = [twin_forward().detach(), *twin_both()]
+            for threads in args.threads:
+                os.environ["PRENOM_MLP_THREADS"] = str(threads)
+                fused_forward, fused_both = _passes(fused.mlp_forward_batched, x, weights, cotangent)
+                got = [fused_forward().detach(), *fused_both()]
+                # Relative to each result's scale: float32 sums in another order.
+                diff = max(float((a - b).abs().max()) / max(float(b.abs().max()), 1e-6) for a, b in zip(got, want))
+                ok = diff < 1e-4
+                failed |= not ok
+                fwd_ms = time_median_ms(fused_forward, device, args.warmup, repeats)
+                both_ms = time_median_ms(fused_both, device, args.warmup, repeats)
+                samples = n_objects * args.rows
+                row = {
+                    "width": width, "n_hidden": n_hidden, "objects": n_objects, "rows": args.rows,
+                    "threads": threads, "samples_per_block": fused.samples_per_block(32, width, n_hidden),
+                    "fused_forward_ms": fwd_ms, "twin_forward_ms": twin_fwd_ms,
+                    "fused_forward_backward_ms": both_ms, "twin_forward_backward_ms": twin_both_ms,
+                    "speedup_forward": twin_fwd_ms / fwd_ms, "speedup_forward_backward": twin_both_ms / both_ms,
+                    "g_samples_per_s_forward_backward": samples / both_ms / 1e6,
+                    "max_relative_difference": diff, "values_match": ok,
+                }  # fmt: skip
+                rows.append(row)
+                print(f"{width:>3}x{n_hidden:<2} {n_objects:>3} {threads:>7}  {fwd_ms:9.3f} {twin_fwd_ms:9.3f}"
+                      f"  {both_ms:9.3f} {twin_both_ms:9.3f}  {twin_both_ms / both_ms:5.2f}x"
+                      f"  {samples / both_ms / 1e6:15.2f}  {diff:.1e}{'' if ok else '  MISMATCH'}")  # fmt: skip
+    os.environ.pop("PRENOM_MLP_THREADS", None)
+    write_json(args.out, {"benchmark": "mlp", "environment": environment(device), "repeats": repeats,
+                          "warmup": args.warmup, "rows": rows})  # fmt: skip
+    print(f"wrote {args.out}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,258 @@
+"""The field's MLP as one fused Warp kernel per pass (kernels/mlp.py), with autograd.
+
+``mlp_forward(features, weights)`` computes what ObjectField's torch layers
+compute: ``relu(... relu(features @ W_0^T) ...) @ W_out^T`` (no biases), for
+1 to 3 hidden layers; ``mlp_forward_batched`` does the same for K objects
+with stacked weights, one launch for all. The twins are in
+:mod:`prenom_warp.reference.mlp`.
+
+Which MLP the fields use is :func:`mlp_backend`: "fused" (these kernels),
+"torch" (the twin: torch's GEMMs and ReLUs) or "auto" (the default: fused
+on CUDA, torch on the CPU, where torch's multithreaded GEMMs beat Warp's
+one-thread-per-block tile loops; benchmarks/bench_mlp.py measures both).
+The environment variable ``PRENOM_MLP`` sets the initial choice.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+import torch
+
+from ..errors import InputTypeError, InputValueError
+from ._common import check_tensor, launch, warp, warp_ctype
+
+__all__ = [
+    "MLP_BACKENDS",
+    "MAX_WIDTH",
+    "mlp_backend",
+    "set_mlp_backend",
+    "uses_fused_mlp",
+    "mlp_forward",
+    "mlp_forward_batched",
+]
+
+MLP_BACKENDS = ("auto", "fused", "torch")
+MLP_BACKEND_ENV = "PRENOM_MLP"
+# Widest layer the kernels take: the architecture search's largest (128
+# neurons); wider tiles would not fit a block's shared memory.
+MAX_WIDTH = 128
+# Threads per CUDA block (PRENOM_MLP_THREADS overrides, for the benchmark's sweep).
+DEFAULT_THREADS = 128
+
+
+def _parse_backend(value) -> str:
+    if value not in MLP_BACKENDS:
+        raise InputValueError(f"{MLP_BACKEND_ENV}: expected one of {MLP_BACKENDS}, got {value!r}")
+    return value
+
+
+_backend = _parse_backend(os.environ.get(MLP_BACKEND_ENV, "auto"))
+
+
+def mlp_backend() -> str:
+    """The MLP the fields run: "auto", "fused" or "torch" (see the module docstring)."""
+    return _backend
+
+
+def set_mlp_backend(name: str) -> str:
+    """Choose the fields' MLP ("auto", "fused" or "torch"); returns the previous
+    choice. CUDA graphs captured before keep the MLP they captured."""
+    global _backend
+    previous, _backend = _backend, _parse_backend(name)
+    return previous
+
+
+def uses_fused_mlp(device: torch.device, n_in: int, width: int, n_hidden: int, n_out: int = 4) -> bool:
+    """Whether a field of this shape on ``device`` runs the fused kernels now
+    (never for shapes whose tiles do not fit a block: 64 or more neurons
+    with 2 or more hidden layers)."""
+    if _backend == "torch" or width > MAX_WIDTH or not 1 <= n_hidden <= 3:
+        return False
+    if samples_per_block(n_in, width, n_hidden, n_out) == 0:
+        return False
+    return _backend == "fused" or torch.device(device).type == "cuda"
+
+
+def shared_memory_bytes(n_in: int, width: int, n_hidden: int, n_out: int, block: int) -> int:
+    """Shared memory one block of the backward kernel asks for (the larger pass).
+
+    Warp gives every tile of a kernel its own shared memory (no reuse): per
+    sample column the features and their cotangent (2 n_in), five tiles per
+    hidden layer (pre-activation, activation, the cotangent before and after
+    the ReLU mask, the product feeding the next layer down) and the output
+    cotangent; and each weight matrix three times (the tile, its transpose
+    and its gradient's product). Fitted to, and tested against, the
+    ``*_smem_bytes`` Warp 1.20 records when it compiles the kernels for
+    sm_90 (tests/test_mlp.py); the forward needs less.
+    """
+    per_column = 2 * n_in + 5 * width * n_hidden + n_out
+    weights = width * n_in + (n_hidden - 1) * width * width + n_out * width
+    return 4 * (block * per_column + 3 * weights)
+
+
+# Shared memory per block the fused kernels may use: 110 KiB lets two blocks
+# share an H100/H200 SM (228 KiB, 1 KiB of it reserved per block) and fits
+# the CPU's 256 KiB tile arena.
+SHARED_MEMORY_BUDGET = 110 * 1024
+_BLOCKS = (128, 64, 32, 16)
+
+
+def samples_per_block(n_in: int, width: int, n_hidden: int, n_out: int = 4) -> int:
+    """Samples (tile columns) per block: the most of 128, 64, 32, 16 whose tiles
+    fit SHARED_MEMORY_BUDGET; 0 where none does (the torch layers run instead)."""
+    if "PRENOM_MLP_BLOCK" in os.environ:  # for the benchmark's sweep
+        return int(os.environ["PRENOM_MLP_BLOCK"])
+    for block in _BLOCKS:
+        if shared_memory_bytes(n_in, width, n_hidden, n_out, block) <= SHARED_MEMORY_BUDGET:
+            return block
+    return 0
+
+
+def _threads() -> int:
+    value = os.environ.get("PRENOM_MLP_THREADS", DEFAULT_THREADS)
+    try:
+        threads = int(value)
+    except ValueError:
+        raise InputValueError(f"PRENOM_MLP_THREADS: expected a thread count, got {value!r}") from None
+    if threads < 32 or threads > 1024 or threads % 32:
+        raise InputValueError(f"PRENOM_MLP_THREADS: expected a multiple of 32 in [32, 1024], got {threads}")
+    return threads
+
+
+def _kernels(n_in: int, width: int, n_hidden: int, n_out: int):
+    warp().init()
+    from ..kernels.mlp import fused_mlp_kernels
+
+    return fused_mlp_kernels(n_in, width, n_hidden, n_out, samples_per_block(n_in, width, n_hidden, n_out))
+
+
+def _check(features: torch.Tensor, weights: Sequence[torch.Tensor], batched: bool) -> tuple[int, int, int]:
+    """Validate the arguments; returns (width, n_hidden, n_out)."""
+    lead = ("K",) if batched else ()
+    if not isinstance(features, torch.Tensor):
+        raise InputTypeError(f"features: expected a torch.Tensor, got {type(features).__name__}")
+    if features.dtype != torch.float32:
+        raise InputTypeError(f"features: expected dtype torch.float32, got {features.dtype}")
+    if features.ndim != len(lead) + 2:
+        shape = "(K, n_points, n_in)" if batched else "(n_points, n_in)"
+        raise InputValueError(f"features: expected {len(lead) + 2} dimensions {shape}, got shape {tuple(features.shape)}")
+    if features.device.type not in ("cpu", "cuda"):
+        raise InputTypeError(f"features: only CPU and CUDA tensors are supported, got {features.device}")
+    if not isinstance(weights, (list, tuple)) or not 2 <= len(weights) <= 4:
+        raise InputValueError("weights: expected a list of 2 to 4 weight matrices (1 to 3 hidden layers, then the output)")
+    sizes = {"K": features.shape[0]} if batched else {}
+    n_in = features.shape[-1]
+    for i, weight in enumerate(weights):
+        check_tensor(f"weights[{i}]", weight, dtype=torch.float32, shape=lead + (None, n_in), sizes=sizes,
+                     device=features.device)  # fmt: skip
+        n_in = weight.shape[-2]
+    width, n_out, n_hidden = weights[0].shape[-2], weights[-1].shape[-2], len(weights) - 1
+    if any(w.shape[-2] != width for w in weights[:-1]):
+        raise InputValueError("weights: every hidden layer needs the same width (ObjectField's MLP)")
+    if width > MAX_WIDTH:
+        raise InputValueError(f"weights: hidden layers of at most {MAX_WIDTH} neurons, got {width}")
+    return width, n_hidden, n_out
+
+
+def _check_fits(n_in: int, width: int, n_hidden: int, n_out: int) -> None:
+    if samples_per_block(n_in, width, n_hidden, n_out) == 0:
+        raise InputValueError(
+            f"weights: {n_hidden} hidden layers of {width} neurons do not fit the fused kernel's shared memory "
+            f"(see uses_fused_mlp; run the torch layers, prenom_warp.reference.mlp, instead)"
+        )
+
+
+def _feature_major(features: torch.Tensor) -> torch.Tensor:
+    """(K, n_points, n_in) -> its (K, n_in, n_points) contiguous transpose; free
+    for the hash encoding's feature-major output (a transposed view)."""
+    transposed = features.transpose(1, 2)
+    return transposed if transposed.is_contiguous() else transposed.contiguous()
+
+
+class _FusedMLP(torch.autograd.Function):
+    """featuresT (K, n_in, n), weights (K, out, in) each -> out (K, n, n_out)."""
+
+    @staticmethod
+    def forward(ctx, featuresT, *weights):
+        K, n_in, n = featuresT.shape
+        width, n_out, n_hidden = weights[0].shape[1], weights[-1].shape[1], len(weights) - 1
+        forward_kernel, _ = _kernels(n_in, width, n_hidden, n_out)
+        out = torch.empty(K, n, n_out, dtype=torch.float32, device=featuresT.device)
+        ctx.save_for_backward(featuresT, *weights)
+        if n > 0 and K > 0:
+            launch(forward_kernel, (K, _n_blocks(n_in, width, n_hidden, n_out, n)), _arguments(featuresT, weights) + [warp_ctype(out)],
+                   featuresT.device, tile_threads=_threads())  # fmt: skip
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        featuresT, *weights = ctx.saved_tensors
+        K, n_in, n = featuresT.shape
+        width, n_out, n_hidden = weights[0].shape[1], weights[-1].shape[1], len(weights) - 1
+        _, backward_kernel = _kernels(n_in, width, n_hidden, n_out)
+        grad_out = grad_out.contiguous()
+        # The features' cotangent point-major (K, n, n_in): what the hash
+        # encoding's backward reads; returned as its transposed view.
+        grad_x = torch.empty(K, n, n_in, dtype=torch.float32, device=featuresT.device)
+        grad_weights = [torch.zeros_like(w) for w in weights]
+        if n > 0 and K > 0:
+            padded = _pad_hidden(grad_weights)
+            inputs = _arguments(featuresT, weights) + [warp_ctype(grad_out), warp_ctype(grad_x)]
+            inputs += [warp_ctype(g) for g in padded]
+            launch(backward_kernel, (K, _n_blocks(n_in, width, n_hidden, n_out, n)), inputs, featuresT.device, tile_threads=_threads())
+        return (grad_x.transpose(1, 2), *grad_weights)
+
+
+def _n_blocks(n_in: int, width: int, n_hidden: int, n_out: int, n: int) -> int:
+    block = samples_per_block(n_in, width, n_hidden, n_out)
+    return (n + block - 1) // block
+
+
+def _pad_hidden(weights: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+    """[W_0, W_1, W_2, W_out] with the missing hidden layers' slots filled by W_0
+    (never read: the kernels skip absent layers at compile time)."""
+    hidden = list(weights[:-1])
+    return hidden + [hidden[0]] * (3 - len(hidden)) + [weights[-1]]
+
+
+def _arguments(featuresT: torch.Tensor, weights: Sequence[torch.Tensor]) -> list:
+    return [warp_ctype(featuresT)] + [warp_ctype(w) for w in _pad_hidden(weights)]
+
+
+def mlp_forward_batched(features: torch.Tensor, weights: Sequence[torch.Tensor]) -> torch.Tensor:
+    """K objects' MLPs, each with its own weights, in one launch per pass.
+
+    Args:
+        features: (K, n_points, n_in) float32; the hash encoding's feature-major
+            output (a transposed view) is read without a copy.
+        weights: per layer a (K, n_out_l, n_in_l) float32 contiguous tensor, as
+            torch's ``Linear.weight`` stacked over objects; 1 to 3 hidden
+            layers of one width (at most MAX_WIDTH), then the output layer.
+
+    Returns:
+        (K, n_points, n_out) float32 contiguous outputs before activation.
+        Differentiable in ``features`` and
+        ``weights``.
+    """
+    width, n_hidden, n_out = _check(features, weights, batched=True)
+    _check_fits(features.shape[-1], width, n_hidden, n_out)
+    return _FusedMLP.apply(_feature_major(features), *weights)
+
+
+def mlp_forward(features: torch.Tensor, weights: Sequence[torch.Tensor]) -> torch.Tensor:
+    """One object's MLP: ``relu(...relu(features @ W_0^T)...) @ W_out^T``.
+
+    Args:
+        features: (n_points, n_in) float32.
+        weights: per layer an (n_out_l, n_in_l) float32 contiguous tensor
+            (``Linear.weight``): 1 to 3 hidden layers of one width, then the output.
+
+    Returns:
+        (n_points, n_out) float32 outputs before activation.
+    """
+    width, n_hidden, n_out = _check(features, weights, batched=False)
+    _check_fits(features.shape[-1], width, n_hidden, n_out)
+    return _FusedMLP.apply(_feature_major(features[None]), *(w[None] for w in weights))[0]
