@@ -27,9 +27,13 @@ Backward from ``G = dL/dO`` (n_out, B; read from the point-major cotangent): ``d
 ``D_L = (W_out^T G) * [H_L > 0]``, ``dW_l += D_{l+1} H_l^T``,
 ``D_l = (W_l^T D_{l+1}) * [H_l > 0]``, ``dW_0 += D_1 X^T``,
 ``dX = W_0^T D_1``, stored point-major ``(K, n, n_in)`` (what the hash
-encoding's backward reads). Weight gradients are summed over the blocks with
-tile atomics (one (out, in) atomic add per block and layer, not per sample),
-so their summation order varies between runs on CUDA, as the hash backward's.
+encoding's backward reads). Each block stores its own share of every weight
+gradient, ``partial_*[k * n_blocks + block]`` (out, in), and the op sums them
+over the blocks: session 15's first version added the shares with tile
+atomics into one (out, in) matrix per object, and a thousand blocks adding
+to the same few thousand addresses made the backward 0.9 ms at 4096 x 32
+samples on an H200 against torch's 0.6 ms for the whole MLP. Without
+atomics the result is also the same from run to run.
 Every tile lives in the block's shared memory; prenom_warp.ops.mlp.
 shared_memory_bytes gives the amount, and the op picks the block size from it.
 
@@ -110,12 +114,14 @@ def fused_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, block: i
         wout: wp.array3d(dtype=float),
         grad_out: wp.array3d(dtype=float),
         grad_x: wp.array3d(dtype=float),
-        grad_w0: wp.array3d(dtype=float),
-        grad_w1: wp.array3d(dtype=float),
-        grad_w2: wp.array3d(dtype=float),
-        grad_wout: wp.array3d(dtype=float),
+        n_blocks: int,
+        partial_w0: wp.array3d(dtype=float),
+        partial_w1: wp.array3d(dtype=float),
+        partial_w2: wp.array3d(dtype=float),
+        partial_wout: wp.array3d(dtype=float),
     ):
         k, block_index, _lane = wp.tid()
+        slot = k * n_blocks + block_index  # this block's row of the partial weight gradients
         start = block_index * B
         x = wp.tile_load(xT[k], shape=(N_IN, B), offset=(0, start))
         a0 = wp.tile_load(w0[k], shape=(W, N_IN))
@@ -132,15 +138,15 @@ def fused_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, block: i
             h_last = h2
         a_out = wp.tile_load(wout[k], shape=(O, W))
         g = wp.tile_transpose(wp.tile_load(grad_out[k], shape=(B, O), offset=(start, 0)))
-        wp.tile_atomic_add(grad_wout[k], wp.tile_matmul(g, wp.tile_transpose(h_last)))
+        wp.tile_store(partial_wout[slot], wp.tile_matmul(g, wp.tile_transpose(h_last)))
         d = wp.tile_map(relu_backward, wp.tile_matmul(wp.tile_transpose(a_out), g), h_last)
         if wp.static(H >= 3):
-            wp.tile_atomic_add(grad_w2[k], wp.tile_matmul(d, wp.tile_transpose(h1)))
+            wp.tile_store(partial_w2[slot], wp.tile_matmul(d, wp.tile_transpose(h1)))
             d = wp.tile_map(relu_backward, wp.tile_matmul(wp.tile_transpose(a2), d), h1)
         if wp.static(H >= 2):
-            wp.tile_atomic_add(grad_w1[k], wp.tile_matmul(d, wp.tile_transpose(h0)))
+            wp.tile_store(partial_w1[slot], wp.tile_matmul(d, wp.tile_transpose(h0)))
             d = wp.tile_map(relu_backward, wp.tile_matmul(wp.tile_transpose(a1), d), h0)
-        wp.tile_atomic_add(grad_w0[k], wp.tile_matmul(d, wp.tile_transpose(x)))
+        wp.tile_store(partial_w0[slot], wp.tile_matmul(d, wp.tile_transpose(x)))
         dx = wp.tile_matmul(wp.tile_transpose(a0), d)
         wp.tile_store(grad_x[k], wp.tile_transpose(dx), offset=(start, 0))
 

@@ -129,7 +129,7 @@ def test_bad_input_names_the_argument():
     with pytest.raises(InputValueError, match="at most 128"):
         fused.mlp_forward(x, _weights(32, 256, 1, g))
     with pytest.raises(InputValueError, match="shared memory"):
-        fused.mlp_forward(x, _weights(32, 64, 2, g))
+        fused.mlp_forward(x, _weights(32, 64, 3, g))
     with pytest.raises(InputValueError, match="K"):
         fused.mlp_forward_batched(x[None].expand(2, -1, -1), _weights(32, 16, 1, g, lead=(3,)))
     with pytest.raises(InputValueError, match="PRENOM_MLP"):
@@ -164,7 +164,7 @@ def test_auto_runs_torch_on_the_cpu_and_never_a_shape_that_does_not_fit():
         fused.set_mlp_backend("fused")
         assert fused.uses_fused_mlp(torch.device("cpu"), 32, 128, 1)
         assert not fused.uses_fused_mlp(torch.device("cpu"), 32, 128, 2)
-        assert not fused.uses_fused_mlp(torch.device("cpu"), 32, 64, 2)
+        assert not fused.uses_fused_mlp(torch.device("cpu"), 32, 64, 3)
         fused.set_mlp_backend("torch")
         assert not fused.uses_fused_mlp(torch.device("cuda"), 32, 16, 1)
     finally:

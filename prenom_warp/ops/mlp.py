@@ -66,8 +66,8 @@ def set_mlp_backend(name: str) -> str:
 
 def uses_fused_mlp(device: torch.device, n_in: int, width: int, n_hidden: int, n_out: int = 4) -> bool:
     """Whether a field of this shape on ``device`` runs the fused kernels now
-    (never for shapes whose tiles do not fit a block: 64 or more neurons
-    with 2 or more hidden layers)."""
+    (never for shapes whose tiles do not fit a block: 64 neurons with 3
+    hidden layers, 128 with 2 or 3)."""
     if _backend == "torch" or width > MAX_WIDTH or not 1 <= n_hidden <= 3:
         return False
     if samples_per_block(n_in, width, n_hidden, n_out) == 0:
@@ -82,14 +82,14 @@ def shared_memory_bytes(n_in: int, width: int, n_hidden: int, n_out: int, block:
     sample column the features and their cotangent (2 n_in), five tiles per
     hidden layer (pre-activation, activation, the cotangent before and after
     the ReLU mask, the product feeding the next layer down) and the output
-    cotangent; and each weight matrix three times (the tile, its transpose
-    and its gradient's product). Fitted to, and tested against, the
+    cotangent; and each weight matrix twice (the tile and the block's share
+    of its gradient). Fitted to, and tested against, the
     ``*_smem_bytes`` Warp 1.20 records when it compiles the kernels for
     sm_90 (tests/test_mlp.py); the forward needs less.
     """
     per_column = 2 * n_in + 5 * width * n_hidden + n_out
     weights = width * n_in + (n_hidden - 1) * width * width + n_out * width
-    return 4 * (block * per_column + 3 * weights)
+    return 4 * (block * per_column + 2 * weights)
 
 
 # Shared memory per block the fused kernels may use: 110 KiB lets two blocks
@@ -197,12 +197,15 @@ class _FusedMLP(torch.autograd.Function):
         # The features' cotangent point-major (K, n, n_in): what the hash
         # encoding's backward reads; returned as its transposed view.
         grad_x = torch.empty(K, n, n_in, dtype=torch.float32, device=featuresT.device)
-        grad_weights = [torch.zeros_like(w) for w in weights]
-        if n > 0 and K > 0:
-            padded = _pad_hidden(grad_weights)
-            inputs = _arguments(featuresT, weights) + [warp_ctype(grad_out), warp_ctype(grad_x)]
-            inputs += [warp_ctype(g) for g in padded]
-            launch(backward_kernel, (K, _n_blocks(n_in, width, n_hidden, n_out, n)), inputs, featuresT.device, tile_threads=_threads())
+        n_blocks = _n_blocks(n_in, width, n_hidden, n_out, n)
+        if n == 0 or K == 0:
+            return (grad_x.transpose(1, 2), *(torch.zeros_like(w) for w in weights))
+        # Every block's share of each weight gradient, summed over the blocks below.
+        partials = [torch.empty(K * n_blocks, *w.shape[1:], dtype=torch.float32, device=w.device) for w in weights]
+        inputs = _arguments(featuresT, weights) + [warp_ctype(grad_out), warp_ctype(grad_x), n_blocks]
+        inputs += [warp_ctype(p) for p in _pad_hidden(partials)]
+        launch(backward_kernel, (K, n_blocks), inputs, featuresT.device, tile_threads=_threads())
+        grad_weights = [p.view(K, n_blocks, *p.shape[1:]).sum(dim=1) for p in partials]
         return (grad_x.transpose(1, 2), *grad_weights)
 
 
