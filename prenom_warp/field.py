@@ -173,9 +173,9 @@ class ObjectField(torch.nn.Module):
     def raw_outputs(self, points: torch.Tensor) -> torch.Tensor:
         """(n_points, 3) float32 -> (n_points, 4) MLP outputs before activation.
 
-        The MLP runs as one fused Warp kernel per pass where
-        :func:`prenom_warp.ops.mlp.uses_fused_mlp` says so (CUDA by default),
-        else as torch layers (the twin; always with ``use_reference``).
+        The MLP runs as torch layers, or as one fused Warp kernel per pass
+        where :func:`prenom_warp.ops.mlp.uses_fused_mlp` says so (opt-in:
+        ``PRENOM_MLP=fused``; never with ``use_reference``).
         """
         h = self.encoding(points)
         arch = self.architecture

@@ -156,11 +156,12 @@ def test_the_field_uses_the_fused_mlp_where_asked_and_matches_the_torch_layers(f
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
-def test_auto_runs_torch_on_the_cpu_and_never_a_shape_that_does_not_fit():
+def test_auto_runs_torch_and_fused_never_a_shape_that_does_not_fit():
     previous = fused.set_mlp_backend("auto")
     try:
+        # "auto" is torch's layers on every device (measured faster, module docstring).
         assert not fused.uses_fused_mlp(torch.device("cpu"), 32, 16, 1)
-        assert fused.uses_fused_mlp(torch.device("cuda"), 32, 16, 1)
+        assert not fused.uses_fused_mlp(torch.device("cuda"), 32, 16, 1)
         fused.set_mlp_backend("fused")
         assert fused.uses_fused_mlp(torch.device("cpu"), 32, 128, 1)
         assert not fused.uses_fused_mlp(torch.device("cpu"), 32, 128, 2)

@@ -7,10 +7,20 @@ with stacked weights, one launch for all. The twins are in
 :mod:`prenom_warp.reference.mlp`.
 
 Which MLP the fields use is :func:`mlp_backend`: "fused" (these kernels),
-"torch" (the twin: torch's GEMMs and ReLUs) or "auto" (the default: fused
-on CUDA, torch on the CPU, where torch's multithreaded GEMMs beat Warp's
-one-thread-per-block tile loops; benchmarks/bench_mlp.py measures both).
-The environment variable ``PRENOM_MLP`` sets the initial choice.
+"torch" (the twin: torch's GEMMs and ReLUs) or "auto" (the default: torch's
+layers, on every device, because they measured faster). On an H200
+(session 15, results/gpu/5f565e9) the fused kernels took 227 us (backward)
++ 41 us (forward) + 34 us (summing the blocks' weight-gradient shares) of a
+4096 x 32 training step with the default 64x1 network, against about 250 us
+for torch's GEMMs, ReLUs and copies: a graph-captured step took 0.768 ms
+with them and 0.690 ms without. Batched over K = 8 objects the fused MLP's
+forward + backward is 3.6-5.9x faster than the batched torch layers
+(benchmarks/bench_mlp.py), but the batched trainer's per-object GEMMs were
+faster still. On the CPU torch's multithreaded GEMMs beat Warp's tile loops
+2-8x. "fused" is there for measuring and as the base of a faster kernel
+(Warp's tile GEMM here is its scalar, register-blocked one; cuBLASDx's
+compiled in 83 s a shape). The environment variable ``PRENOM_MLP`` sets the
+initial choice.
 """
 
 from __future__ import annotations
@@ -65,14 +75,16 @@ def set_mlp_backend(name: str) -> str:
 
 
 def uses_fused_mlp(device: torch.device, n_in: int, width: int, n_hidden: int, n_out: int = 4) -> bool:
-    """Whether a field of this shape on ``device`` runs the fused kernels now
-    (never for shapes whose tiles do not fit a block: 64 neurons with 3
-    hidden layers, 128 with 2 or 3)."""
+    """Whether a field of this shape on ``device`` runs the fused kernels now:
+    only when asked for ("fused"; "auto" runs torch's layers everywhere, see
+    the module docstring), and never for shapes whose tiles do not fit a
+    block (64 neurons with 3 hidden layers, 128 with 2 or 3). ``device`` is
+    for a future "auto" that picks by device."""
     if _backend == "torch" or width > MAX_WIDTH or not 1 <= n_hidden <= 3:
         return False
     if samples_per_block(n_in, width, n_hidden, n_out) == 0:
         return False
-    return _backend == "fused" or torch.device(device).type == "cuda"
+    return _backend == "fused"
 
 
 def shared_memory_bytes(n_in: int, width: int, n_hidden: int, n_out: int, block: int) -> int:
