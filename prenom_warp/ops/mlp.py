@@ -114,8 +114,12 @@ _BLOCKS = (128, 64, 32, 16)
 def samples_per_block(n_in: int, width: int, n_hidden: int, n_out: int = 4) -> int:
     """Samples (tile columns) per block: the most of 128, 64, 32, 16 whose tiles
     fit SHARED_MEMORY_BUDGET; 0 where none does (the torch layers run instead)."""
-    if "PRENOM_MLP_BLOCK" in os.environ:  # for the benchmark's sweep
-        return int(os.environ["PRENOM_MLP_BLOCK"])
+    if "PRENOM_MLP_BLOCK" in os.environ:  # for measuring one block size
+        value = os.environ["PRENOM_MLP_BLOCK"]
+        if value not in {str(b) for b in _BLOCKS}:
+            raise InputValueError(f"PRENOM_MLP_BLOCK: expected one of {_BLOCKS}, got {value!r}")
+        block = int(value)
+        return block if shared_memory_bytes(n_in, width, n_hidden, n_out, block) <= SHARED_MEMORY_BUDGET else 0
     for block in _BLOCKS:
         if shared_memory_bytes(n_in, width, n_hidden, n_out, block) <= SHARED_MEMORY_BUDGET:
             return block
