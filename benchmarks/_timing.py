@@ -84,6 +84,7 @@ def environment(device: torch.device) -> dict:
         "render_kernels": _kernel_setting("render_kernels"),
         # The fields' MLP, "auto" (fused on CUDA), "fused" or "torch" (prenom_warp.ops.mlp.set_mlp_backend).
         "mlp_backend": _mlp_backend(),
+        "mlp_chunks": os.environ.get("PRENOM_MLP_CHUNKS", "1"),
     }
 
 

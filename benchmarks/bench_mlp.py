@@ -6,7 +6,8 @@ the hash encoding's 32 features in its feature-major layout (a transposed
 view), per object; K objects batched for ``--objects``. Shapes: the shipped
 priors' (16x1, 32x1, 32x2, 32x3: neurons x hidden layers) and the default
 architecture's 64x1. ``--threads`` sweeps the CUDA block size (Warp compiles
-a module per block size). Medians after warm-up, the device synchronised
+a module per block size), ``--chunks`` the chunks of samples each block
+walks. Medians after warm-up, the device synchronised
 around every repeat; the fused results are compared with the twin's before
 timing (max abs difference recorded; a mismatch fails the run).
 
@@ -59,6 +60,7 @@ def main(argv=None) -> int:
     parser.add_argument("--rows", type=int, default=4096 * 32, help="samples per object (rays x samples)")
     parser.add_argument("--objects", type=int, nargs="+", default=[1, 8], help="object counts K")
     parser.add_argument("--threads", type=int, nargs="+", default=[128], help="CUDA threads per block")
+    parser.add_argument("--chunks", type=int, nargs="+", default=[1], help="chunks per block (PRENOM_MLP_CHUNKS)")
     parser.add_argument("--repeats", type=int, default=None, help="timed repeats (default 50 on CUDA, 5 on CPU)")
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--out", default="build/bench/mlp.json")
@@ -67,7 +69,7 @@ def main(argv=None) -> int:
     repeats = args.repeats or (50 if device.type == "cuda" else 5)
     rows = []
     print(f"== {environment(device)['device_name']} ({device}), median of {repeats} after {args.warmup} warm-up ==")
-    print(f"{'shape':>6} {'K':>3} {'threads':>7}  {'fused fwd':>9} {'twin fwd':>9}  {'fused f+b':>9} {'twin f+b':>9}"
+    print(f"{'shape':>6} {'K':>3} {'thr/chunks':>7} {'fused fwd':>9} {'twin fwd':>9}  {'fused f+b':>9} {'twin f+b':>9}"
           f"  {'f+b x':>6}  {'G samples/s f+b':>15}  max |diff|")  # fmt: skip
     failed = False
     for width, n_hidden in SHAPES:
@@ -77,8 +79,9 @@ def main(argv=None) -> int:
             twin_fwd_ms = time_median_ms(twin_forward, device, args.warmup, repeats)
             twin_both_ms = time_median_ms(twin_both, device, args.warmup, repeats)
             want = [twin_forward().detach(), *twin_both()]
-            for threads in args.threads:
+            for threads, chunks in [(t, c) for t in args.threads for c in args.chunks]:
                 os.environ["PRENOM_MLP_THREADS"] = str(threads)
+                os.environ["PRENOM_MLP_CHUNKS"] = str(chunks)
                 fused_forward, fused_both = _passes(fused.mlp_forward_batched, x, weights, cotangent)
                 got = [fused_forward().detach(), *fused_both()]
                 # Relative to each result's scale: float32 sums in another order.
@@ -90,7 +93,7 @@ def main(argv=None) -> int:
                 samples = n_objects * args.rows
                 row = {
                     "width": width, "n_hidden": n_hidden, "objects": n_objects, "rows": args.rows,
-                    "threads": threads, "samples_per_block": fused.samples_per_block(32, width, n_hidden),
+                    "threads": threads, "chunks": chunks, "samples_per_block": fused.samples_per_block(32, width, n_hidden),
                     "fused_forward_ms": fwd_ms, "twin_forward_ms": twin_fwd_ms,
                     "fused_forward_backward_ms": both_ms, "twin_forward_backward_ms": twin_both_ms,
                     "speedup_forward": twin_fwd_ms / fwd_ms, "speedup_forward_backward": twin_both_ms / both_ms,
@@ -98,10 +101,11 @@ def main(argv=None) -> int:
                     "max_relative_difference": diff, "values_match": ok,
                 }  # fmt: skip
                 rows.append(row)
-                print(f"{width:>3}x{n_hidden:<2} {n_objects:>3} {threads:>7}  {fwd_ms:9.3f} {twin_fwd_ms:9.3f}"
+                print(f"{width:>3}x{n_hidden:<2} {n_objects:>3} {threads:>4}/{chunks:<2} {fwd_ms:9.3f} {twin_fwd_ms:9.3f}"
                       f"  {both_ms:9.3f} {twin_both_ms:9.3f}  {twin_both_ms / both_ms:5.2f}x"
                       f"  {samples / both_ms / 1e6:15.2f}  {diff:.1e}{'' if ok else '  MISMATCH'}")  # fmt: skip
     os.environ.pop("PRENOM_MLP_THREADS", None)
+    os.environ.pop("PRENOM_MLP_CHUNKS", None)
     write_json(args.out, {"benchmark": "mlp", "environment": environment(device), "repeats": repeats,
                           "warmup": args.warmup, "rows": rows})  # fmt: skip
     print(f"wrote {args.out}")

@@ -32,9 +32,15 @@ step() {  # step NAME SECONDS CMD...: run with a limit, keep its log, show its t
 }
 # Session 15: the fused MLP (kernels/mlp.py) against torch's layers, op level, per shape and block size;
 # then the step with torch's MLP (PRENOM_MLP=torch, sessions 1-14) beside the default (fused on CUDA).
-TAIL=24 step mlp 120 python3 benchmarks/bench_mlp.py --device cuda --threads 64 128 256 --out "$out/mlp_cuda.json"
+TAIL=24 step mlp 150 python3 benchmarks/bench_mlp.py --device cuda --threads 128 --chunks 1 4 16 --objects 1 8 \
+  --out "$out/mlp_cuda.json"
 step train_step_torch_mlp 120 env PRENOM_MLP=torch python3 benchmarks/bench_train_step.py --device cuda \
   --variants loop32,tiled32 --out "$out/train_step_torch_mlp_cuda.json"
+# The step with the fused MLP, its blocks walking several chunks of samples (PRENOM_MLP_CHUNKS).
+for c in ${MLP_CHUNKS:-4 16}; do
+  step "train_step_fused_c$c" 120 env PRENOM_MLP=fused PRENOM_MLP_CHUNKS="$c" python3 benchmarks/bench_train_step.py \
+    --device cuda --variants loop32 --out "$out/train_step_fused_c${c}_cuda.json"
+done
 # Session 9: the per-ray kernels' CUDA block size (PRENOM_RAY_BLOCK_DIM; 256 until session 8, 32 now).
 step train_step 120 python3 benchmarks/bench_train_step.py --device cuda --variants loop32,loop64,loop256,tiled32 \
   --out "$out/train_step_cuda.json"

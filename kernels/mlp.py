@@ -93,17 +93,27 @@ def fused_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, block: i
         w2: wp.array3d(dtype=float),
         wout: wp.array3d(dtype=float),
         out: wp.array3d(dtype=float),
+        n_blocks: int,
+        chunks: int,
     ):
         k, block_index, _lane = wp.tid()
-        start = block_index * B
-        x = wp.tile_load(xT[k], shape=(N_IN, B), offset=(0, start))
-        h = wp.tile_map(relu, wp.tile_matmul(wp.tile_load(w0[k], shape=(W, N_IN)), x))
+        a0 = wp.tile_load(w0[k], shape=(W, N_IN))
+        a_out = wp.tile_load(wout[k], shape=(O, W))
         if wp.static(H >= 2):
-            h = wp.tile_map(relu, wp.tile_matmul(wp.tile_load(w1[k], shape=(W, W)), h))
+            a1 = wp.tile_load(w1[k], shape=(W, W))
         if wp.static(H >= 3):
-            h = wp.tile_map(relu, wp.tile_matmul(wp.tile_load(w2[k], shape=(W, W)), h))
-        o = wp.tile_matmul(wp.tile_load(wout[k], shape=(O, W)), h)
-        wp.tile_store(out[k], wp.tile_transpose(o), offset=(start, 0))
+            a2 = wp.tile_load(w2[k], shape=(W, W))
+        for chunk in range(chunks):
+            # Grid-stride over chunks of B samples: the weights are loaded once per block.
+            start = (block_index + chunk * n_blocks) * B
+            x = wp.tile_load(xT[k], shape=(N_IN, B), offset=(0, start))
+            h = wp.tile_map(relu, wp.tile_matmul(a0, x))
+            if wp.static(H >= 2):
+                h = wp.tile_map(relu, wp.tile_matmul(a1, h))
+            if wp.static(H >= 3):
+                h = wp.tile_map(relu, wp.tile_matmul(a2, h))
+            o = wp.tile_matmul(a_out, h)
+            wp.tile_store(out[k], wp.tile_transpose(o), offset=(start, 0))
 
     @wp.kernel(module=module)
     def fused_mlp_backward(
@@ -115,6 +125,7 @@ def fused_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, block: i
         grad_out: wp.array3d(dtype=float),
         grad_x: wp.array3d(dtype=float),
         n_blocks: int,
+        chunks: int,
         partial_w0: wp.array3d(dtype=float),
         partial_w1: wp.array3d(dtype=float),
         partial_w2: wp.array3d(dtype=float),
@@ -122,32 +133,46 @@ def fused_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, block: i
     ):
         k, block_index, _lane = wp.tid()
         slot = k * n_blocks + block_index  # this block's row of the partial weight gradients
-        start = block_index * B
-        x = wp.tile_load(xT[k], shape=(N_IN, B), offset=(0, start))
         a0 = wp.tile_load(w0[k], shape=(W, N_IN))
-        # Recompute the activations (cheaper than storing n_points x width each).
-        h0 = wp.tile_map(relu, wp.tile_matmul(a0, x))
-        h_last = h0
+        a_out = wp.tile_load(wout[k], shape=(O, W))
+        # The block's share of each weight gradient, summed over its chunks.
+        share_w0 = wp.tile_zeros(shape=(W, N_IN), dtype=float, storage="shared")
+        share_wout = wp.tile_zeros(shape=(O, W), dtype=float, storage="shared")
         if wp.static(H >= 2):
             a1 = wp.tile_load(w1[k], shape=(W, W))
-            h1 = wp.tile_map(relu, wp.tile_matmul(a1, h0))
-            h_last = h1
+            share_w1 = wp.tile_zeros(shape=(W, W), dtype=float, storage="shared")
         if wp.static(H >= 3):
             a2 = wp.tile_load(w2[k], shape=(W, W))
-            h2 = wp.tile_map(relu, wp.tile_matmul(a2, h1))
-            h_last = h2
-        a_out = wp.tile_load(wout[k], shape=(O, W))
-        g = wp.tile_transpose(wp.tile_load(grad_out[k], shape=(B, O), offset=(start, 0)))
-        wp.tile_store(partial_wout[slot], wp.tile_matmul(g, wp.tile_transpose(h_last)))
-        d = wp.tile_map(relu_backward, wp.tile_matmul(wp.tile_transpose(a_out), g), h_last)
-        if wp.static(H >= 3):
-            wp.tile_store(partial_w2[slot], wp.tile_matmul(d, wp.tile_transpose(h1)))
-            d = wp.tile_map(relu_backward, wp.tile_matmul(wp.tile_transpose(a2), d), h1)
+            share_w2 = wp.tile_zeros(shape=(W, W), dtype=float, storage="shared")
+        for chunk in range(chunks):
+            start = (block_index + chunk * n_blocks) * B
+            x = wp.tile_load(xT[k], shape=(N_IN, B), offset=(0, start))
+            # Recompute the activations (cheaper than storing n_points x width each).
+            h0 = wp.tile_map(relu, wp.tile_matmul(a0, x))
+            h_last = h0
+            if wp.static(H >= 2):
+                h1 = wp.tile_map(relu, wp.tile_matmul(a1, h0))
+                h_last = h1
+            if wp.static(H >= 3):
+                h2 = wp.tile_map(relu, wp.tile_matmul(a2, h1))
+                h_last = h2
+            g = wp.tile_transpose(wp.tile_load(grad_out[k], shape=(B, O), offset=(start, 0)))
+            wp.tile_matmul(g, wp.tile_transpose(h_last), share_wout)
+            d = wp.tile_map(relu_backward, wp.tile_matmul(wp.tile_transpose(a_out), g), h_last)
+            if wp.static(H >= 3):
+                wp.tile_matmul(d, wp.tile_transpose(h1), share_w2)
+                d = wp.tile_map(relu_backward, wp.tile_matmul(wp.tile_transpose(a2), d), h1)
+            if wp.static(H >= 2):
+                wp.tile_matmul(d, wp.tile_transpose(h0), share_w1)
+                d = wp.tile_map(relu_backward, wp.tile_matmul(wp.tile_transpose(a1), d), h0)
+            wp.tile_matmul(d, wp.tile_transpose(x), share_w0)
+            dx = wp.tile_matmul(wp.tile_transpose(a0), d)
+            wp.tile_store(grad_x[k], wp.tile_transpose(dx), offset=(start, 0))
+        wp.tile_store(partial_wout[slot], share_wout)
+        wp.tile_store(partial_w0[slot], share_w0)
         if wp.static(H >= 2):
-            wp.tile_store(partial_w1[slot], wp.tile_matmul(d, wp.tile_transpose(h0)))
-            d = wp.tile_map(relu_backward, wp.tile_matmul(wp.tile_transpose(a1), d), h0)
-        wp.tile_store(partial_w0[slot], wp.tile_matmul(d, wp.tile_transpose(x)))
-        dx = wp.tile_matmul(wp.tile_transpose(a0), d)
-        wp.tile_store(grad_x[k], wp.tile_transpose(dx), offset=(start, 0))
+            wp.tile_store(partial_w1[slot], share_w1)
+        if wp.static(H >= 3):
+            wp.tile_store(partial_w2[slot], share_w2)
 
     return fused_mlp_forward, fused_mlp_backward

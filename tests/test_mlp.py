@@ -97,6 +97,22 @@ def test_batched_objects_match_each_object_alone():
     torch.testing.assert_close(got, want, **TOL)
 
 
+@pytest.mark.parametrize("chunks", ["3", "64"])
+def test_blocks_walking_several_chunks_give_the_same_result(monkeypatch, chunks):
+    g = torch.Generator().manual_seed(7)
+    x = torch.rand(1000, 32, generator=g).requires_grad_()
+    weights = _weights(32, 32, 2, g)
+    cotangent = torch.randn(1000, 4, generator=g)
+    one = fused.mlp_forward(x, weights)
+    one_grads = _grads(one, [x, *weights], cotangent)
+    monkeypatch.setenv("PRENOM_MLP_CHUNKS", chunks)  # 32 chunks of 32 samples: 11 blocks / 1 block
+    several = fused.mlp_forward(x, weights)
+    torch.testing.assert_close(several, one, rtol=0, atol=0)
+    # The weight-gradient shares are summed in other groups: float32 rounding.
+    for a, b in zip(_grads(several, [x, *weights], cotangent), one_grads):
+        torch.testing.assert_close(a, b, **TOL)
+
+
 def test_empty_batch():
     weights = _weights(32, 16, 1, torch.Generator().manual_seed(3))
     x = torch.zeros(0, 32, requires_grad=True)

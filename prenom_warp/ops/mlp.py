@@ -198,7 +198,8 @@ class _FusedMLP(torch.autograd.Function):
         out = torch.empty(K, n, n_out, dtype=torch.float32, device=featuresT.device)
         ctx.save_for_backward(featuresT, *weights)
         if n > 0 and K > 0:
-            launch(forward_kernel, (K, _n_blocks(n_in, width, n_hidden, n_out, n)), _arguments(featuresT, weights) + [warp_ctype(out)],
+            n_blocks, chunks = _grid(n_in, width, n_hidden, n_out, n)
+            launch(forward_kernel, (K, n_blocks), _arguments(featuresT, weights) + [warp_ctype(out), n_blocks, chunks],
                    featuresT.device, tile_threads=_threads())  # fmt: skip
         return out
 
@@ -213,21 +214,34 @@ class _FusedMLP(torch.autograd.Function):
         # The features' cotangent point-major (K, n, n_in): what the hash
         # encoding's backward reads; returned as its transposed view.
         grad_x = torch.empty(K, n, n_in, dtype=torch.float32, device=featuresT.device)
-        n_blocks = _n_blocks(n_in, width, n_hidden, n_out, n)
         if n == 0 or K == 0:
             return (grad_x.transpose(1, 2), *(torch.zeros_like(w) for w in weights))
+        n_blocks, chunks = _grid(n_in, width, n_hidden, n_out, n)
         # Every block's share of each weight gradient, summed over the blocks below.
         partials = [torch.empty(K * n_blocks, *w.shape[1:], dtype=torch.float32, device=w.device) for w in weights]
-        inputs = _arguments(featuresT, weights) + [warp_ctype(grad_out), warp_ctype(grad_x), n_blocks]
+        inputs = _arguments(featuresT, weights) + [warp_ctype(grad_out), warp_ctype(grad_x), n_blocks, chunks]
         inputs += [warp_ctype(p) for p in _pad_hidden(partials)]
         launch(backward_kernel, (K, n_blocks), inputs, featuresT.device, tile_threads=_threads())
         grad_weights = [p.view(K, n_blocks, *p.shape[1:]).sum(dim=1) for p in partials]
         return (grad_x.transpose(1, 2), *grad_weights)
 
 
-def _n_blocks(n_in: int, width: int, n_hidden: int, n_out: int, n: int) -> int:
+def chunks_per_block() -> int:
+    """Chunks of samples_per_block samples each block walks (PRENOM_MLP_CHUNKS,
+    default 1): more chunks, fewer blocks, each loading the weights once and
+    writing one weight-gradient share for all its chunks."""
+    value = os.environ.get("PRENOM_MLP_CHUNKS", "1")
+    if not value.isdigit() or not 1 <= int(value) <= 1024:
+        raise InputValueError(f"PRENOM_MLP_CHUNKS: expected an integer in [1, 1024], got {value!r}")
+    return int(value)
+
+
+def _grid(n_in: int, width: int, n_hidden: int, n_out: int, n: int) -> tuple[int, int]:
+    """(blocks per object, chunks per block) covering n samples."""
     block = samples_per_block(n_in, width, n_hidden, n_out)
-    return (n + block - 1) // block
+    n_chunks = (n + block - 1) // block
+    chunks = min(chunks_per_block(), n_chunks)
+    return (n_chunks + chunks - 1) // chunks, chunks
 
 
 def _pad_hidden(weights: Sequence[torch.Tensor]) -> list[torch.Tensor]:
