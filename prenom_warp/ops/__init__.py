@@ -17,6 +17,7 @@ from .hash_encoding import (
     set_backward_variant,
     set_forward_layout,
 )
+from .mlp import mlp_backend, mlp_forward, mlp_forward_batched, set_mlp_backend
 from .sampling import cdf_samples, ray_box_intersect, stratified_samples
 from .training_batch import TrainingRays, render_loss, sample_training_rays
 from .volume_rendering import render_rays
@@ -36,6 +37,10 @@ __all__ = [
     "set_forward_layout",
     "BACKWARD_VARIANTS",
     "FORWARD_LAYOUTS",
+    "mlp_forward",
+    "mlp_forward_batched",
+    "mlp_backend",
+    "set_mlp_backend",
     "TrainingRays",
     "sample_training_rays",
     "render_loss",

@@ -14,10 +14,10 @@ layers, on every device, because they measured faster). On an H200
 4096 x 32 training step with the default 64x1 network, against about 250 us
 for torch's GEMMs, ReLUs and copies: a graph-captured step took 0.768 ms
 with them and 0.690 ms without (blocks walking 4 or 16 chunks of samples,
-``PRENOM_MLP_CHUNKS``: 0.751 / 0.739 ms against 0.691). Batched over K = 8 objects the fused MLP's
-forward + backward is 3.6-5.9x faster than the batched torch layers
-(benchmarks/bench_mlp.py), but the batched trainer's per-object GEMMs were
-faster still. On the CPU torch's multithreaded GEMMs beat Warp's tile loops
+``PRENOM_MLP_CHUNKS``: 0.751 / 0.739 ms against 0.691). Batched over K = 8
+objects the fused MLP's forward + backward is 3.6-5.9x faster than the
+batched torch layers (benchmarks/bench_mlp.py), but the batched trainer's
+per-object GEMMs were faster still. On the CPU torch's multithreaded GEMMs beat Warp's tile loops
 2-8x. "fused" is there for measuring and as the base of a faster kernel
 (Warp's tile GEMM here is its scalar, register-blocked one; cuBLASDx's
 compiled in 83 s a shape). The environment variable ``PRENOM_MLP`` sets the
