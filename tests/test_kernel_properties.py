@@ -36,9 +36,11 @@ from prenom_warp.errors import InputTypeError, InputValueError
 from prenom_warp.ops import density_grid as grid_ops
 from prenom_warp.ops import sampling as sampling_ops
 from prenom_warp.ops.hash_encoding import HashGridConfig, hash_grid_encode
+from prenom_warp.ops.mlp import mlp_forward
 from prenom_warp.ops.volume_rendering import render_rays
 from prenom_warp.reference import density_grid as grid_ref
 from prenom_warp.reference import hash_encoding as hash_ref
+from prenom_warp.reference import mlp as mlp_ref
 from prenom_warp.reference import sampling as sampling_ref
 from prenom_warp.reference import volume_rendering as render_ref
 
@@ -736,6 +738,49 @@ def test_hash_grid_encode(config, points, param_seed):
     (grad,) = torch.autograd.grad(out, params, cot)
     (grad_ref,) = torch.autograd.grad(out_ref, params, cot)
     torch.testing.assert_close(grad, grad_ref, **HASH_BWD_TOL)
+
+
+# The fused MLP: shapes limited to three (each new shape compiles a module),
+# features finite (its input is the hash encoding's output, always finite)
+# from subnormal to 1e4 in magnitude, signed zeros included.
+MLP_SHAPES = ((32, 16, 1), (32, 32, 2), (24, 16, 2))  # (n_in, width, hidden layers), as tests/test_mlp.py
+MLP_FEATURE = st.one_of(
+    floats32(-1, 1),
+    floats32(-1e4, 1e4),
+    st.sampled_from(_f32([0.0, -0.0, FLT_TINY, -FLT_TINY, FLT_NORMAL, 1e-30, 1.0, -1.0])),
+)
+
+
+@_settings(150)
+@given(
+    shape=st.sampled_from(MLP_SHAPES),
+    n=st.integers(0, 300),
+    data=st.data(),
+    seed=st.integers(0, 2**32 - 1),
+)
+@_counted("mlp_forward")
+def test_mlp_forward_matches_twin(shape, n, data, seed):
+    n_in, width, n_hidden = shape
+    features = data.draw(f32_tensor((n, n_in), MLP_FEATURE)).requires_grad_()
+    g = torch.Generator().manual_seed(seed)
+    widths = [n_in] + [width] * n_hidden + [4]
+    weights = [(torch.randn(o, i, generator=g) * (2.0 / (i + o)) ** 0.5).requires_grad_()
+               for i, o in zip(widths[:-1], widths[1:])]  # fmt: skip
+    out = mlp_forward(features, weights)
+    out_ref = mlp_ref.mlp_forward(features, weights)
+    assert out.shape == (n, 4)
+    assert torch.isfinite(out).all()
+    # float32 sums of up to 32 products in another order: rounding relative to
+    # the largest magnitude in the network (features up to 1e4).
+    scale = 1.0 + float(out_ref.detach().abs().max()) if n else 1.0
+    torch.testing.assert_close(out, out_ref, rtol=1e-4, atol=1e-5 * scale)
+    cotangent = torch.randn(n, 4, generator=g)
+    grads = torch.autograd.grad(out, [features, *weights], cotangent)
+    grads_ref = torch.autograd.grad(out_ref, [features, *weights], cotangent)
+    for grad, grad_ref in zip(grads, grads_ref):
+        assert torch.isfinite(grad).all()
+        grad_scale = 1.0 + float(grad_ref.abs().max()) if grad_ref.numel() else 1.0
+        torch.testing.assert_close(grad, grad_ref, rtol=1e-4, atol=1e-5 * grad_scale)
 
 
 ANY_VALUE = st.one_of(

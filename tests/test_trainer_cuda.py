@@ -60,9 +60,10 @@ def test_cuda_graph_step_matches_eager_step(sampling):
     # a difference of the order of the movement itself.
     initial = ObjectField(TINY, seed=3, device=torch.device("cuda")).parameters()
     for a, b, start in zip(graph_trainer.field.parameters(), eager_trainer.field.parameters(), initial):
-        moved = float((b - start).norm())
+        moved = float((b - start).detach().norm())
         assert moved > 0
-        assert float((a - b).norm()) < 1e-2 * moved, (float((a - b).norm()), moved)
+        gap = float((a - b).detach().norm())
+        assert gap < 1e-2 * moved, (gap, moved)
     # Training happened (the replayed graph updates the parameters).
     assert float(graph_losses[-1, 0]) < float(graph_losses[0, 0])
 
