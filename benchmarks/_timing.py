@@ -82,7 +82,8 @@ def environment(device: torch.device) -> dict:
         "ray_block_dim": _kernel_setting("ray_block_dim"),
         # Compositing kernels, "loop" or "tiled" (prenom_warp.ops.set_render_kernels).
         "render_kernels": _kernel_setting("render_kernels"),
-        # The fields' MLP, "auto" (fused on CUDA), "fused" or "torch" (prenom_warp.ops.mlp.set_mlp_backend).
+        # The fields' MLP, "auto" (torch's layers), "fused" or "torch" (prenom_warp.ops.mlp.set_mlp_backend),
+        # and the fused kernel's chunks per block (PRENOM_MLP_CHUNKS).
         "mlp_backend": _mlp_backend(),
         "mlp_chunks": os.environ.get("PRENOM_MLP_CHUNKS", "1"),
     }

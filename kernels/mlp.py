@@ -27,20 +27,20 @@ Backward from ``G = dL/dO`` (n_out, B; read from the point-major cotangent): ``d
 ``D_L = (W_out^T G) * [H_L > 0]``, ``dW_l += D_{l+1} H_l^T``,
 ``D_l = (W_l^T D_{l+1}) * [H_l > 0]``, ``dW_0 += D_1 X^T``,
 ``dX = W_0^T D_1``, stored point-major ``(K, n, n_in)`` (what the hash
-encoding's backward reads). Each block stores its own share of every weight
-gradient, ``partial_*[k * n_blocks + block]`` (out, in), and the op sums them
-over the blocks: session 15's first version added the shares with tile
-atomics into one (out, in) matrix per object, and a thousand blocks adding
-to the same few thousand addresses made the backward 0.9 ms at 4096 x 32
-samples on an H200 against torch's 0.6 ms for the whole MLP. Without
-atomics the result is also the same from run to run.
+encoding's backward reads). Each block sums its share of every weight
+gradient over its chunks and stores it, ``partial_*[k * n_blocks + block]``
+(out, in); the op sums the shares over the blocks. Session 15's first
+version added the shares with tile atomics into one matrix per object
+instead: the training step took the same time (0.767 against 0.768 ms on an
+H200), and without atomics the result is the same from run to run.
 Every tile lives in the block's shared memory; prenom_warp.ops.mlp.
 shared_memory_bytes gives the amount, and the op picks the block size from it.
 
-Columns past ``n`` in the last block read as zero (bounds-checked tile loads):
-their activations and cotangents are zero, so they add nothing to the weight
-gradients, and their stores are dropped. Launch: ``dim=(K, n_blocks)`` with
-``wp.launch_tiled(..., block_dim=threads)``.
+Launch: ``dim=(K, n_blocks)`` with ``wp.launch_tiled(..., block_dim=threads)``;
+block ``b`` walks ``chunks`` chunks of ``B`` columns, ``b``, ``b + n_blocks``,
+... (the weights loaded once per block). Columns past ``n`` read as zero
+(bounds-checked tile loads): their activations and cotangents are zero, so
+they add nothing to the weight gradients, and their stores are dropped.
 """
 
 from __future__ import annotations

@@ -866,7 +866,8 @@ def canonicalise(
                     if all(abs(_wrap(yaw - other)) > np.pi / config.n_yaws for other in yaws):
                         yaws.append(yaw)
                         sources.append("box")
-    box_points = without_isolated(points, state_config)  # once for every hypothesis's boxes
+    # Once for every hypothesis's boxes; without a search only an accepted ICP needs it (computed there).
+    box_points = without_isolated(points, state_config) if searched else None
     candidates = [
         CanonicalisationResult(_box_at(points, box_points, yaw, state_config) if searched else state, searched,
                                float(np.degrees(yaw)), float(np.degrees(yaw)), scores, sweep_density_clip=clip)

@@ -81,11 +81,10 @@ def uses_fused_mlp(device: torch.device, n_in: int, width: int, n_hidden: int, n
     the module docstring), and never for shapes whose tiles do not fit a
     block (64 neurons with 3 hidden layers, 128 with 2 or 3). ``device`` is
     for a future "auto" that picks by device."""
-    if _backend == "torch" or width > MAX_WIDTH or not 1 <= n_hidden <= 3:
+    # Checked first: every field forward asks, and "auto" and "torch" say no.
+    if _backend != "fused" or width > MAX_WIDTH or not 1 <= n_hidden <= 3:
         return False
-    if samples_per_block(n_in, width, n_hidden, n_out) == 0:
-        return False
-    return _backend == "fused"
+    return samples_per_block(n_in, width, n_hidden, n_out) > 0
 
 
 def shared_memory_bytes(n_in: int, width: int, n_hidden: int, n_out: int, block: int) -> int:
