@@ -15,7 +15,7 @@ layers, on every device, because they measured faster). On an H200
 for torch's GEMMs, ReLUs and copies: a graph-captured step took 0.768 ms
 with them and 0.690 ms without (blocks walking 4 or 16 chunks of samples,
 ``PRENOM_MLP_CHUNKS``: 0.751 / 0.739 ms against 0.691). Batched over K = 8
-objects the fused MLP's forward + backward is 3.6-5.9x faster than the
+objects the fused MLP's forward + backward is 3.5-5.9x faster than the
 batched torch layers (benchmarks/bench_mlp.py), but the batched trainer's
 per-object GEMMs were faster still. On the CPU torch's multithreaded GEMMs beat Warp's tile loops
 2-8x. "fused" is there for measuring and as the base of a faster kernel
