@@ -221,6 +221,36 @@ def bench_yaw_sweep(bench: Bench, n_points: int):
     bench.compare("yaw_sweep (K=180)", f"{n_points} points", n_points * yaws.numel(), "point-yaws", run_fn)
 
 
+def bench_adam(bench: Bench):
+    """One optimizer step over the default architecture's parameters (table
+    2^16 x 16 levels x 2 features, one hidden layer of 64): the Warp Adam
+    against its twin, and against torch.optim.Adam (fused on CUDA), which the
+    trainers used until session 16."""
+    from prenom_warp.field import NeRFArchitecture, ObjectField
+    from prenom_warp.optim import Adam
+
+    device = bench.device
+    params = list(ObjectField(NeRFArchitecture(), device=device, seed=0).parameters())
+    g = torch.Generator(device=device).manual_seed(5)
+    for p in params:
+        p.grad = torch.randn(p.shape, generator=g, device=device)
+    n = sum(p.numel() for p in params)
+    fused = {"fused": True} if device.type == "cuda" else {}
+
+    def optimizer(kind):
+        if kind == "torch.optim":
+            return torch.optim.Adam(params, lr=1e-9, betas=(0.9, 0.99), eps=1e-15, **fused)
+        return Adam(params, lr=1e-9, betas=(0.9, 0.99), eps=1e-15, reference=kind == "twin")
+
+    for other in ("twin", "torch.optim"):
+        def make(impl, other=other):
+            opt = optimizer("warp" if impl == "warp" else other)
+            return opt.step
+
+        op = "adam.step" if other == "twin" else "adam.step vs torch.optim"
+        bench.compare(op, f"{n} parameters", n, "parameters", make)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="auto", help="cpu, cuda, all or auto (cuda if present, else cpu)")
@@ -246,6 +276,7 @@ def main(argv=None) -> int:
             bench_sampling(bench, n_rays, n_samples, size)
             bench_density_grid(bench, n_rays * n_samples, size)
         bench_yaw_sweep(bench, 4096 if args.quick else 65536)
+        bench_adam(bench)
         path = os.path.join(args.out, f"kernels_{name}.json")
         write_json(path, {"environment": environment(device), "repeats": repeats, "rows": bench.rows})
         print(f"wrote {path}")

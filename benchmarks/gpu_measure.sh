@@ -6,8 +6,8 @@
 # after every step into $OUT/gpu-measure.tar.gz (one file: a call returns at
 # most 8; $OUT is the device's return folder, build/ here by default).
 #   PRENOM_COMMIT=<hash> bash benchmarks/gpu_measure.sh
-# What runs, in order: the fused MLP against torch's (op level) and the step with torch's MLP,
-# the single-object step at three per-ray block sizes and tiled
+# What runs, in order: the step with the Warp Adam and with torch's (its profile, the batched
+# step), the single-object step at three per-ray block sizes and tiled
 # (issues 3, 10), batched K objects per weight-gradient variant (10), the
 # CUDA tests (step, batched path, sampling, rendering, mapping, block sizes),
 # the per-op kernels per block size and compositing kernels (2), profiles
@@ -30,17 +30,26 @@ step() {  # step NAME SECONDS CMD...: run with a limit, keep its log, show its t
   tail -n "${TAIL:-8}" "$out/$name.log"
   tar czf "$pack.tmp" -C "$(dirname "$out")" "$(basename "$out")" && mv "$pack.tmp" "$pack"
 }
-# Session 15: the fused MLP (kernels/mlp.py) against torch's layers, op level, per shape and block size;
-# then the step with torch's MLP (PRENOM_MLP=torch, sessions 1-14) beside the default (fused on CUDA).
-TAIL=24 step mlp 150 python3 benchmarks/bench_mlp.py --device cuda --threads 128 --chunks 1 4 16 --objects 1 8 \
-  --out "$out/mlp_cuda.json"
-step train_step_torch_mlp 120 env PRENOM_MLP=torch python3 benchmarks/bench_train_step.py --device cuda \
-  --variants loop32,tiled32 --out "$out/train_step_torch_mlp_cuda.json"
-# The step with the fused MLP, its blocks walking several chunks of samples (PRENOM_MLP_CHUNKS).
-for c in ${MLP_CHUNKS:-4 16}; do
-  step "train_step_fused_c$c" 120 env PRENOM_MLP=fused PRENOM_MLP_CHUNKS="$c" python3 benchmarks/bench_train_step.py \
-    --device cuda --variants loop32 --out "$out/train_step_fused_c${c}_cuda.json"
-done
+# Session 16: the trainers' Adam on Warp kernels (prenom_warp/optim.py) against torch.optim.Adam
+# (fused, capturable: sessions 1-15) in the same call: the step, both paths, with each optimizer.
+step train_step_torch_adam 120 env PRENOM_ADAM=torch python3 benchmarks/bench_train_step.py --device cuda \
+  --variants loop32,tiled32 --out "$out/train_step_torch_adam_cuda.json"
+step train_step_warp_adam 120 python3 benchmarks/bench_train_step.py --device cuda --variants loop32,tiled32 \
+  --out "$out/train_step_warp_adam_cuda.json"
+TAIL=16 step batched_warp_adam 150 python3 benchmarks/bench_batched.py --device cuda --weight-grad per_object \
+  --out "$out/batched_warp_adam_cuda.json"
+TAIL=32 step profile_step_warp_adam 60 python3 benchmarks/profile_train_step.py --device cuda \
+  --out "$out/profile_train_step_warp_adam.json"
+# Session 15: the fused MLP (kernels/mlp.py) against torch's layers, op level, per shape and block size
+# (MLP=1; measured in session 15, results/gpu/5f565e9 and 2c4e15b).
+if [ "${MLP:-0}" = 1 ]; then
+  TAIL=24 step mlp 150 python3 benchmarks/bench_mlp.py --device cuda --threads 128 --chunks 1 4 16 --objects 1 8 \
+    --out "$out/mlp_cuda.json"
+  for c in ${MLP_CHUNKS:-4 16}; do
+    step "train_step_fused_c$c" 120 env PRENOM_MLP=fused PRENOM_MLP_CHUNKS="$c" python3 benchmarks/bench_train_step.py \
+      --device cuda --variants loop32 --out "$out/train_step_fused_c${c}_cuda.json"
+  done
+fi
 # Session 9: the per-ray kernels' CUDA block size (PRENOM_RAY_BLOCK_DIM; 256 until session 8, 32 now).
 step train_step 120 python3 benchmarks/bench_train_step.py --device cuda --variants loop32,loop64,loop256,tiled32 \
   --out "$out/train_step_cuda.json"
@@ -48,7 +57,7 @@ step train_step 120 python3 benchmarks/bench_train_step.py --device cuda --varia
 TAIL=16 step batched 150 python3 benchmarks/bench_batched.py --device cuda --weight-grad per_object split bmm \
   --out "$out/batched_cuda.json"
 TAIL=14 step batched_linear 60 python3 benchmarks/bench_batched_linear.py --device cuda --out "$out/batched_linear_cuda.json"
-step tests 150 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw tests/test_trainer_cuda.py tests/test_mlp.py \
+step tests 150 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw tests/test_trainer_cuda.py tests/test_mlp.py tests/test_adam.py \
   tests/test_batched.py tests/test_sampling.py tests/test_volume_rendering.py tests/test_mapping.py \
   tests/test_launch_config.py tests/test_training_batch.py
 # Per-op kernels at both block sizes (the rendering, sampler and ray/box rows change with it).

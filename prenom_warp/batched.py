@@ -37,6 +37,7 @@ from .errors import InputTypeError, InputValueError
 from .field import MAX_LOG_DENSITY, ObjectField
 from .ops.hash_encoding import HashGridConfig
 from .ops.mlp import mlp_forward_batched, uses_fused_mlp
+from .optim import adam_like
 from .rays import ObjectState
 from .trainer import ObjectTrainer, TrainerConfig, TrainingView, _CapturedStep, graph_step, graphs_usable, training_ops
 
@@ -238,11 +239,8 @@ class BatchedTrainer:
         self.device = trainers[0].device
         self.config = trainers[0].config
         self.fields = StackedFields([t.field for t in trainers])
-        # The trainers' Adam, over the stacked tensors (same options: fused and
-        # capturable on CUDA, so the update can be replayed in a CUDA graph).
-        own = trainers[0].optimizer.defaults
-        options = {key: own[key] for key in ("lr", "betas", "eps", "fused", "capturable") if own.get(key) is not None}
-        self.optimizer = torch.optim.Adam(self.fields.parameters(), **options)
+        # The trainers' kind of Adam with their options, over the stacked tensors.
+        self.optimizer = adam_like(trainers[0].optimizer, self.fields.parameters())
         _stack_adam_state(trainers, self.optimizer, list(self.fields.parameters()))
         self._graph: Optional[_CapturedStep] = None
         self._graph_inputs: tuple = ()
@@ -429,7 +427,7 @@ def _check_compatible(trainers: Sequence[ObjectTrainer]) -> None:
             raise InputValueError(f"trainers[{i}]: another device or use_reference than trainers[0]")
 
 
-def _stack_adam_state(trainers, optimizer: torch.optim.Adam, stacked: list) -> None:
+def _stack_adam_state(trainers, optimizer, stacked: list) -> None:
     """Carry the trainers' Adam moments over into the stacked optimizer (all
     fresh, or all at the same Adam step)."""
     per_trainer = [[t.optimizer.state.get(p) for p in t.field.parameters()] for t in trainers]

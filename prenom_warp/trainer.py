@@ -39,6 +39,7 @@ from .configs import check_known_keys
 from .errors import InputTypeError, InputValueError
 from .field import ObjectField
 from .frames import CameraIntrinsics, Detection, RGBDFrame, check_rigid_transform
+from .optim import make_adam
 from .rays import ObjectState, camera_to_normalised
 
 __all__ = ["TrainingView", "TrainerConfig", "PixelPool", "build_pixel_pool", "ObjectTrainer"]
@@ -353,12 +354,11 @@ class ObjectTrainer:
         self.learning_rate = arch.learning_rate if config.learning_rate is None else float(config.learning_rate)
         self.lambda_depth = arch.lambda_depth if config.lambda_depth is None else float(config.lambda_depth)
         self.lambda_density = arch.lambda_density if config.lambda_density is None else float(config.lambda_density)
-        on_cuda = self.device.type == "cuda"
-        # On CUDA: one fused Adam kernel, and a step count kept on the device
-        # (capturable) so the update can be replayed in a CUDA graph.
-        self.optimizer = torch.optim.Adam(
+        # Adam on Warp kernels (its twin for a twin field), step counts on the
+        # device so the update can be replayed in a CUDA graph (prenom_warp.optim).
+        self.optimizer = make_adam(
             field.parameters(), lr=self.learning_rate, betas=config.adam_betas, eps=config.adam_eps,
-            **({"fused": True, "capturable": True} if on_cuda else {}),
+            device=self.device, reference=field.use_reference,
         )
         self.iteration = 0
         # The iteration counter the kernels read their random streams from

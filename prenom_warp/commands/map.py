@@ -222,6 +222,8 @@ def run(args: argparse.Namespace) -> int:
         evaluation=evaluation,
         skipped=mapper.skipped,  # degenerate frames, detections and tracks, with reasons
         resumed=resumed,
+        # torch.optim's first use imports it (seconds of start-up); the trainers' Adam should not.
+        imported_torch_dynamo="torch._dynamo" in sys.modules,
     )
     written = write_output(args.out, records, [o.mesh for o in objects], run_info)
     pathlib.Path(mapper.checkpoint_path).unlink(missing_ok=True)  # gone with OUT's old content unless --work-dir is elsewhere

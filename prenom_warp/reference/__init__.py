@@ -3,6 +3,7 @@ signatures, autograd by torch. They are the test oracle and the benchmark
 baseline, and they run wherever torch runs.
 """
 
+from .adam import adam_update
 from .density_grid import query_density_grid, yaw_sweep_scores
 from .hash_encoding import hash_grid_encode, hash_grid_encode_batched
 from .mlp import mlp_forward, mlp_forward_batched
@@ -11,6 +12,7 @@ from .training_batch import render_loss, sample_training_rays
 from .volume_rendering import render_rays
 
 __all__ = [
+    "adam_update",
     "hash_grid_encode",
     "hash_grid_encode_batched",
     "mlp_forward",
