@@ -80,7 +80,8 @@ def environment(device: torch.device) -> dict:
         "python": platform.python_version(),
         # CUDA block size of the per-ray kernels (prenom_warp.ops.set_ray_block_dim).
         "ray_block_dim": _kernel_setting("ray_block_dim"),
-        # Compositing kernels, "loop" or "tiled" (prenom_warp.ops.set_render_kernels).
+        # Compositing kernels: the setting, "auto" (tiled on CUDA, loop on the CPU), "loop" or
+        # "tiled" (prenom_warp.ops.set_render_kernels).
         "render_kernels": _kernel_setting("render_kernels"),
         # The fields' MLP, "auto" (torch's layers), "fused" or "torch" (prenom_warp.ops.mlp.set_mlp_backend),
         # and the fused kernel's chunks per block (PRENOM_MLP_CHUNKS).

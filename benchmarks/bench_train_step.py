@@ -113,7 +113,9 @@ def bench_device(device: torch.device, args) -> dict:
     # Kernel variants (on CUDA): the per-ray kernels' block size and the
     # compositing kernels (ops.set_ray_block_dim / set_render_kernels), one
     # row each; the twin (no Warp) is timed once.
-    variants = args.variants if device.type == "cuda" else [f"{render_kernels()}{ray_block_dim()}"]
+    variants = args.variants or [f"{render_kernels(device)}{ray_block_dim()}"]
+    if device.type != "cuda":
+        variants = [f"{render_kernels(device)}{ray_block_dim()}"]
     twin_ms = {}
     for variant in variants:
         kernels, block = _parse_variant(variant)
@@ -190,16 +192,21 @@ def main(argv=None) -> int:
     parser.add_argument("--variants", type=lambda v: v.split(","), default=None,
                         help="comma-separated kernel variants to time on CUDA, one row each: loopN (one thread"
                         " per ray, blocks of N threads) or tiledN (one block per ray; N: block size of the other"
-                        " per-ray kernels), e.g. loop32,loop256,tiled32 (default: the current settings)")
+                        " per-ray kernels), e.g. loop32,loop256,tiled32 (default: the current settings on each device)")
+    parser.add_argument("--tf32", action="store_true",
+                        help="let torch's float32 matmuls use TF32 tensor cores (torch.backends.cuda.matmul."
+                        "allow_tf32, a process-wide torch setting the library leaves alone): an experiment")
     parser.add_argument("--out", default="build/bench/train_step.json", help="output JSON file")
     args = parser.parse_args(argv)
-    args.variants = args.variants or [f"{render_kernels()}{ray_block_dim()}"]
-    for variant in args.variants:
+    if args.tf32:
+        torch.backends.cuda.matmul.allow_tf32 = True
+    for variant in args.variants or ():
         _parse_variant(variant)
 
     devices = select_devices(args.device)
     results = {name: bench_device(torch.device(name), args) for name in devices}
-    write_json(args.out, {"benchmark": "train_step", "n_rays": args.n_rays, "n_samples": args.n_samples, "results": results})
+    write_json(args.out, {"benchmark": "train_step", "n_rays": args.n_rays, "n_samples": args.n_samples,
+                          "tf32_matmul": bool(torch.backends.cuda.matmul.allow_tf32), "results": results})
     print(f"wrote {args.out}")
     return 0
 

@@ -6,8 +6,7 @@
 # after every step into $OUT/gpu-measure.tar.gz (one file: a call returns at
 # most 8; $OUT is the device's return folder, build/ here by default).
 #   PRENOM_COMMIT=<hash> bash benchmarks/gpu_measure.sh
-# What runs, in order: the step with the Warp Adam and with torch's (its profile, the batched
-# step), the single-object step at three per-ray block sizes and tiled
+# What runs, in order: the step with torch's Adam, with TF32 matmuls, its profile, the single-object step at three per-ray block sizes and tiled
 # (issues 3, 10), batched K objects per weight-gradient variant (10), the
 # CUDA tests (step, batched path, sampling, rendering, mapping, block sizes),
 # the per-op kernels per block size and compositing kernels (2), profiles
@@ -31,15 +30,13 @@ step() {  # step NAME SECONDS CMD...: run with a limit, keep its log, show its t
   tar czf "$pack.tmp" -C "$(dirname "$out")" "$(basename "$out")" && mv "$pack.tmp" "$pack"
 }
 # Session 16: the trainers' Adam on Warp kernels (prenom_warp/optim.py) against torch.optim.Adam
-# (fused, capturable: sessions 1-15) in the same call: the step, both paths, with each optimizer.
+# (fused, capturable: sessions 1-15) in the same call, the step with TF32 matmuls (an experiment:
+# bench_train_step.py --tf32), the batched step and the step's profile.
 step train_step_torch_adam 120 env PRENOM_ADAM=torch python3 benchmarks/bench_train_step.py --device cuda \
   --variants loop32,tiled32 --out "$out/train_step_torch_adam_cuda.json"
-step train_step_warp_adam 120 python3 benchmarks/bench_train_step.py --device cuda --variants loop32,tiled32 \
-  --out "$out/train_step_warp_adam_cuda.json"
-TAIL=16 step batched_warp_adam 150 python3 benchmarks/bench_batched.py --device cuda --weight-grad per_object \
-  --out "$out/batched_warp_adam_cuda.json"
-TAIL=32 step profile_step_warp_adam 60 python3 benchmarks/profile_train_step.py --device cuda \
-  --out "$out/profile_train_step_warp_adam.json"
+step train_step_tf32 120 python3 benchmarks/bench_train_step.py --device cuda --variants tiled32 --impls warp_graph \
+  --tf32 --out "$out/train_step_tf32_cuda.json"
+TAIL=32 step profile_step 60 python3 benchmarks/profile_train_step.py --device cuda --out "$out/profile_train_step.json"
 # Session 15: the fused MLP (kernels/mlp.py) against torch's layers, op level, per shape and block size
 # (MLP=1; measured in session 15, results/gpu/5f565e9 and 2c4e15b).
 if [ "${MLP:-0}" = 1 ]; then
@@ -51,10 +48,10 @@ if [ "${MLP:-0}" = 1 ]; then
   done
 fi
 # Session 9: the per-ray kernels' CUDA block size (PRENOM_RAY_BLOCK_DIM; 256 until session 8, 32 now).
-step train_step 120 python3 benchmarks/bench_train_step.py --device cuda --variants loop32,loop64,loop256,tiled32 \
+step train_step 120 python3 benchmarks/bench_train_step.py --device cuda --variants loop32,tiled32 \
   --out "$out/train_step_cuda.json"
 # Session 8: the batched MLP's weight gradients per variant (session 7's K >= 2 steps: bmm's, 10-20 ms).
-TAIL=16 step batched 150 python3 benchmarks/bench_batched.py --device cuda --weight-grad per_object split bmm \
+TAIL=16 step batched 150 python3 benchmarks/bench_batched.py --device cuda --weight-grad per_object \
   --out "$out/batched_cuda.json"
 TAIL=14 step batched_linear 60 python3 benchmarks/bench_batched_linear.py --device cuda --out "$out/batched_linear_cuda.json"
 step tests 150 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw tests/test_trainer_cuda.py tests/test_mlp.py tests/test_adam.py \
@@ -66,8 +63,6 @@ TAIL=30 step kernels_block256 90 env PRENOM_RAY_BLOCK_DIM=256 python3 benchmarks
   --out "$out/kernels_block256"
 TAIL=30 step kernels_tiled 90 env PRENOM_RENDER_KERNELS=tiled python3 benchmarks/bench_kernels.py --device cuda \
   --out "$out/kernels_tiled"
-# Where the single-object step's time goes now (session 3's profile: per-ray kernels 70-120 us each).
-TAIL=32 step profile_step 60 python3 benchmarks/profile_train_step.py --device cuda --out "$out/profile_train_step.json"
 # Session 7: the batched step captures for K = 1, 2, 8 and still takes 10.2 ms at K = 2 (0.87 at K = 1):
 # where does a K >= 2 step's time go?
 TAIL=32 step profile_batched 60 python3 benchmarks/profile_train_step.py --device cuda --batched 2 --out "$out/profile_batched_2.json"

@@ -29,6 +29,9 @@ from typing import Iterable, Sequence
 import torch
 
 from .errors import InputTypeError, InputValueError
+from .ops._common import check_tensor, warp_ctype
+from .ops.adam import launch_adam_update
+from .reference.adam import adam_update as adam_update_twin
 
 __all__ = ["Adam", "ADAM_BACKENDS", "ADAM_BACKEND_ENV", "adam_backend", "make_adam", "adam_like"]
 
@@ -88,11 +91,9 @@ class Adam:
         self.param_groups = [{"params": params, **self.defaults}]
         self.state: dict = {}
         self.reference = bool(reference)
-        if self.reference:
-            from .reference.adam import adam_update
-        else:
-            from .ops.adam import adam_update
-        self._update = adam_update
+        # Per parameter: the Warp descriptors of its flattened tensors and what they
+        # were made from (data pointers, size), remade when a state is replaced.
+        self._descriptors: dict = {}
 
     @property
     def _params(self) -> list:
@@ -131,13 +132,31 @@ class Adam:
         # One launch advances every count (the update reads its count on the device).
         torch._foreach_add_([s["step"] for s in states], 1.0)
         beta1, beta2 = group["betas"]
+        hyper = (float(group["lr"]), float(beta1), float(beta2), float(group["eps"]))
         for p, state in zip(live, states):
-            grad = p.grad
-            if grad.is_sparse:
-                raise InputValueError("Adam: sparse gradients are not supported")
-            grad = grad if grad.is_contiguous() else grad.contiguous()
-            self._update(p, grad, state["exp_avg"], state["exp_avg_sq"], state["step"],
-                         group["lr"], beta1, beta2, group["eps"])
+            grad = _checked_grad(p)
+            tensors = (p, state["exp_avg"], state["exp_avg_sq"], state["step"])
+            if self.reference:
+                adam_update_twin(p, grad, tensors[1], tensors[2], tensors[3], *hyper)
+            else:
+                launch_adam_update(self._state_descriptors(tensors), warp_ctype(grad.view(-1)), p.numel(), hyper, p.device)
+
+    def _state_descriptors(self, tensors: tuple) -> list:
+        """The Warp descriptors of (param, exp_avg, exp_avg_sq, step), checked and
+        made once per set of tensors (the update's host time is then one descriptor)."""
+        p = tensors[0]
+        key = tuple(t.data_ptr() for t in tensors) + (p.numel(), str(p.device))
+        cached = self._descriptors.get(id(p))
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        names = ("param", "exp_avg", "exp_avg_sq")
+        for name, t in zip(names, tensors[:3]):
+            check_tensor(name, t, dtype=torch.float32, shape=tuple(p.shape), device=p.device)
+        check_tensor("step", tensors[3], dtype=torch.float32, shape=(), device=p.device)
+        descriptors = [warp_ctype(t.view(-1)) for t in tensors]
+        # The tensors are kept with their descriptors: a descriptor is a bare pointer.
+        self._descriptors[id(p)] = (key, descriptors, tensors)
+        return descriptors
 
     def state_dict(self) -> dict:
         """torch.optim.Adam's format: ``{"state": {index: {...}}, "param_groups": [...]}``
@@ -185,6 +204,19 @@ class Adam:
             if key in groups[0]:
                 group[key] = tuple(groups[0][key]) if key == "betas" else float(groups[0][key])
         self.state = loaded
+
+
+def _checked_grad(p: torch.Tensor) -> torch.Tensor:
+    """p's gradient, contiguous, after the checks a launch needs (cheap: every step)."""
+    grad = p.grad
+    if grad.is_sparse:
+        raise InputValueError("Adam: sparse gradients are not supported")
+    if grad.dtype != torch.float32 or grad.shape != p.shape or grad.device != p.device:
+        raise InputValueError(
+            f"Adam: a gradient of {grad.dtype} {tuple(grad.shape)} on {grad.device} for a parameter of "
+            f"{p.dtype} {tuple(p.shape)} on {p.device}"
+        )
+    return grad if grad.is_contiguous() else grad.contiguous()
 
 
 def _parse_backend(value) -> str:

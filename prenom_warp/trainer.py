@@ -629,6 +629,42 @@ class _TrainingState:
             counter.copy_(value)
 
 
+_capture_streams: dict = {}
+
+
+def _capture(step, device: torch.device):
+    """``step()``'s CUDA work captured into a new CUDAGraph (private memory
+    pool) on a side stream; returns (graph, step's result).
+
+    What ``torch.cuda.graph`` does, less the ``torch.cuda.empty_cache()`` (and
+    device synchronisation) it runs before every capture: on an H100 host that
+    took 125 ms a capture, 5.6 s of a mapped room's 45 captures (session 16's
+    cProfile, results/gpu/4aa7ded), and then made the allocator ask the driver
+    again for the memory it had cached. The side stream waits for the current
+    one, and the current one for the capture, as the context manager's streams do.
+    """
+    device = torch.device(device)
+    stream = _capture_streams.get(device)
+    if stream is None:
+        stream = _capture_streams[device] = torch.cuda.Stream(device)
+    current = torch.cuda.current_stream(device)
+    stream.wait_stream(current)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.stream(stream):
+        graph.capture_begin()
+        try:
+            result = step()
+        except BaseException:
+            try:
+                graph.capture_end()  # leave capture mode; the capture itself is void
+            except Exception:
+                pass
+            raise
+        graph.capture_end()
+    current.wait_stream(stream)
+    return graph, result
+
+
 class _CapturedStep:
     """A CUDA graph of :meth:`ObjectTrainer._eager_step` and its static outputs.
 
@@ -661,9 +697,7 @@ class _CapturedStep:
             torch.cuda.current_stream(device).wait_stream(side)
             saved.restore()
         trainer.optimizer.zero_grad(set_to_none=True)  # backward allocates them from the graph's pool
-        self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph):
-            self.values = trainer._eager_step()
+        self.graph, self.values = _capture(trainer._eager_step, device)
         self.graph.replay()  # capture does not run the work: run it once now
         self.last_values = self.values.clone()
 

@@ -212,3 +212,29 @@ def test_a_trainer_does_not_import_torch_dynamo():
     done = subprocess.run([sys.executable, "-c", script], cwd=root, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip().splitlines()[-1] == "clean"
+
+
+def test_replaced_state_is_picked_up_after_steps():
+    """The optimizer keeps Warp descriptors of each state; a state replaced
+    after some steps (load_state_dict, the batched trainer's hand-back) must
+    be the one updated next, not the old tensors."""
+    torch.manual_seed(4)
+    a = torch.nn.Parameter(torch.randn(6))
+    twin = torch.nn.Parameter(a.detach().clone())
+    opt = Adam([a], lr=1e-2, betas=BETAS, eps=EPS)
+    ref = Adam([twin], lr=1e-2, betas=BETAS, eps=EPS, reference=True)
+    for _ in range(3):
+        g = torch.randn(6)
+        a.grad, twin.grad = g.clone(), g.clone()
+        opt.step()
+        ref.step()
+    fresh = {"step": torch.tensor(10.0), "exp_avg": torch.full((6,), 0.5), "exp_avg_sq": torch.full((6,), 0.25)}
+    opt.load_state_dict({"state": {0: dict(fresh)}, "param_groups": [{"params": [0]}]})
+    ref.load_state_dict({"state": {0: dict(fresh)}, "param_groups": [{"params": [0]}]})
+    g = torch.randn(6)
+    a.grad, twin.grad = g.clone(), g.clone()
+    opt.step()
+    ref.step()
+    assert float(opt.state[a]["step"]) == 11.0
+    torch.testing.assert_close(opt.state[a]["exp_avg"], ref.state[twin]["exp_avg"], rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(a, twin, rtol=0, atol=1e-6)

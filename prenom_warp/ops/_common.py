@@ -169,32 +169,42 @@ def set_ray_block_dim(threads: int) -> int:
 # Which kernels composite rays: "loop" (one thread per ray walking its
 # samples) or "tiled" (one block per ray, its samples a tile:
 # kernels/tiled_rendering.py). Used by render_rays and the fused render_loss.
+# The setting "auto" (default) picks "tiled" on CUDA, where it was the faster
+# in every GPU run (training step 0.709 against 0.728 ms on an H100, 0.668
+# against 0.687 on an H200; rendering backward 65536x32 0.25 against 0.64
+# ms), and "loop" on the CPU, where Warp runs a block as one thread.
 RENDER_KERNELS = ("loop", "tiled")
+RENDER_KERNEL_SETTINGS = ("auto",) + RENDER_KERNELS
 RENDER_KERNELS_ENV = "PRENOM_RENDER_KERNELS"
 # Threads per block of the tiled kernels on CUDA: one per sample of a chunk.
 TILE_LANES = 32
 
 
 def _parse_render_kernels(value) -> str:
-    if value not in RENDER_KERNELS:
-        raise InputValueError(f"{RENDER_KERNELS_ENV}: expected one of {RENDER_KERNELS}, got {value!r}")
+    if value not in RENDER_KERNEL_SETTINGS:
+        raise InputValueError(f"{RENDER_KERNELS_ENV}: expected one of {RENDER_KERNEL_SETTINGS}, got {value!r}")
     return value
 
 
-_render_kernels = _parse_render_kernels(os.environ.get(RENDER_KERNELS_ENV, "loop"))
+_render_kernels = _parse_render_kernels(os.environ.get(RENDER_KERNELS_ENV, "auto"))
 
 
-def render_kernels() -> str:
-    """The compositing kernels in use, "loop" or "tiled" (see :func:`set_render_kernels`)."""
-    return _render_kernels
+def render_kernels(device: Optional[torch.device] = None) -> str:
+    """The compositing kernels on ``device``, "loop" or "tiled" (see
+    :func:`set_render_kernels`); without a device, the setting itself
+    ("auto", "loop" or "tiled")."""
+    if device is None or _render_kernels != "auto":
+        return _render_kernels
+    return "tiled" if torch.device(device).type == "cuda" else "loop"
 
 
 def set_render_kernels(name: str) -> str:
-    """Choose the compositing kernels of render_rays and render_loss, "loop"
-    or "tiled"; returns the previous choice. Both compute the same values (to
-    float32 rounding); they differ in how CUDA threads share a ray. The
-    environment variable ``PRENOM_RENDER_KERNELS`` sets the initial choice.
-    CUDA graphs captured before keep the kernels they captured."""
+    """Choose the compositing kernels of render_rays and render_loss: "loop",
+    "tiled" or "auto" (tiled on CUDA, loop on the CPU); returns the previous
+    setting. Both families compute the same values (to float32 rounding);
+    they differ in how CUDA threads share a ray. The environment variable
+    ``PRENOM_RENDER_KERNELS`` sets the initial choice. CUDA graphs captured
+    before keep the kernels they captured."""
     global _render_kernels
     previous, _render_kernels = _render_kernels, _parse_render_kernels(name)
     return previous

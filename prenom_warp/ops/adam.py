@@ -69,6 +69,16 @@ def adam_update(
         raise InputValueError(f"step: expected one element (the step count), got shape {tuple(step.shape)}")
     lr, beta1, beta2, eps = float(lr), float(beta1), float(beta2), float(eps)
     _check_hyper(lr, beta1, beta2, eps)
-    k = _kernels()
-    flat = [warp_ctype(t.view(-1)) for t in (param, grad, exp_avg, exp_avg_sq, step)]
-    launch(k.adam_update_kernel, param.numel(), [*flat, lr, beta1, beta2, eps], device)
+    state = [warp_ctype(t.view(-1)) for t in (param, exp_avg, exp_avg_sq, step)]
+    launch_adam_update(state, warp_ctype(grad.view(-1)), param.numel(), (lr, beta1, beta2, eps), device)
+
+
+def launch_adam_update(state: list, grad, n: int, hyper: tuple, device: torch.device) -> None:
+    """The launch behind :func:`adam_update`, without its checks, for a caller
+    that validated its tensors and keeps their Warp descriptors across steps
+    (:class:`prenom_warp.optim.Adam`: five descriptors a tensor were most of
+    an eager step's host time). ``state``: the descriptors of the flattened
+    param, exp_avg, exp_avg_sq and step; ``grad``: the gradient's; ``hyper``:
+    (lr, beta1, beta2, eps) as floats."""
+    param, exp_avg, exp_avg_sq, step = state
+    launch(_kernels().adam_update_kernel, n, [param, grad, exp_avg, exp_avg_sq, step, *hyper], device)

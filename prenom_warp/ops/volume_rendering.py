@@ -57,7 +57,7 @@ def render_rays(
     if needs_grad:
         return _RenderRays.apply(t, delta, sigma, rgb, background)
     colour, depth, opacity, weights, _ = _forward(
-        t, delta, sigma, rgb, background, store_transmittance=False, tiled=render_kernels() == "tiled"
+        t, delta, sigma, rgb, background, store_transmittance=False, tiled=render_kernels(t.device) == "tiled"
     )
     return colour, depth, opacity, weights
 
@@ -143,7 +143,7 @@ class _RenderRays(torch.autograd.Function):
     @staticmethod
     def forward(ctx, t, delta, sigma, rgb, background):
         # The backward uses the same kernel family as the forward.
-        ctx.tiled = render_kernels() == "tiled"
+        ctx.tiled = render_kernels(t.device) == "tiled"
         colour, depth, opacity, weights, transmittance_after = _forward(
             t, delta, sigma, rgb, background, store_transmittance=True, tiled=ctx.tiled
         )
