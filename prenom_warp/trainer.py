@@ -642,7 +642,13 @@ def _capture(step, device: torch.device):
     cProfile, results/gpu/4aa7ded), and then made the allocator ask the driver
     again for the memory it had cached. The side stream waits for the current
     one, and the current one for the capture, as the context manager's streams do.
+    ``PRENOM_CAPTURE=torch`` captures with ``torch.cuda.graph`` instead (a benchmark baseline).
     """
+    if os.environ.get("PRENOM_CAPTURE") == "torch":  # torch.cuda.graph itself, to time the difference
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            result = step()
+        return graph, result
     device = torch.device(device)
     stream = _capture_streams.get(device)
     if stream is None:
