@@ -18,6 +18,9 @@ background draws ``uniform01(draw_seed, 5 r + k)``, k = 0..4;
 ``sample_seed = pcg_hash(draw_seed)`` is the ``seed`` of the samplers. The
 torch twin (prenom_warp/reference/training_batch.py) draws the same numbers.
 
+Its twin with one block of lanes per ray, the same outputs bit for bit, is
+kernels/tiled_training_rays.py (used where the compositing kernels are tiled).
+
 ``render_loss_forward`` / ``render_loss_backward`` (one thread per ray): volume
 rendering (kernels/volume_rendering.py's arithmetic) fused with the trainer's
 loss, L = L_colour + lambda_d L_depth + lambda_sigma L_density, each term a sum

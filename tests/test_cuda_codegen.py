@@ -22,6 +22,7 @@ import pytest
 # default, 32 the per-ray kernels' and the tiled kernels' block).
 MODULES = {
     "tiled_rendering": [32],
+    "tiled_training_rays": [32],
     "training_batch": [32],
     "volume_rendering": [32],
     "sampling": [32, 256],

@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+import textwrap
+
 import numpy as np
 import pytest
 import torch
 
 from prenom_warp.errors import InputTypeError, InputValueError
+from prenom_warp.ops import _common
 from prenom_warp.ops import training_batch as op
 from prenom_warp.reference import training_batch as twin
 from prenom_warp.render import look_at
@@ -65,7 +71,7 @@ def _sample(module, pool, grid, step_value, device, n_rays=300, n_samples=12, n_
                                        n_coarse=n_coarse, seed=1234, uniform_mix=uniform_mix)  # fmt: skip
 
 
-def test_sample_training_rays_with_a_uniform_mix_matches_twin(device):
+def test_sample_training_rays_with_a_uniform_mix_matches_twin(device, render_kernels):
     """The fused ray kernel's CDF with uniform_mix (0.5) agrees with the twin
     as the plain CDF does, and differs from the plain CDF."""
     pool = make_pool(device)
@@ -78,7 +84,7 @@ def test_sample_training_rays_with_a_uniform_mix_matches_twin(device):
 
 
 @pytest.mark.parametrize("use_grid", [False, True], ids=["stratified", "cdf"])
-def test_sample_training_rays_matches_twin(device, use_grid):
+def test_sample_training_rays_matches_twin(device, use_grid, render_kernels):
     pool = make_pool(device)
     # Moderate densities as in test_sampling.test_cdf_matches_twin: there the
     # only difference (an ulp of exp) moves t by < 2e-5. Steep grids amplify
@@ -109,7 +115,7 @@ def test_step_counter_changes_the_draws(device):
     torch.testing.assert_close(a.background, again.background, rtol=0, atol=0)
 
 
-def test_cdf_samples_concentrate_on_the_prior(device):
+def test_cdf_samples_concentrate_on_the_prior(device, render_kernels):
     """Rays through a blob prior put their CDF samples near it, where the
     stratified samples of the same rays (same draws: same pixels) spread over
     the whole box interval; a broken CDF would not move them."""
@@ -127,6 +133,147 @@ def test_cdf_samples_concentrate_on_the_prior(device):
     excess_cdf = (near_cdf - closest[:, None])[through_blob].mean()
     excess_uniform = (near_uniform - closest[:, None])[through_blob].mean()
     assert float(excess_cdf) < 0.4 * float(excess_uniform)
+
+
+def sparse_grid(device, resolution=12, seed=3):
+    """Steep, mostly empty density: many bins of exactly zero weight (negative
+    values clamp to sigma = 0), some rays that escape (no weight at all)."""
+    u = torch.rand(resolution, resolution, resolution, generator=torch.Generator().manual_seed(seed))
+    return torch.where(u > 0.8, u * 60.0, -torch.ones_like(u)).contiguous().to(device)
+
+
+def _grid(name, device):
+    if name == "stratified":
+        return None
+    if name == "random":
+        return (torch.rand(12, 12, 12, generator=torch.Generator().manual_seed(2)) * 4 - 0.5).to(device)
+    if name == "blob":
+        return blob_grid(device)
+    return sparse_grid(device)
+
+
+def _with_kernels(name, fn):
+    previous = _common.set_render_kernels(name)
+    try:
+        return fn()
+    finally:
+        _common.set_render_kernels(previous)
+
+
+def _assert_bit_identical(a, b):
+    for name in a._fields:
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+
+
+@pytest.mark.parametrize("mix", [0.0, 0.5], ids=["mix0", "mix0.5"])
+@pytest.mark.parametrize("grid_name", ["stratified", "random", "blob", "sparse"])
+@pytest.mark.parametrize(
+    "n_samples, n_coarse", [(32, 32), (12, 10), (16, 48), (48, 16), (1, 1)], ids=lambda v: str(v)
+)
+def test_tiled_ray_batch_is_bit_identical_to_the_loop_kernel(device, grid_name, mix, n_samples, n_coarse):
+    """The tiled ray kernel (kernels/tiled_training_rays.py) writes exactly the
+    loop kernel's outputs: stratified and prior-CDF samples, rays that miss
+    the box, escaped prior rays, zero-weight bins, the uniform mix (which the
+    stratified sampler ignores), and sample / bin counts below, at and above
+    the 32 lanes. On the CPU the block is one lane, so every bin is a chunk."""
+    pool = make_pool(device)
+    grid = _grid(grid_name, device)
+    kw = dict(n_rays=300, n_samples=n_samples, n_coarse=n_coarse, uniform_mix=mix)
+    loop = _with_kernels("loop", lambda: _sample(op, pool, grid, 7, device, **kw))
+    tiled = _with_kernels("tiled", lambda: _sample(op, pool, grid, 7, device, **kw))
+    _assert_bit_identical(loop, tiled)
+    assert bool((~loop.hit).any()) and bool(loop.hit.any())  # misses and hits both covered
+    if grid_name in ("blob", "sparse") and mix == 0.0 and n_coarse > 1:
+        # Escaped prior rays take the stratified samples (same sample seed):
+        # both kinds of in-box ray occur.
+        stratified = _with_kernels("loop", lambda: _sample(op, pool, None, 7, device, **kw))
+        same = (loop.t == stratified.t).all(dim=1) & loop.hit
+        assert 0 < int(same.sum()) < int(loop.hit.sum())
+
+
+def test_tiled_ray_batch_follows_the_step_counter(device):
+    """Both families draw the same batch of each step, and a new one per step."""
+    pool = make_pool(device)
+    grid = sparse_grid(device)
+    for step in (0, 1, 123456789):
+        loop = _with_kernels("loop", lambda: _sample(op, pool, grid, step, device))
+        tiled = _with_kernels("tiled", lambda: _sample(op, pool, grid, step, device))
+        _assert_bit_identical(loop, tiled)
+
+
+# Warp >= 1.20 runs CPU blocks of several threads as cooperative fibers
+# (wp.config.enable_cpu_blocks): the tiled kernel then runs with lanes > 1 as
+# on CUDA (shared tiles, per-lane walks, chunks of lanes bins). A subprocess,
+# so that the setting and its builds stay out of the other tests (its own
+# kernel cache folder).
+_LANES_SCRIPT = textwrap.dedent(
+    """
+    import json, os, sys
+    os.environ["WARP_CACHE_PATH"] = sys.argv[2]
+    import torch
+    import warp as wp
+    wp.config.quiet = True
+    wp.config.enable_backward = False
+    wp.config.enable_cpu_blocks = True
+    wp.init()
+    sys.path.insert(0, sys.argv[3])
+    from test_training_batch import _grid, _sample, make_pool
+    from prenom_warp.ops import _common
+    from prenom_warp.ops import training_batch as op
+    from prenom_warp.kernels.tiled_training_rays import training_rays_kernel_tiled
+
+    state = {"lanes": 1, "tiled_launches": 0}
+
+    def launch(kernel, dim, inputs, device, *, per_ray=False, tiled_rays=False, tile_threads=None):
+        if tiled_rays:
+            assert kernel is training_rays_kernel_tiled
+            state["tiled_launches"] += 1
+            lanes = state["lanes"]
+            wp.launch(kernel, dim=(dim, lanes), inputs=inputs, device="cpu", block_dim=lanes)
+        else:
+            wp.launch(kernel, dim=dim, inputs=inputs, device="cpu", block_dim=1)
+
+    op.launch = launch
+    device = torch.device("cpu")
+    pool = make_pool(device)
+    mismatches = []
+    for lanes in json.loads(sys.argv[1]):
+        state["lanes"] = lanes
+        for grid_name in ("stratified", "random", "blob", "sparse"):
+            grid = _grid(grid_name, device)
+            for n_samples, n_coarse in ((32, 32), (12, 10), (16, 48), (48, 16), (33, 70)):
+                for mix in (0.0, 0.5):
+                    kw = dict(n_rays=200, n_samples=n_samples, n_coarse=n_coarse, uniform_mix=mix)
+                    out = {}
+                    for name in ("loop", "tiled"):
+                        _common.set_render_kernels(name)
+                        out[name] = _sample(op, pool, grid, 7, device, **kw)
+                    for field in out["loop"]._fields:
+                        if not torch.equal(getattr(out["loop"], field), getattr(out["tiled"], field)):
+                            mismatches.append([lanes, grid_name, n_samples, n_coarse, mix, field])
+    print("RESULTS " + json.dumps({"mismatches": mismatches, "tiled_launches": state["tiled_launches"]}))
+    """
+)
+
+
+@pytest.mark.skipif(not hasattr(__import__("warp").config, "enable_cpu_blocks"), reason="needs Warp's CPU blocks")
+def test_tiled_ray_batch_with_several_lanes_is_bit_identical():
+    """The CUDA configuration (32 lanes a ray) and odd lane counts (7: chunk
+    boundaries inside the bins and the samples), run on the CPU's fibers."""
+    import pathlib
+
+    tests = pathlib.Path(__file__).resolve().parent
+    cache = tests.parent / "build" / "warp-cache-cpu-blocks"
+    lanes = [32, 7]
+    run = subprocess.run(
+        [sys.executable, "-c", _LANES_SCRIPT, json.dumps(lanes), str(cache), str(tests)],
+        capture_output=True, text=True, timeout=600, cwd=str(tests.parent),
+    )  # fmt: skip
+    lines = [line for line in run.stdout.splitlines() if line.startswith("RESULTS ")]
+    assert run.returncode == 0 and lines, run.stderr[-3000:]
+    results = json.loads(lines[-1][len("RESULTS ") :])
+    assert results["tiled_launches"] == len(lanes) * 4 * 5 * 2
+    assert results["mismatches"] == []
 
 
 def _loss_inputs(device, n_rays=64, n_samples=10, seed=0):

@@ -166,9 +166,10 @@ def set_ray_block_dim(threads: int) -> int:
     return previous
 
 
-# Which kernels composite rays: "loop" (one thread per ray walking its
-# samples) or "tiled" (one block per ray, its samples a tile:
-# kernels/tiled_rendering.py). Used by render_rays and the fused render_loss.
+# Which per-ray kernels the training path uses: "loop" (one thread per ray
+# walking its samples) or "tiled" (one block per ray: kernels/tiled_rendering.py
+# for render_rays and the fused render_loss, kernels/tiled_training_rays.py
+# for the training ray batch, whose two families give the same bits).
 # The setting "auto" (default) picks "tiled" on CUDA, where it was the faster
 # in every GPU run (training step 0.709 against 0.728 ms on an H100, 0.668
 # against 0.687 on an H200; rendering backward 65536x32 0.25 against 0.64
@@ -199,7 +200,7 @@ def render_kernels(device: Optional[torch.device] = None) -> str:
 
 
 def set_render_kernels(name: str) -> str:
-    """Choose the compositing kernels of render_rays and render_loss: "loop",
+    """Choose the kernels of render_rays, render_loss and sample_training_rays: "loop",
     "tiled" or "auto" (tiled on CUDA, loop on the CPU); returns the previous
     setting. Both families compute the same values (to float32 rounding);
     they differ in how CUDA threads share a ray. The environment variable

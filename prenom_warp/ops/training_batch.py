@@ -135,6 +135,11 @@ def sample_training_rays(
     None) or :func:`~prenom_warp.ops.sampling.cdf_samples` with seed
     ``sample_seed`` (seeds of ``step``: kernels/training_batch.py).
 
+    Kernels: with ``render_kernels(device) == "tiled"`` (ops._common; the
+    default on CUDA) one block of lanes per ray
+    (kernels/tiled_training_rays.py), else one thread per ray
+    (kernels/training_batch.py); both give the same outputs bit for bit.
+
     Args:
         pool_uv: (n_pixels, 2) float32 pixel coordinates (column, row).
         pool_rgb: (n_pixels, 3) float32; pool_depth: (n_pixels,) float32
@@ -197,7 +202,14 @@ def sample_training_rays(
         c(out.t), c(out.delta), c(out.points, wp.vec3), c(out.hit), c(out.rgb, wp.vec3),
         c(out.depth), c(out.is_object), c(out.background, wp.vec3), c(out.pixel),
     ]  # fmt: skip
-    launch(k.training_rays_kernel, n_rays, inputs, device, per_ray=True)
+    if render_kernels(device) == "tiled":
+        # One block of lanes per ray, the same outputs bit for bit
+        # (kernels/tiled_training_rays.py).
+        from ..kernels import tiled_training_rays
+
+        launch(tiled_training_rays.training_rays_kernel_tiled, n_rays, inputs, device, tiled_rays=True)
+    else:
+        launch(k.training_rays_kernel, n_rays, inputs, device, per_ray=True)
     # The in-box count by one reduction (the kernel's 4096 same-address
     # atomics were one per ray); exact in float32 up to 2^24 rays.
     return out._replace(n_hit=out.hit.sum(dtype=f32).reshape(1))
@@ -292,7 +304,7 @@ class _RenderLoss(torch.autograd.Function):
         inputs = (t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit)
         outputs = (colour, depth, opacity, weights, transmittance_after)
         args = [*_views(inputs, _INPUT_IS_VEC3), l_d, l_s, *_views(outputs, (True, False, False, False, False))]
-        ctx.tiled = render_kernels() == "tiled"
+        ctx.tiled = render_kernels(device) == "tiled"
         launch_compositing(k.render_loss_forward, n_rays, [*args, warp_ctype(ray_losses)], device, tiled=ctx.tiled)
         ctx.save_for_backward(*inputs, *outputs)
         ctx.lambdas = (l_d, l_s)
