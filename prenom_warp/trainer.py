@@ -636,12 +636,15 @@ def _capture(step, device: torch.device):
     """``step()``'s CUDA work captured into a new CUDAGraph (private memory
     pool) on a side stream; returns (graph, step's result).
 
-    What ``torch.cuda.graph`` does, less the ``torch.cuda.empty_cache()`` (and
-    device synchronisation) it runs before every capture: on an H100 host that
-    took 125 ms a capture, 5.6 s of a mapped room's 45 captures (session 16's
-    cProfile, results/gpu/4aa7ded), and then made the allocator ask the driver
-    again for the memory it had cached. The side stream waits for the current
-    one, and the current one for the capture, as the context manager's streams do.
+    What ``torch.cuda.graph`` does, less the device synchronisation and
+    ``torch.cuda.empty_cache()`` it runs before every capture, after which the
+    allocator asks the driver again for the memory it had cached (a room
+    re-captures 45 times). Under cProfile those calls took 5.6 s of the H100
+    room's 30.4 s (results/gpu/4aa7ded), but that was mostly waiting for queued
+    GPU work, which is then waited for elsewhere: the room without them was
+    not measurably faster on its own (results/gpu/3ad127f). The side stream
+    waits for the current one, and the current one for the capture, as the
+    context manager's streams do.
     ``PRENOM_CAPTURE=torch`` captures with ``torch.cuda.graph`` instead (a benchmark baseline).
     """
     if os.environ.get("PRENOM_CAPTURE") == "torch":  # torch.cuda.graph itself, to time the difference
