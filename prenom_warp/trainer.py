@@ -641,8 +641,9 @@ def _capture(step, device: torch.device):
     allocator asks the driver again for the memory it had cached (a room
     re-captures 45 times). Under cProfile those calls took 5.6 s of the H100
     room's 30.4 s (results/gpu/4aa7ded), but that was mostly waiting for queued
-    GPU work, which is then waited for elsewhere: the room without them was
-    not measurably faster on its own (results/gpu/3ad127f). The side stream
+    GPU work, which is then waited for elsewhere: this change was not timed
+    on its own, and with session 16's other two it saved the room 1.3 s,
+    most of it the torch._dynamo import (results/gpu/3ad127f). The side stream
     waits for the current one, and the current one for the capture, as the
     context manager's streams do.
     ``PRENOM_CAPTURE=torch`` captures with ``torch.cuda.graph`` instead (a benchmark baseline).
