@@ -71,7 +71,7 @@ import warp as wp
 from .density_grid import grid_trilinear
 from .random import uniform01
 from .sampling import box_interval, ray_norm
-from .training_batch import DRAWS_PER_RAY, draw_index, iteration_seeds
+from .training_batch import draw_training_ray, iteration_seeds
 
 wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
@@ -186,12 +186,7 @@ def training_rays_kernel_tiled(
     r, lane = wp.tid()
     lanes = wp.block_dim()
     draw_seed, sample_seed = iteration_seeds(seed, step[0])
-    base_draw = wp.uint32(r) * wp.uint32(DRAWS_PER_RAY)
-    view = wp.int32(draw_index(uniform01(draw_seed, base_draw), wp.int64(view_counts.shape[0])))
-    pixel = view_offsets[view] + draw_index(uniform01(draw_seed, base_draw + wp.uint32(1)), view_counts[view])
-    uv = pool_uv[pixel]
-    o = ray_origin[view]
-    d = ray_linear[view] * wp.vec3(uv[0], uv[1], 1.0)
+    base_draw, pixel, o, d = draw_training_ray(r, draw_seed, pool_uv, view_offsets, view_counts, ray_linear, ray_origin)
     tn, tf, crosses = box_interval(o, d, 0.0)
     if lane == 0:
         background[r] = wp.vec3(

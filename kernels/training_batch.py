@@ -58,6 +58,28 @@ def draw_index(u: float, count: wp.int64) -> wp.int64:
     return wp.min(wp.int64(u * wp.float32(count)), count - wp.int64(1))
 
 
+@wp.func
+def draw_training_ray(
+    r: int,
+    draw_seed: wp.uint32,
+    pool_uv: wp.array(dtype=wp.vec2),
+    view_offsets: wp.array(dtype=wp.int64),
+    view_counts: wp.array(dtype=wp.int64),
+    ray_linear: wp.array(dtype=wp.mat33),
+    ray_origin: wp.array(dtype=wp.vec3),
+):
+    """Ray r's view and pixel draws (module docstring) and its ray in the
+    normalised frame: (first draw index, pixel, o, d). Shared by the loop and
+    the tiled kernel (kernels/tiled_training_rays.py), which must agree bit for bit."""
+    base = wp.uint32(r) * wp.uint32(DRAWS_PER_RAY)
+    view = wp.int32(draw_index(uniform01(draw_seed, base), wp.int64(view_counts.shape[0])))
+    pixel = view_offsets[view] + draw_index(uniform01(draw_seed, base + wp.uint32(1)), view_counts[view])
+    uv = pool_uv[pixel]
+    o = ray_origin[view]
+    d = ray_linear[view] * wp.vec3(uv[0], uv[1], 1.0)
+    return base, pixel, o, d
+
+
 @wp.kernel
 def training_rays_kernel(
     pool_uv: wp.array(dtype=wp.vec2),
@@ -94,9 +116,7 @@ def training_rays_kernel(
     """
     r = wp.tid()
     draw_seed, sample_seed = iteration_seeds(seed, step[0])
-    base = wp.uint32(r) * wp.uint32(DRAWS_PER_RAY)
-    view = wp.int32(draw_index(uniform01(draw_seed, base), wp.int64(view_counts.shape[0])))
-    pixel = view_offsets[view] + draw_index(uniform01(draw_seed, base + wp.uint32(1)), view_counts[view])
+    base, pixel, o, d = draw_training_ray(r, draw_seed, pool_uv, view_offsets, view_counts, ray_linear, ray_origin)
     background[r] = wp.vec3(
         uniform01(draw_seed, base + wp.uint32(2)),
         uniform01(draw_seed, base + wp.uint32(3)),
@@ -107,9 +127,6 @@ def training_rays_kernel(
     target_depth[r] = pool_depth[pixel]
     is_object[r] = pool_is_object[pixel]
 
-    uv = pool_uv[pixel]
-    o = ray_origin[view]
-    d = ray_linear[view] * wp.vec3(uv[0], uv[1], 1.0)
     tn, tf, crosses = box_interval(o, d, 0.0)
     hit[r] = crosses
     if not crosses:
