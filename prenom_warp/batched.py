@@ -36,7 +36,9 @@ import torch
 from .errors import InputTypeError, InputValueError
 from .field import MAX_LOG_DENSITY, ObjectField
 from .ops.hash_encoding import HashGridConfig
+from .ops.field_activation import field_activation
 from .ops.mlp import mlp_forward_batched, uses_fused_mlp
+from .reference.field_activation import field_activation as field_activation_twin
 from .optim import adam_like
 from .rays import ObjectState
 from .trainer import ObjectTrainer, TrainerConfig, TrainingView, _CapturedStep, graph_step, graphs_usable, training_ops
@@ -110,8 +112,9 @@ class StackedFields(torch.nn.Module):
     def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(K, n_points, 3) -> rgb (K, n_points, 3) in (0, 1), sigma (K, n_points) > 0
         (ObjectField.forward's activations, object by object)."""
-        raw = self.raw_outputs(points)
-        return torch.sigmoid(raw[..., :3]), _density(raw)
+        raw = self.raw_outputs(points).contiguous()
+        activation = field_activation_twin if self.use_reference else field_activation
+        return activation(raw, MAX_LOG_DENSITY)
 
     def density(self, points: torch.Tensor) -> torch.Tensor:
         """(K, n_points, 3) -> (K, n_points) density only."""

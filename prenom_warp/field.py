@@ -21,8 +21,10 @@ import torch
 
 from .configs import check_known_keys
 from .errors import InputTypeError, InputValueError
+from .ops.field_activation import field_activation
 from .ops.hash_encoding import HashGridConfig, HashGridEncoding
 from .ops.mlp import mlp_forward, uses_fused_mlp
+from .reference.field_activation import field_activation as field_activation_twin
 
 __all__ = ["NeRFArchitecture", "ObjectField", "MAX_LOG_DENSITY"]
 
@@ -196,9 +198,10 @@ class ObjectField(torch.nn.Module):
             unit length of the normalised frame (docs/design.md).
         """
         raw = self.raw_outputs(points)
-        rgb = torch.sigmoid(raw[:, :3])
-        sigma = torch.exp(torch.clamp(raw[:, 3], max=MAX_LOG_DENSITY))
-        return rgb, sigma
+        # One Warp launch each way for sigmoid and the clamped exponential (its
+        # twin, torch's ops, for a twin field): ops/field_activation.py.
+        activation = field_activation_twin if self.use_reference else field_activation
+        return activation(raw, MAX_LOG_DENSITY)
 
     def density(self, points: torch.Tensor) -> torch.Tensor:
         """(n_points, 3) -> (n_points,) density only (same values as forward)."""

@@ -29,6 +29,8 @@ MODULES = {
     "density_grid": [256],
     "raycast": [256],
     "hash_encoding": [256],
+    "adam": [256],
+    "field_activation": [256],
 }
 
 _SCRIPT = textwrap.dedent(

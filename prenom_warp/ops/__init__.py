@@ -5,6 +5,7 @@ Each op has a pure-torch twin of the same name and signature in
 """
 
 from .adam import adam_update
+from .field_activation import field_activation
 from ._common import RENDER_KERNELS, ray_block_dim, render_kernels, set_ray_block_dim, set_render_kernels
 from .density_grid import density_grid_points, query_density_grid, yaw_sweep_scores
 from .hash_encoding import (
@@ -24,6 +25,7 @@ from .training_batch import TrainingRays, render_loss, sample_training_rays
 from .volume_rendering import render_rays
 
 __all__ = [
+    "field_activation",
     "adam_update",
     "ray_block_dim",
     "set_ray_block_dim",

@@ -4,6 +4,7 @@ baseline, and they run wherever torch runs.
 """
 
 from .adam import adam_update
+from .field_activation import field_activation
 from .density_grid import query_density_grid, yaw_sweep_scores
 from .hash_encoding import hash_grid_encode, hash_grid_encode_batched
 from .mlp import mlp_forward, mlp_forward_batched
@@ -12,6 +13,7 @@ from .training_batch import render_loss, sample_training_rays
 from .volume_rendering import render_rays
 
 __all__ = [
+    "field_activation",
     "adam_update",
     "hash_grid_encode",
     "hash_grid_encode_batched",
