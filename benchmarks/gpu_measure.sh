@@ -54,7 +54,7 @@ step train_step 120 python3 benchmarks/bench_train_step.py --device cuda --varia
 TAIL=16 step batched 150 python3 benchmarks/bench_batched.py --device cuda --weight-grad per_object \
   --out "$out/batched_cuda.json"
 TAIL=14 step batched_linear 60 python3 benchmarks/bench_batched_linear.py --device cuda --out "$out/batched_linear_cuda.json"
-step tests 150 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw tests/test_trainer_cuda.py tests/test_mlp.py tests/test_adam.py \
+step tests 150 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw tests/test_trainer_cuda.py tests/test_mlp.py tests/test_adam.py tests/test_field_activation.py \
   tests/test_batched.py tests/test_sampling.py tests/test_volume_rendering.py tests/test_mapping.py \
   tests/test_launch_config.py tests/test_training_batch.py
 # Per-op kernels at both block sizes (the rendering, sampler and ray/box rows change with it).
