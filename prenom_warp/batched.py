@@ -388,12 +388,24 @@ class BatchedTrainer:
             self.fields.write_to(k, trainer.field)
             for own, param in zip(trainer.field.parameters(), stacked):
                 state = self.optimizer.state.get(param)
-                if state:
-                    trainer.optimizer.state[own] = {
-                        "step": state["step"].clone(),
-                        "exp_avg": state["exp_avg"][k].clone().view_as(own),
-                        "exp_avg_sq": state["exp_avg_sq"][k].clone().view_as(own),
-                    }
+                if not state:
+                    continue
+                handed = {
+                    "step": state["step"],
+                    "exp_avg": state["exp_avg"][k].view_as(own),
+                    "exp_avg_sq": state["exp_avg_sq"][k].view_as(own),
+                }
+                mine = trainer.optimizer.state.get(own)
+                if mine and all(key in mine and mine[key].shape == v.shape and mine[key].device == v.device
+                                for key, v in handed.items()):
+                    # In place: a CUDA graph the trainer captured before the batch
+                    # updates these very tensors, and so stays valid.
+                    with torch.no_grad():
+                        for key, value in handed.items():
+                            mine[key].copy_(value)
+                else:
+                    trainer.optimizer.state[own] = {key: value.clone() for key, value in handed.items()}
+                    trainer._graph = None  # a captured step would update the old tensors: capture again
 
     def field(self, k: int) -> ObjectField:
         """Object k's ObjectField (its trainer's), holding the batch's current

@@ -154,6 +154,17 @@ def test_sync_hands_parameters_and_adam_state_back():
     # And a new batch picks the trainers (and their Adam state) up again.
     again = BatchedTrainer(trainers)
     assert again.optimizer.state[again.fields.tables]["step"] == 3
+    # The second hand-back writes into the trainers' own Adam tensors (a CUDA
+    # graph a trainer captured holds their addresses), not new ones.
+    tables = [next(iter(t.field.parameters())) for t in trainers]
+    held = [t.optimizer.state[p]["exp_avg"] for t, p in zip(trainers, tables)]
+    before = [h.clone() for h in held]
+    again.step()
+    again.sync()
+    for t, p, h, old in zip(trainers, tables, held, before):
+        assert t.optimizer.state[p]["exp_avg"] is h
+        assert not torch.equal(h, old)
+        assert float(t.optimizer.state[p]["step"]) == 4
 
 
 def test_fields_come_back_out():
