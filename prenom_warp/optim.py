@@ -170,7 +170,8 @@ class Adam:
 
     def load_state_dict(self, state_dict: dict) -> None:
         """Load a state written by :meth:`state_dict` or by torch.optim.Adam
-        (one group over the same parameters); the tensors are copied."""
+        (one group over the same parameters). The values are copied, into the
+        optimizer's existing state tensors where their shapes match."""
         if not isinstance(state_dict, dict) or "state" not in state_dict or "param_groups" not in state_dict:
             raise InputValueError("state_dict: expected a dict with 'state' and 'param_groups' (an Adam state_dict)")
         groups = state_dict["param_groups"]
@@ -203,6 +204,15 @@ class Adam:
         for key in ("lr", "betas", "eps"):
             if key in groups[0]:
                 group[key] = tuple(groups[0][key]) if key == "betas" else float(groups[0][key])
+        # Into the existing tensors where their shapes match, so that a CUDA
+        # graph captured over this optimizer (it holds their addresses) stays valid.
+        for p, entry in loaded.items():
+            mine = self.state.get(p)
+            if mine and all(key in mine and mine[key].shape == value.shape for key, value in entry.items()):
+                with torch.no_grad():
+                    for key, value in entry.items():
+                        mine[key].copy_(value)
+                loaded[p] = mine
         self.state = loaded
 
 

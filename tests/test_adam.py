@@ -229,7 +229,11 @@ def test_replaced_state_is_picked_up_after_steps():
         opt.step()
         ref.step()
     fresh = {"step": torch.tensor(10.0), "exp_avg": torch.full((6,), 0.5), "exp_avg_sq": torch.full((6,), 0.25)}
+    held = opt.state[a]["exp_avg"]
     opt.load_state_dict({"state": {0: dict(fresh)}, "param_groups": [{"params": [0]}]})
+    # Loaded into the tensors it had (a captured CUDA graph holds their addresses).
+    assert opt.state[a]["exp_avg"] is held and torch.equal(held, fresh["exp_avg"])
+    opt.state[a] = {key: value.clone() for key, value in fresh.items()}  # and a state replaced by hand
     ref.load_state_dict({"state": {0: dict(fresh)}, "param_groups": [{"params": [0]}]})
     g = torch.randn(6)
     a.grad, twin.grad = g.clone(), g.clone()
