@@ -57,12 +57,13 @@ TAIL=14 step batched_linear 60 python3 benchmarks/bench_batched_linear.py --devi
 step tests 150 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw tests/test_trainer_cuda.py tests/test_mlp.py tests/test_adam.py tests/test_field_activation.py \
   tests/test_batched.py tests/test_sampling.py tests/test_volume_rendering.py tests/test_mapping.py \
   tests/test_launch_config.py tests/test_training_batch.py
-# Per-op kernels at both block sizes (the rendering, sampler and ray/box rows change with it).
+# Per-op kernels at both block sizes (the rendering, sampler and ray/box rows change with it), and
+# with the loop compositing kernels (the default on CUDA is tiled since session 16).
 TAIL=30 step kernels 90 env PRENOM_RAY_BLOCK_DIM=32 python3 benchmarks/bench_kernels.py --device cuda --out "$out/kernels_block32"
 TAIL=30 step kernels_block256 90 env PRENOM_RAY_BLOCK_DIM=256 python3 benchmarks/bench_kernels.py --device cuda \
   --out "$out/kernels_block256"
-TAIL=30 step kernels_tiled 90 env PRENOM_RENDER_KERNELS=tiled python3 benchmarks/bench_kernels.py --device cuda \
-  --out "$out/kernels_tiled"
+TAIL=30 step kernels_loop 90 env PRENOM_RENDER_KERNELS=loop python3 benchmarks/bench_kernels.py --device cuda \
+  --out "$out/kernels_loop"
 # Session 7: the batched step captures for K = 1, 2, 8 and still takes 10.2 ms at K = 2 (0.87 at K = 1):
 # where does a K >= 2 step's time go?
 TAIL=32 step profile_batched 60 python3 benchmarks/profile_train_step.py --device cuda --batched 2 --out "$out/profile_batched_2.json"

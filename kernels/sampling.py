@@ -100,6 +100,13 @@ def fill_deltas(r: int, tf: float, d_norm: float, t: wp.array2d(dtype=float), de
 
 
 @wp.func
+def stratified_sample(k: int, tn: float, tf: float, step: float, base: wp.uint32, seed: wp.uint32) -> float:
+    """Sample k of stratified_ray: tn + (k + u_k) step, capped at tf."""
+    u = uniform01(seed, base + wp.uint32(k))
+    return wp.min(tn + (wp.float32(k) + u) * step, tf)
+
+
+@wp.func
 def stratified_ray(
     r: int,
     tn: float,
@@ -120,8 +127,7 @@ def stratified_ray(
     step = (tf - tn) * inv_n
     base = wp.uint32(r) * wp.uint32(n)
     for j in range(n):
-        u = uniform01(seed, base + wp.uint32(j))
-        t[r, j] = wp.min(tn + (wp.float32(j) + u) * step, tf)
+        t[r, j] = stratified_sample(j, tn, tf, step, base, seed)
     fill_deltas(r, tf, d_norm, t, delta)
 
 
@@ -145,6 +151,16 @@ def stratified_kernel(
 
 
 @wp.func
+def bin_occupancy(
+    grid: wp.array3d(dtype=float), o: wp.vec3, d: wp.vec3, tn: float, bin_t: float, bin_len: float, i: int
+) -> float:
+    """rho_occ = 1 - exp(-max(grid(x_i), 0) h) of coarse bin i (see coarse_bin_weight)."""
+    tc = tn + (wp.float32(i) + 0.5) * bin_t
+    sigma = wp.max(grid_trilinear(grid, o + tc * d), 0.0)
+    return 1.0 - wp.exp(-(sigma * bin_len))
+
+
+@wp.func
 def coarse_bin_weight(
     grid: wp.array3d(dtype=float),
     o: wp.vec3,
@@ -162,10 +178,18 @@ def coarse_bin_weight(
     undershoot), rho_occ = 1 - exp(-sigma_i h) with h the bin length in the
     normalised frame, rho_term = rho_occ * prod_{j<i} (1 - rho_occ_j).
     """
-    tc = tn + (wp.float32(i) + 0.5) * bin_t
-    sigma = wp.max(grid_trilinear(grid, o + tc * d), 0.0)
-    occ = 1.0 - wp.exp(-(sigma * bin_len))
+    occ = bin_occupancy(grid, o, d, tn, bin_t, bin_len, i)
     return occ * transmittance, transmittance * (1.0 - occ)
+
+
+@wp.func
+def sample_target(k: int, base: wp.uint32, seed: wp.uint32, inv_n: float, total: float) -> float:
+    """cdf_ray's target u_k total of sample k, u_k = (k + uniform) / n (0 for k = -1,
+    the end of a tiled walk: kernels/tiled_training_rays.py)."""
+    if k < 0:
+        return 0.0
+    u = (wp.float32(k) + uniform01(seed, base + wp.uint32(k))) * inv_n
+    return u * total
 
 
 @wp.func
@@ -225,8 +249,7 @@ def cdf_ray(
     cum_lo = float(0.0)
     cum_hi = w
     for k in range(n):
-        u = (wp.float32(k) + uniform01(seed, base + wp.uint32(k))) * inv_n
-        target = u * total
+        target = sample_target(k, base, seed, inv_n, total)
         while i < n_coarse - 1 and (target > cum_hi or w <= 0.0):
             i += 1
             w, trans_next = coarse_bin_weight(grid, o, d, tn, bin_t, bin_len, i, trans_next)

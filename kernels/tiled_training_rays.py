@@ -68,24 +68,13 @@ from __future__ import annotations
 
 import warp as wp
 
-from .density_grid import grid_trilinear
 from .random import uniform01
-from .sampling import box_interval, ray_norm
+from .sampling import bin_occupancy, box_interval, ray_norm, sample_target, stratified_sample
 from .training_batch import draw_training_ray, iteration_seeds
 
 wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
 __all__ = ["training_rays_kernel_tiled"]
-
-
-@wp.func
-def bin_occupancy(
-    grid: wp.array3d(dtype=float), o: wp.vec3, d: wp.vec3, tn: float, bin_t: float, bin_len: float, i: int
-) -> float:
-    """rho_occ of coarse bin i, 1 - exp(-max(grid(x_i), 0) h): ``coarse_bin_weight``'s arithmetic."""
-    tc = tn + (wp.float32(i) + 0.5) * bin_t
-    sigma = wp.max(grid_trilinear(grid, o + tc * d), 0.0)
-    return 1.0 - wp.exp(-(sigma * bin_len))
 
 
 @wp.func
@@ -122,24 +111,6 @@ def slot_sample(slot: int, lane: int, lanes: int, n: int) -> int:
     if own >= n or k >= n:
         return -1  # own = n - 1 has no successor, and every later own sample is >= n
     return k
-
-
-@wp.func
-def sample_target(k: int, base: wp.uint32, seed: wp.uint32, inv_n: float, total: float) -> float:
-    """cdf_ray's target u_k total of sample k (0 for k = -1, the end of a walk)."""
-    if k < 0:
-        return 0.0
-    u = (wp.float32(k) + uniform01(seed, base + wp.uint32(k))) * inv_n
-    return u * total
-
-
-@wp.func
-def stratified_sample(
-    k: int, tn: float, tf: float, step: float, base: wp.uint32, seed: wp.uint32
-) -> float:
-    """stratified_ray's sample k."""
-    u = uniform01(seed, base + wp.uint32(k))
-    return wp.min(tn + (wp.float32(k) + u) * step, tf)
 
 
 @wp.func

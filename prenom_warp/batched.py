@@ -35,12 +35,12 @@ import torch
 
 from .errors import InputTypeError, InputValueError
 from .field import MAX_LOG_DENSITY, ObjectField
-from .ops.hash_encoding import HashGridConfig
 from .ops.field_activation import field_activation
+from .ops.hash_encoding import HashGridConfig
 from .ops.mlp import mlp_forward_batched, uses_fused_mlp
-from .reference.field_activation import field_activation as field_activation_twin
 from .optim import adam_like
 from .rays import ObjectState
+from .reference.field_activation import field_activation as field_activation_twin
 from .trainer import ObjectTrainer, TrainerConfig, TrainingView, _CapturedStep, graph_step, graphs_usable, training_ops
 
 __all__ = [
