@@ -83,7 +83,8 @@ def environment(device: torch.device) -> dict:
         # Compositing kernels: the setting, "auto" (tiled on CUDA, loop on the CPU), "loop" or
         # "tiled" (prenom_warp.ops.set_render_kernels).
         "render_kernels": _kernel_setting("render_kernels"),
-        # The fields' MLP, "auto" (torch's layers), "fused" or "torch" (prenom_warp.ops.mlp.set_mlp_backend),
+        # The fields' MLP, "auto" (per_sample on CUDA, torch's layers elsewhere), "per_sample", "fused" or
+        # "torch" (prenom_warp.ops.mlp.set_mlp_backend),
         # and the fused kernel's chunks per block (PRENOM_MLP_CHUNKS).
         "mlp_backend": _mlp_backend(),
         "mlp_chunks": os.environ.get("PRENOM_MLP_CHUNKS", "1"),

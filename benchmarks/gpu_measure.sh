@@ -29,6 +29,14 @@ step() {  # step NAME SECONDS CMD...: run with a limit, keep its log, show its t
   tail -n "${TAIL:-8}" "$out/$name.log"
   tar czf "$pack.tmp" -C "$(dirname "$out")" "$(basename "$out")" && mv "$pack.tmp" "$pack"
 }
+# Session 17: the fields' MLP with one thread per sample (kernels/sample_mlp.py, the default on CUDA)
+# against torch's layers (PRENOM_MLP=torch, sessions 1-16) in the same call, op level and in the step.
+TAIL=14 step mlp_per_sample 120 python3 benchmarks/bench_mlp.py --device cuda --kernels per_sample --objects 1 8 \
+  --out "$out/mlp_per_sample_cuda.json"
+step train_step_torch_mlp 120 env PRENOM_MLP=torch python3 benchmarks/bench_train_step.py --device cuda \
+  --variants tiled32 --out "$out/train_step_torch_mlp_cuda.json"
+TAIL=16 step batched_torch_mlp 150 env PRENOM_MLP=torch python3 benchmarks/bench_batched.py --device cuda \
+  --weight-grad per_object --out "$out/batched_torch_mlp_cuda.json"
 # Session 16: the trainers' Adam on Warp kernels (prenom_warp/optim.py) against torch.optim.Adam
 # (fused, capturable: sessions 1-15) in the same call, the step with TF32 matmuls (an experiment:
 # bench_train_step.py --tf32), the batched step and the step's profile.
@@ -54,7 +62,7 @@ step train_step 120 python3 benchmarks/bench_train_step.py --device cuda --varia
 TAIL=16 step batched 150 python3 benchmarks/bench_batched.py --device cuda --weight-grad per_object \
   --out "$out/batched_cuda.json"
 TAIL=14 step batched_linear 60 python3 benchmarks/bench_batched_linear.py --device cuda --out "$out/batched_linear_cuda.json"
-step tests 150 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw tests/test_trainer_cuda.py tests/test_mlp.py tests/test_adam.py tests/test_field_activation.py \
+step tests 150 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw tests/test_trainer_cuda.py tests/test_mlp.py tests/test_sample_mlp.py tests/test_adam.py tests/test_field_activation.py \
   tests/test_batched.py tests/test_sampling.py tests/test_volume_rendering.py tests/test_mapping.py \
   tests/test_launch_config.py tests/test_training_batch.py
 # Per-op kernels at both block sizes (the rendering, sampler and ray/box rows change with it), and

@@ -37,7 +37,8 @@ from .errors import InputTypeError, InputValueError
 from .field import MAX_LOG_DENSITY, ObjectField
 from .ops.field_activation import field_activation
 from .ops.hash_encoding import HashGridConfig
-from .ops.mlp import mlp_forward_batched, uses_fused_mlp
+from .ops.mlp import mlp_forward_batched, mlp_kind
+from .ops.sample_mlp import sample_mlp_forward_batched
 from .optim import adam_like
 from .rays import ObjectState
 from .reference.field_activation import field_activation as field_activation_twin
@@ -99,11 +100,14 @@ class StackedFields(torch.nn.Module):
 
     def raw_outputs(self, points: torch.Tensor) -> torch.Tensor:
         """(K, n_points, 3) float32 -> (K, n_points, 4) MLP outputs before activation
-        (the fused kernels for all K objects at once where ObjectField would use
-        them, else the batched torch layers)."""
+        (the Warp MLP kernels that ObjectField would run, ops.mlp.mlp_kind, for
+        all K objects at once; else the batched torch layers)."""
         h = self._encode(points)
         arch = self.architecture
-        if not self.use_reference and uses_fused_mlp(h.device, h.shape[-1], arch.n_neurons, arch.n_hidden_layers):
+        kind = "torch" if self.use_reference else mlp_kind(h.device, h.shape[-1], arch.n_neurons, arch.n_hidden_layers)
+        if kind == "per_sample":
+            return sample_mlp_forward_batched(h, list(self.weights))
+        if kind == "fused":
             return mlp_forward_batched(h, list(self.weights))
         for weight in self.weights[:-1]:
             h = torch.relu(batched_linear(h, weight))

@@ -23,7 +23,8 @@ from .configs import check_known_keys
 from .errors import InputTypeError, InputValueError
 from .ops.field_activation import field_activation
 from .ops.hash_encoding import HashGridConfig, HashGridEncoding
-from .ops.mlp import mlp_forward, uses_fused_mlp
+from .ops.mlp import mlp_forward, mlp_kind
+from .ops.sample_mlp import sample_mlp_forward
 from .reference.field_activation import field_activation as field_activation_twin
 
 __all__ = ["NeRFArchitecture", "ObjectField", "MAX_LOG_DENSITY"]
@@ -175,13 +176,17 @@ class ObjectField(torch.nn.Module):
     def raw_outputs(self, points: torch.Tensor) -> torch.Tensor:
         """(n_points, 3) float32 -> (n_points, 4) MLP outputs before activation.
 
-        The MLP runs as torch layers, or as one fused Warp kernel per pass
-        where :func:`prenom_warp.ops.mlp.uses_fused_mlp` says so (opt-in:
-        ``PRENOM_MLP=fused``; never with ``use_reference``).
+        The MLP runs as one Warp kernel per pass with one thread per sample
+        (on CUDA, by default), as tile kernels (opt-in: ``PRENOM_MLP=fused``)
+        or as torch layers (the CPU, wide networks, ``use_reference``):
+        :func:`prenom_warp.ops.mlp.mlp_kind`.
         """
         h = self.encoding(points)
         arch = self.architecture
-        if not self.use_reference and uses_fused_mlp(h.device, h.shape[-1], arch.n_neurons, arch.n_hidden_layers):
+        kind = "torch" if self.use_reference else mlp_kind(h.device, h.shape[-1], arch.n_neurons, arch.n_hidden_layers)
+        if kind == "per_sample":
+            return sample_mlp_forward(h, [layer.weight for layer in self.layers])
+        if kind == "fused":
             return mlp_forward(h, [layer.weight for layer in self.layers])
         for layer in self.layers[:-1]:
             h = torch.relu(layer(h))

@@ -172,18 +172,15 @@ def test_the_field_uses_the_fused_mlp_where_asked_and_matches_the_torch_layers(f
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
-def test_auto_runs_torch_and_fused_never_a_shape_that_does_not_fit():
-    previous = fused.set_mlp_backend("auto")
+def test_fused_never_runs_a_shape_that_does_not_fit():
+    previous = fused.set_mlp_backend("fused")
     try:
-        # "auto" is torch's layers on every device (measured faster, module docstring).
-        assert not fused.uses_fused_mlp(torch.device("cpu"), 32, 16, 1)
-        assert not fused.uses_fused_mlp(torch.device("cuda"), 32, 16, 1)
-        fused.set_mlp_backend("fused")
         assert fused.uses_fused_mlp(torch.device("cpu"), 32, 128, 1)
         assert not fused.uses_fused_mlp(torch.device("cpu"), 32, 128, 2)
         assert not fused.uses_fused_mlp(torch.device("cpu"), 32, 64, 3)
-        fused.set_mlp_backend("torch")
-        assert not fused.uses_fused_mlp(torch.device("cuda"), 32, 16, 1)
+        for backend in ("auto", "per_sample", "torch"):  # the tile kernels only when asked for
+            fused.set_mlp_backend(backend)
+            assert not fused.uses_fused_mlp(torch.device("cuda"), 32, 16, 1)
     finally:
         fused.set_mlp_backend(previous)
 

@@ -19,7 +19,8 @@ from .hash_encoding import (
     set_backward_variant,
     set_forward_layout,
 )
-from .mlp import mlp_backend, mlp_forward, mlp_forward_batched, set_mlp_backend
+from .mlp import mlp_backend, mlp_forward, mlp_forward_batched, mlp_kind, set_mlp_backend
+from .sample_mlp import sample_mlp_forward, sample_mlp_forward_batched
 from .sampling import cdf_samples, ray_box_intersect, stratified_samples
 from .training_batch import TrainingRays, render_loss, sample_training_rays
 from .volume_rendering import render_rays
@@ -44,6 +45,9 @@ __all__ = [
     "mlp_forward",
     "mlp_forward_batched",
     "mlp_backend",
+    "mlp_kind",
+    "sample_mlp_forward",
+    "sample_mlp_forward_batched",
     "set_mlp_backend",
     "TrainingRays",
     "sample_training_rays",

@@ -6,22 +6,25 @@ compute: ``relu(... relu(features @ W_0^T) ...) @ W_out^T`` (no biases), for
 with stacked weights, one launch for all. The twins are in
 :mod:`prenom_warp.reference.mlp`.
 
-Which MLP the fields use is :func:`mlp_backend`: "fused" (these kernels),
-"torch" (the twin: torch's GEMMs and ReLUs) or "auto" (the default: torch's
-layers, on every device, because they measured faster). On an H200
-(session 15, results/gpu/5f565e9) the fused kernels took 227 us (backward)
-+ 41 us (forward) + 34 us (summing the blocks' weight-gradient shares) of a
-4096 x 32 training step with the default 64x1 network, against about 250 us
-for torch's GEMMs, ReLUs and copies: a graph-captured step took 0.768 ms
-with them and 0.690 ms without (blocks walking 4 or 16 chunks of samples,
-``PRENOM_MLP_CHUNKS``: 0.751 / 0.739 ms against 0.691). Batched over K = 8
-objects the fused MLP's forward + backward is 3.5-5.9x faster than the
-batched torch layers (benchmarks/bench_mlp.py), but the batched trainer's
-per-object GEMMs were faster still. On the CPU torch's multithreaded GEMMs beat Warp's tile loops
-2-8x. "fused" is there for measuring and as the base of a faster kernel
-(Warp's tile GEMM here is its scalar, register-blocked one; cuBLASDx's
-compiled in 83 s a shape). The environment variable ``PRENOM_MLP`` sets the
-initial choice.
+Which MLP the fields run is :func:`mlp_kind`, from :func:`mlp_backend`:
+"per_sample" (one thread per sample, prenom_warp/ops/sample_mlp.py), "fused"
+(these kernels: a block of samples on Warp tiles), "torch" (the twin:
+torch's GEMMs and ReLUs) or "auto" (the default: "per_sample" on CUDA where
+the network fits a thread's registers, torch's layers elsewhere; on the CPU
+Warp runs a launch on one core, where torch's GEMMs use them all). The
+environment variable ``PRENOM_MLP`` sets the initial choice.
+
+The tile kernels here stay for measuring: on an H200 (session 15,
+results/gpu/5f565e9) they took 227 us (backward) + 41 us (forward) + 34 us
+(summing the blocks' weight-gradient shares) of a 4096 x 32 training step
+with the default 64x1 network, against about 250 us for torch's GEMMs,
+ReLUs and copies: a graph-captured step took 0.768 ms with them and 0.690
+ms without (blocks walking 4 or 16 chunks of samples, ``PRENOM_MLP_CHUNKS``:
+0.751 / 0.739 ms against 0.691). Batched over K = 8 objects their forward +
+backward is 3.5-5.9x faster than the batched torch layers
+(benchmarks/bench_mlp.py), but the batched trainer's per-object GEMMs were
+faster still. Warp's tile GEMM here is its scalar, register-blocked one
+(cuBLASDx's compiled in 83 s a shape).
 """
 
 from __future__ import annotations
@@ -39,12 +42,13 @@ __all__ = [
     "MAX_WIDTH",
     "mlp_backend",
     "set_mlp_backend",
+    "mlp_kind",
     "uses_fused_mlp",
     "mlp_forward",
     "mlp_forward_batched",
 ]
 
-MLP_BACKENDS = ("auto", "fused", "torch")
+MLP_BACKENDS = ("auto", "per_sample", "fused", "torch")
 MLP_BACKEND_ENV = "PRENOM_MLP"
 # Widest layer the kernels take: the architecture search's largest (128
 # neurons); wider tiles would not fit a block's shared memory.
@@ -63,28 +67,39 @@ _backend = _parse_backend(os.environ.get(MLP_BACKEND_ENV, "auto"))
 
 
 def mlp_backend() -> str:
-    """The MLP the fields run: "auto", "fused" or "torch" (see the module docstring)."""
+    """The MLP asked for: "auto", "per_sample", "fused" or "torch" (see the module docstring)."""
     return _backend
 
 
 def set_mlp_backend(name: str) -> str:
-    """Choose the fields' MLP ("auto", "fused" or "torch"); returns the previous
-    choice. CUDA graphs captured before keep the MLP they captured."""
+    """Choose the fields' MLP ("auto", "per_sample", "fused" or "torch"); returns
+    the previous choice. CUDA graphs captured before keep the MLP they captured."""
     global _backend
     previous, _backend = _backend, _parse_backend(name)
     return previous
 
 
+def mlp_kind(device: torch.device, n_in: int, width: int, n_hidden: int, n_out: int = 4) -> str:
+    """Which MLP a field of this shape on ``device`` runs now: "per_sample",
+    "fused" or "torch". A kernel asked for runs only for shapes it takes
+    (per_sample: see sample_mlp.sample_mlp_fits; fused: tiles that fit a
+    block, not 64 neurons with 3 hidden layers nor 128 with 2 or 3); other
+    shapes, and "auto" off CUDA, run torch's layers."""
+    from .sample_mlp import sample_mlp_fits
+
+    if _backend == "torch" or width > MAX_WIDTH or not 1 <= n_hidden <= 3:
+        return "torch"
+    if _backend == "fused":
+        return "fused" if samples_per_block(n_in, width, n_hidden, n_out) > 0 else "torch"
+    if _backend == "auto" and device.type != "cuda":
+        return "torch"
+    return "per_sample" if sample_mlp_fits(n_in, width, n_hidden, n_out) else "torch"
+
+
 def uses_fused_mlp(device: torch.device, n_in: int, width: int, n_hidden: int, n_out: int = 4) -> bool:
-    """Whether a field of this shape on ``device`` runs the fused kernels now:
-    only when asked for ("fused"; "auto" runs torch's layers everywhere, see
-    the module docstring), and never for shapes whose tiles do not fit a
-    block (64 neurons with 3 hidden layers, 128 with 2 or 3). ``device`` is
-    for a future "auto" that picks by device."""
-    # Checked first: every field forward asks, and "auto" and "torch" say no.
-    if _backend != "fused" or width > MAX_WIDTH or not 1 <= n_hidden <= 3:
-        return False
-    return samples_per_block(n_in, width, n_hidden, n_out) > 0
+    """Whether a field of this shape on ``device`` runs the tile kernels of
+    this module now (``mlp_kind(...) == "fused"``)."""
+    return mlp_kind(device, n_in, width, n_hidden, n_out) == "fused"
 
 
 def shared_memory_bytes(n_in: int, width: int, n_hidden: int, n_out: int, block: int) -> int:

@@ -1,5 +1,6 @@
-"""Pure-torch twin of :mod:`prenom_warp.ops.mlp`: torch's GEMMs and ReLUs
-(what ObjectField's ``torch.nn.Linear`` layers compute), same signatures."""
+"""Pure-torch twin of :mod:`prenom_warp.ops.mlp` and :mod:`prenom_warp.ops.sample_mlp`:
+torch's GEMMs and ReLUs (what ObjectField's ``torch.nn.Linear`` layers
+compute), same signatures."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import torch
 
 from ..ops.mlp import _check
 
-__all__ = ["mlp_forward", "mlp_forward_batched"]
+__all__ = ["mlp_forward", "mlp_forward_batched", "sample_mlp_forward", "sample_mlp_forward_batched"]
 
 
 def mlp_forward(features: torch.Tensor, weights: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -28,3 +29,8 @@ def mlp_forward_batched(features: torch.Tensor, weights: Sequence[torch.Tensor])
     for weight in weights[:-1]:
         h = torch.relu(torch.bmm(h, weight.transpose(1, 2)))
     return torch.bmm(h, weights[-1].transpose(1, 2))
+
+
+# The per-sample kernels compute the same function: the same twins.
+sample_mlp_forward = mlp_forward
+sample_mlp_forward_batched = mlp_forward_batched

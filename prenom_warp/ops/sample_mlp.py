@@ -1,0 +1,134 @@
+"""The field's MLP with one thread per sample (kernels/sample_mlp.py), with autograd.
+
+``sample_mlp_forward(features, weights)`` computes what ObjectField's torch
+layers compute, ``relu(... relu(features @ W_0^T) ...) @ W_out^T`` (no
+biases, 1 to 3 hidden layers of one width), and ``sample_mlp_forward_batched``
+the same for K objects with stacked weights, one launch for all. The twins
+are :mod:`prenom_warp.reference.mlp`'s.
+
+Forward: one launch; no hidden activation is written. Backward: one launch
+computes the features' cotangent and stores every hidden layer's
+activations and cotangents feature-major, then each weight gradient is one
+``torch.mm`` per object over all samples (a long reduction, which cuBLAS
+splits well; a thread cannot). Which MLP the fields run is
+:func:`prenom_warp.ops.mlp.mlp_kind`.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+from ..errors import InputValueError
+from ._common import launch, warp, warp_ctype
+from .mlp import _check
+
+__all__ = ["sample_mlp_fits", "sample_mlp_forward", "sample_mlp_forward_batched"]
+
+
+def sample_mlp_fits(n_in: int, width: int, n_hidden: int, n_out: int = 4) -> bool:
+    """Whether a network of this shape runs in one thread's registers (see
+    kernels.sample_mlp.MAX_REGISTER_FLOATS); if not, run the torch layers."""
+    from ..kernels.sample_mlp import MAX_HIDDEN_LAYERS, MAX_REGISTER_FLOATS, register_floats
+
+    return 1 <= n_hidden <= MAX_HIDDEN_LAYERS and register_floats(n_in, width, n_hidden, n_out) <= MAX_REGISTER_FLOATS
+
+
+def _kernels(n_in: int, width: int, n_hidden: int, n_out: int):
+    warp().init()
+    from ..kernels.sample_mlp import sample_mlp_kernels
+
+    return sample_mlp_kernels(n_in, width, n_hidden, n_out)
+
+
+def _padded(weights: Sequence[torch.Tensor]) -> list:
+    """Descriptors of [W_0, W_1, W_2, W_out], absent hidden layers' slots filled
+    with W_0's (compiled out: never read)."""
+    hidden = list(weights[:-1])
+    return [warp_ctype(w) for w in hidden + [hidden[0]] * (3 - len(hidden)) + [weights[-1]]]
+
+
+class _SampleMLP(torch.autograd.Function):
+    """featuresT (K, n_in, n) any strides, weights (K, out, in) contiguous -> out (K, n, n_out)."""
+
+    @staticmethod
+    def forward(ctx, featuresT, *weights):
+        K, n_in, n = featuresT.shape
+        width, n_out, n_hidden = weights[0].shape[1], weights[-1].shape[1], len(weights) - 1
+        forward_kernel, _ = _kernels(n_in, width, n_hidden, n_out)
+        out = torch.empty(K, n, n_out, dtype=torch.float32, device=featuresT.device)
+        ctx.save_for_backward(featuresT, *weights)
+        launch(forward_kernel, (K, n), [warp_ctype(featuresT), *_padded(weights), warp_ctype(out)], featuresT.device)
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        featuresT, *weights = ctx.saved_tensors
+        K, n_in, n = featuresT.shape
+        width, n_out, n_hidden = weights[0].shape[1], weights[-1].shape[1], len(weights) - 1
+        _, backward_kernel = _kernels(n_in, width, n_hidden, n_out)
+        device = featuresT.device
+        grad_out = grad_out.contiguous()
+        # Point-major (K, n, n_in): what the hash encoding's backward reads.
+        grad_x = torch.empty(K, n, n_in, dtype=torch.float32, device=device)
+        acts = torch.empty(K, n_hidden, width, n, dtype=torch.float32, device=device)
+        deltas = torch.empty_like(acts)
+        inputs = [warp_ctype(featuresT), *_padded(weights), warp_ctype(grad_out), warp_ctype(grad_x),
+                  warp_ctype(acts), warp_ctype(deltas)]  # fmt: skip
+        launch(backward_kernel, (K, n), inputs, device)
+        # Weight gradients (out, in) = cotangents of the layer's outputs (out, n)
+        # times its inputs (n, in), per object: one GEMM each over all samples
+        # (torch.bmm over K > 1 objects ran these long reductions 15x slower:
+        # docs/performance_notes.md, session 8).
+        grad_weights = [torch.empty_like(w) for w in weights]
+        for k in range(K):
+            torch.mm(deltas[k, 0], featuresT[k].t(), out=grad_weights[0][k])
+            for layer in range(1, n_hidden):
+                torch.mm(deltas[k, layer], acts[k, layer - 1].t(), out=grad_weights[layer][k])
+            torch.mm(grad_out[k].t(), acts[k, n_hidden - 1].t(), out=grad_weights[-1][k])
+        return (grad_x.transpose(1, 2), *grad_weights)
+
+
+def _apply(features: torch.Tensor, weights: Sequence[torch.Tensor]) -> torch.Tensor:
+    width, n_hidden, n_out = weights[0].shape[-2], len(weights) - 1, weights[-1].shape[-2]
+    if not sample_mlp_fits(features.shape[-1], width, n_hidden, n_out):
+        raise InputValueError(
+            f"weights: {n_hidden} hidden layers of {width} neurons on {features.shape[-1]} inputs do not fit one "
+            "thread's registers (see sample_mlp_fits; run the torch layers, prenom_warp.reference.mlp, instead)"
+        )
+    return _SampleMLP.apply(features.transpose(1, 2), *weights)
+
+
+def sample_mlp_forward_batched(features: torch.Tensor, weights: Sequence[torch.Tensor]) -> torch.Tensor:
+    """K objects' MLPs, each with its own weights, in one launch per pass.
+
+    Args:
+        features: (K, n_points, n_in) float32, any strides (the hash
+            encoding's feature-major output, a transposed view, is read in place).
+        weights: per layer a (K, n_out_l, n_in_l) float32 contiguous tensor, as
+            torch's ``Linear.weight`` stacked over objects: 1 to 3 hidden
+            layers of one width, then the output layer.
+
+    Returns:
+        (K, n_points, n_out) float32 contiguous outputs before activation,
+        differentiable in ``features`` and ``weights``.
+    """
+    _check(features, weights, batched=True)
+    return _apply(features, weights)
+
+
+def sample_mlp_forward(features: torch.Tensor, weights: Sequence[torch.Tensor]) -> torch.Tensor:
+    """One object's MLP: ``relu(...relu(features @ W_0^T)...) @ W_out^T``.
+
+    Args:
+        features: (n_points, n_in) float32, any strides.
+        weights: per layer an (n_out_l, n_in_l) float32 contiguous tensor
+            (``Linear.weight``): 1 to 3 hidden layers of one width, then the output.
+
+    Returns:
+        (n_points, n_out) float32 outputs before activation.
+    """
+    _check(features, weights, batched=False)
+    return _apply(features[None], [w[None] for w in weights])[0]

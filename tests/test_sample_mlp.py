@@ -1,0 +1,219 @@
+"""The per-sample MLP (kernels/sample_mlp.py, prenom_warp.ops.sample_mlp) against its torch twin.
+
+Forward outputs and gradients (random cotangents) on the Warp CPU device and,
+where present, CUDA; batched objects against each object alone; the fields'
+choice of MLP (ops.mlp.mlp_kind); bad input; the kernels compile for sm_90.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+
+from prenom_warp.batched import StackedFields
+from prenom_warp.errors import InputTypeError, InputValueError
+from prenom_warp.field import NeRFArchitecture, ObjectField
+from prenom_warp.ops import mlp as mlp_ops
+from prenom_warp.ops import sample_mlp
+from prenom_warp.reference import mlp as twin
+
+# (n_in, width, hidden layers): the shipped priors' shapes (16x1, 32x1, 32x2,
+# 32x3), the default 64x1, and input widths other than 32 (fewer and more
+# inputs than neurons: the backward's accumulators take the input's size).
+SHAPES = [(32, 16, 1), (32, 32, 1), (32, 32, 2), (32, 32, 3), (32, 64, 1), (24, 16, 2), (40, 16, 2)]
+
+# float32 sums of up to 64 products in another order than torch's GEMMs:
+# rounding at ~1e-6 relative.
+TOL = dict(rtol=1e-5, atol=1e-5)
+
+
+def _weights(n_in, width, n_hidden, generator, lead=(), n_out=4):
+    widths = [n_in] + [width] * n_hidden + [n_out]
+    # Scaled like Xavier so activations stay O(1) through the layers.
+    return [
+        (torch.randn(*lead, o, i, generator=generator) * (2.0 / (i + o)) ** 0.5).requires_grad_()
+        for i, o in zip(widths[:-1], widths[1:])
+    ]
+
+
+def _grads(out, inputs, cotangent):
+    return torch.autograd.grad(out, inputs, cotangent)
+
+
+@pytest.fixture
+def per_sample_backend():
+    previous = mlp_ops.set_mlp_backend("per_sample")
+    yield
+    mlp_ops.set_mlp_backend(previous)
+
+
+@pytest.mark.parametrize("n_in,width,n_hidden", SHAPES)
+def test_forward_and_gradients_match_the_twin(device, n_in, width, n_hidden):
+    g = torch.Generator().manual_seed(n_in + width + n_hidden)
+    x = torch.rand(300, n_in, generator=g).to(device).requires_grad_()
+    weights = [w.detach().to(device).requires_grad_() for w in _weights(n_in, width, n_hidden, g)]
+    got, want = sample_mlp.sample_mlp_forward(x, weights), twin.mlp_forward(x, weights)
+    torch.testing.assert_close(got, want, **TOL)
+    cotangent = torch.randn(300, 4, generator=g).to(device)
+    got_grads, want_grads = _grads(got, [x, *weights], cotangent), _grads(want, [x, *weights], cotangent)
+    for a, b in zip(got_grads, want_grads):
+        assert float(b.abs().max()) > 0.0  # the comparison below is not of zeros
+        torch.testing.assert_close(a, b, **TOL)
+
+
+def test_gradients_match_float64_arithmetic():
+    g = torch.Generator().manual_seed(11)
+    x = torch.rand(200, 32, generator=g).requires_grad_()
+    weights = _weights(32, 32, 3, g)
+    cotangent = torch.randn(200, 4, generator=g)
+    got = _grads(sample_mlp.sample_mlp_forward(x, weights), [x, *weights], cotangent)
+    exact_inputs = [t.detach().double().requires_grad_() for t in (x, *weights)]
+    h = exact_inputs[0]
+    for weight in exact_inputs[1:-1]:
+        h = torch.relu(h @ weight.t())
+    exact = _grads(h @ exact_inputs[-1].t(), exact_inputs, cotangent.double())
+    for a, b in zip(got, exact):
+        torch.testing.assert_close(a.double(), b, rtol=1e-5, atol=1e-5)
+
+
+def test_batched_objects_match_each_object_alone(device):
+    g = torch.Generator().manual_seed(2)
+    K, n = 3, 257
+    x = torch.rand(K, n, 32, generator=g).to(device).requires_grad_()
+    weights = [w.detach().to(device).requires_grad_() for w in _weights(32, 32, 2, g, lead=(K,))]
+    got = sample_mlp.sample_mlp_forward_batched(x, weights)
+    cotangent = torch.randn(K, n, 4, generator=g).to(device)
+    grads = _grads(got, [x, *weights], cotangent)
+    for k in range(K):
+        alone_weights = [w[k].detach().clone().requires_grad_() for w in weights]
+        alone_x = x[k].detach().clone().requires_grad_()
+        alone = sample_mlp.sample_mlp_forward(alone_x, alone_weights)
+        # Same kernel and per-object GEMMs: identical arithmetic.
+        torch.testing.assert_close(got[k], alone, rtol=0, atol=0)
+        for batched_grad, grad in zip(grads, _grads(alone, [alone_x, *alone_weights], cotangent[k])):
+            torch.testing.assert_close(batched_grad[k], grad, rtol=0, atol=0)
+    torch.testing.assert_close(got, twin.mlp_forward_batched(x, weights), **TOL)
+
+
+def test_feature_major_input_is_read_in_place_with_the_same_result():
+    g = torch.Generator().manual_seed(1)
+    buffer = torch.rand(32, 200, generator=g)  # the hash encoding's feature-major layout
+    weights = _weights(32, 16, 1, g)
+    transposed_view = buffer.t()
+    assert not transposed_view.is_contiguous()
+    torch.testing.assert_close(sample_mlp.sample_mlp_forward(transposed_view, weights),
+                               sample_mlp.sample_mlp_forward(transposed_view.contiguous(), weights), rtol=0, atol=0)  # fmt: skip
+
+
+def test_empty_batch():
+    weights = _weights(32, 16, 1, torch.Generator().manual_seed(3))
+    x = torch.zeros(0, 32, requires_grad=True)
+    out = sample_mlp.sample_mlp_forward(x, weights)
+    assert out.shape == (0, 4)
+    grads = torch.autograd.grad(out.sum(), [x, *weights])
+    assert grads[0].shape == (0, 32) and all(float(g.abs().sum()) == 0.0 for g in grads[1:])
+
+
+def test_bad_input_names_the_argument():
+    g = torch.Generator().manual_seed(4)
+    weights = _weights(32, 16, 1, g)
+    x = torch.rand(10, 32, generator=g)
+    with pytest.raises(InputTypeError, match="features"):
+        sample_mlp.sample_mlp_forward(x.double(), weights)
+    with pytest.raises(InputValueError, match=r"weights\[0\]"):
+        sample_mlp.sample_mlp_forward(torch.rand(10, 24), weights)
+    with pytest.raises(InputTypeError, match=r"weights\[0\]"):
+        sample_mlp.sample_mlp_forward(x, [torch.rand(32, 16).t(), weights[1]])  # not contiguous
+    with pytest.raises(InputValueError, match="weights"):
+        sample_mlp.sample_mlp_forward(x, _weights(32, 16, 4, g))  # 4 hidden layers
+    with pytest.raises(InputValueError, match="registers"):
+        sample_mlp.sample_mlp_forward(x, _weights(32, 128, 1, g))
+    with pytest.raises(InputValueError, match="K"):
+        sample_mlp.sample_mlp_forward_batched(x[None].expand(2, -1, -1), _weights(32, 16, 1, g, lead=(3,)))
+
+
+def test_mlp_kind_per_backend_device_and_shape():
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    previous = mlp_ops.set_mlp_backend("auto")
+    try:
+        # "auto": one thread per sample on CUDA, torch's layers on the CPU and
+        # for shapes that do not fit a thread's registers.
+        assert mlp_ops.mlp_kind(cuda, 32, 64, 1) == "per_sample"
+        assert mlp_ops.mlp_kind(cuda, 32, 32, 3) == "per_sample"
+        assert mlp_ops.mlp_kind(cpu, 32, 64, 1) == "torch"
+        assert mlp_ops.mlp_kind(cuda, 32, 128, 1) == "torch"
+        assert mlp_ops.mlp_kind(cuda, 32, 64, 3) == "torch"
+        mlp_ops.set_mlp_backend("per_sample")
+        assert mlp_ops.mlp_kind(cpu, 32, 16, 1) == "per_sample"
+        assert mlp_ops.mlp_kind(cpu, 32, 128, 1) == "torch"
+        mlp_ops.set_mlp_backend("fused")
+        assert mlp_ops.mlp_kind(cuda, 32, 128, 1) == "fused"
+        assert mlp_ops.mlp_kind(cpu, 32, 64, 3) == "torch"
+        mlp_ops.set_mlp_backend("torch")
+        assert mlp_ops.mlp_kind(cuda, 32, 16, 1) == "torch"
+    finally:
+        mlp_ops.set_mlp_backend(previous)
+
+
+def test_the_field_with_the_per_sample_mlp_matches_the_torch_layers(per_sample_backend):
+    arch = NeRFArchitecture(n_levels=8, log2_hashmap_size=12, base_resolution=8, per_level_scale=1.5,
+                            n_neurons=32, n_hidden_layers=2)  # fmt: skip
+    field = ObjectField(arch, seed=5)
+    points = torch.rand(500, 3, generator=torch.Generator().manual_seed(5))
+    results = {}
+    for backend in ("per_sample", "torch"):
+        mlp_ops.set_mlp_backend(backend)
+        assert mlp_ops.mlp_kind(field.device, 16, 32, 2) == backend
+        field.zero_grad()
+        rgb, sigma = field(points)
+        (rgb.square().sum() + sigma.sum()).backward()
+        results[backend] = (rgb.detach(), sigma.detach(), [p.grad.clone() for p in field.parameters()])
+    for a, b in zip(results["per_sample"][:2], results["torch"][:2]):
+        torch.testing.assert_close(a, b, **TOL)
+    for a, b in zip(results["per_sample"][2], results["torch"][2]):
+        # The hash tables' gradient sums the features' cotangents over points.
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_batched_field_with_the_per_sample_mlp_matches_its_fields(per_sample_backend):
+    arch = NeRFArchitecture(n_levels=8, log2_hashmap_size=12, base_resolution=8, per_level_scale=1.5, n_neurons=16)
+    fields = [ObjectField(arch, seed=s) for s in (1, 2)]
+    batch = StackedFields(fields)
+    points = torch.rand(2, 300, 3, generator=torch.Generator().manual_seed(6))
+    raw = batch.raw_outputs(points)
+    for k, field in enumerate(fields):
+        torch.testing.assert_close(raw[k], field.raw_outputs(points[k]), rtol=0, atol=0)
+
+
+_SM90 = textwrap.dedent(
+    """
+    import json, sys, tempfile
+    import warp as wp
+    wp.config.quiet = True
+    wp.config.enable_backward = False
+    wp.init()
+    from prenom_warp.kernels.sample_mlp import sample_mlp_kernels
+    results = []
+    for n_in, width, n_hidden in json.loads(sys.argv[1]):
+        forward, _ = sample_mlp_kernels(n_in, width, n_hidden, 4)
+        with tempfile.TemporaryDirectory() as folder:
+            paths = wp.compile_aot_module(forward.module, arch=90, module_dir=folder)
+            results.append(bool(paths) and all(p.stat().st_size > 0 for p in paths))
+    print("RESULTS " + json.dumps(results))
+    """
+)
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="Warp's Linux wheels carry NVRTC; others may not")
+def test_kernels_compile_for_sm90():
+    # The default network and the deepest shipped prior's (the largest unrolled code).
+    cases = [(32, 64, 1), (32, 32, 3)]
+    run = subprocess.run([sys.executable, "-c", _SM90, json.dumps(cases)], capture_output=True, text=True, timeout=600)
+    lines = [line for line in run.stdout.splitlines() if line.startswith("RESULTS ")]
+    assert run.returncode == 0 and lines, run.stderr[-3000:]
+    assert json.loads(lines[-1][len("RESULTS ") :]) == [True, True]
