@@ -33,6 +33,13 @@ step() {  # step NAME SECONDS CMD...: run with a limit, keep its log, show its t
 # against torch's layers (PRENOM_MLP=torch, sessions 1-16) in the same call, op level and in the step.
 TAIL=14 step mlp_per_sample 120 python3 benchmarks/bench_mlp.py --device cuda --kernels per_sample --objects 1 8 \
   --out "$out/mlp_per_sample_cuda.json"
+# Samples per thread (forward, backward; PRENOM_MLP_SAMPLES), op level and in the graph step.
+for v in ${MLP_SAMPLES:-}; do
+  TAIL=12 step "mlp_samples_${v/,/}" 90 env PRENOM_MLP_SAMPLES="$v" python3 benchmarks/bench_mlp.py --device cuda \
+    --kernels per_sample --objects 1 8 --out "$out/mlp_samples_${v/,/}_cuda.json"
+  step "train_step_samples_${v/,/}" 60 env PRENOM_MLP_SAMPLES="$v" python3 benchmarks/bench_train_step.py --device cuda \
+    --variants tiled32 --impls warp_graph --out "$out/train_step_samples_${v/,/}_cuda.json"
+done
 step train_step_torch_mlp 120 env PRENOM_MLP=torch python3 benchmarks/bench_train_step.py --device cuda \
   --variants tiled32 --out "$out/train_step_torch_mlp_cuda.json"
 TAIL=16 step batched_torch_mlp 150 env PRENOM_MLP=torch python3 benchmarks/bench_batched.py --device cuda \

@@ -7,9 +7,9 @@ default one 64 wide with one. As torch layers each layer is a GEMM over all
 samples whose output makes a round trip through global memory, with a ReLU
 kernel after it and a threshold kernel in the backward: for the default
 network and 131072 samples, 33 MB written and read back several times a
-step. Here a thread takes one sample and runs the whole network in
-registers: every thread of a warp reads the same weight at the same time,
-one broadcast load from L1 for 32 multiply-adds.
+step. Here a thread takes one or two samples and runs the whole network in
+registers: every thread of a warp reads the same four weights at the same
+time, one 16-byte broadcast load for 32 x 4 (or 64 x 4) multiply-adds.
 
 - Forward: ``out[k, i] = W_out relu(... relu(W_0 x_i))``; only the outputs
   are written.
@@ -50,158 +50,195 @@ import functools
 
 import warp as wp
 
-__all__ = ["MAX_HIDDEN_LAYERS", "MAX_REGISTER_FLOATS", "register_floats", "sample_mlp_kernels"]
+__all__ = ["MAX_HIDDEN_LAYERS", "MAX_REGISTER_FLOATS", "register_floats", "samples_per_thread", "sample_mlp_kernels"]
 
 MAX_HIDDEN_LAYERS = 3
 
-# Floats a thread keeps in registers at once (see register_floats): above
-# this the arrays spill to local memory and torch's layers are the better
-# choice. 256 takes every shipped prior's shape and the default 64 x 1 one.
-MAX_REGISTER_FLOATS = 256
+# Floats a thread keeps in registers at once (register_floats times the
+# samples per thread): above this the arrays spill to local memory and
+# torch's layers are the better choice. 192 takes the default 64 x 1 shape
+# and the shipped priors' but the mouse's 32 x 3 (196: its backward spilled
+# 264 bytes a thread for sm_90 with 255 registers).
+MAX_REGISTER_FLOATS = 192
+# A thread takes two samples where both fit in this many floats: each weight
+# load then serves two samples' multiply-adds (session 17's first version,
+# one sample a thread with scalar loads, was bound by the weight loads).
+TWO_SAMPLE_FLOATS = 160
 
 
 def register_floats(n_in: int, width: int, n_hidden: int, n_out: int = 4) -> int:
-    """Floats one backward thread holds at once, at most: the input, the
-    activations of every hidden layer but the last (streamed), a cotangent
-    and an accumulator, the output cotangent."""
-    return n_in + (n_hidden - 1) * width + 2 * max(n_in, width) + n_out
+    """Floats one backward thread holds per sample, at most: the input, the
+    activations of every hidden layer but the last (streamed), the last
+    layer's input cotangent, a lower layer's cotangent and accumulator, and
+    the output cotangent."""
+    last_input = n_in if n_hidden == 1 else width
+    lower = width + max(n_in, width) if n_hidden > 1 else 0
+    return n_in + (n_hidden - 1) * width + last_input + lower + n_out
 
 
-def _dot(name: str, weights: str, row: str, n: int, vector: str) -> str:
-    """C++ for ``float name = sum_c weights[row * n + c] * vector[c]``, summed in order c = 0..n-1."""
-    return (
-        f"float {name} = 0.0f;\n"
-        "#pragma unroll\n"
-        f"for (int c = 0; c < {n}; ++c) {name} = fmaf({weights}[({row}) * {n} + c], {vector}[c], {name});\n"
+def samples_per_thread(n_in: int, width: int, n_hidden: int, n_out: int = 4) -> int:
+    """Samples one thread runs together: 2 where their registers fit
+    TWO_SAMPLE_FLOATS, else 1."""
+    return 2 if 2 * register_floats(n_in, width, n_hidden, n_out) <= TWO_SAMPLE_FLOATS else 1
+
+
+# Four consecutive weights of a row in one load: one 16-byte read-only load
+# on CUDA (LDG.128 through the non-coherent cache; every thread of a warp
+# reads the same address, so one transaction serves 32 threads), four loads
+# on the CPU. The op keeps every weight row 16-byte aligned.
+_PREAMBLE = """\
+auto load4 = [](const float* __restrict__ p, float* w) {
+#if defined(__CUDA_ARCH__)
+    const float4 v = __ldg(reinterpret_cast<const float4*>(p));
+    w[0] = v.x; w[1] = v.y; w[2] = v.z; w[3] = v.w;
+#else
+    w[0] = p[0]; w[1] = p[1]; w[2] = p[2]; w[3] = p[3];
+#endif
+};
+"""
+
+
+class _Code:
+    """C++ for one thread's ``S`` samples: sample t of thread i is ``i + t *
+    stride`` (each store of a warp coalesced), register arrays ``[S][...]``."""
+
+    def __init__(self, n_in: int, width: int, n_hidden: int, n_out: int, samples: int):
+        self.n_in, self.width, self.n_hidden, self.n_out = n_in, width, n_hidden, n_out
+        self.S = samples
+        self.lines: list[str] = []
+
+    def __call__(self, *lines: str) -> None:
+        self.lines.extend(lines)
+
+    def text(self) -> str:
+        return "\n".join(self.lines) + "\n"
+
+    def per_sample(self, body: str) -> None:
+        """``body`` for t = 0..S-1 (``it``: the sample's index, ``ok``: it < n)."""
+        self("#pragma unroll", f"for (int t = 0; t < {self.S}; ++t) {{",
+             "const int it = i + t * stride; const bool ok = it < n;", body, "}")
+
+    def load_row(self, name: str, weights: str, row: str, n: int) -> None:
+        """``float name[n]`` = weights[row * n .. row * n + n - 1], four at a
+        time where rows are 16-byte multiples (load4), else one by one."""
+        self(f"float {name}[{n}];")
+        if n % 4 == 0:
+            self("#pragma unroll", f"for (int q = 0; q < {n // 4}; ++q) load4({weights} + ({row}) * {n} + 4 * q, {name} + 4 * q);")
+        else:
+            self("#pragma unroll", f"for (int c = 0; c < {n}; ++c) {name}[c] = {weights}[({row}) * {n} + c];")
+
+    def dot(self, out: str, row: str, n: int, vector: str) -> None:
+        """``float out[S]``: out[t] = sum_c row[c] * vector[t][c], c in order."""
+        self(f"float {out}[{self.S}];")
+        self.per_sample(f"{out}[t] = 0.0f;\n#pragma unroll\nfor (int c = 0; c < {n}; ++c) {out}[t] = fmaf({row}[c], {vector}[t][c], {out}[t]);")
+
+    def axpy(self, acc: str, row: str, n: int, scale: str) -> None:
+        """acc[t][c] += row[c] * scale for every c and sample t (``scale`` an expression of t)."""
+        self.per_sample(f"#pragma unroll\nfor (int c = 0; c < {n}; ++c) {acc}[t][c] = fmaf({row}[c], {scale}, {acc}[t][c]);")
+
+    def zeros(self, name: str, n: int) -> None:
+        self(f"float {name}[{self.S}][{n}];", "#pragma unroll",
+             f"for (int t = 0; t < {self.S}; ++t) for (int c = 0; c < {n}; ++c) {name}[t][c] = 0.0f;")  # fmt: skip
+
+    def layer_inputs(self, layer: int) -> tuple[str, int, str]:
+        """(input array, its length, weight pointer) of hidden layer ``layer``."""
+        return ("x", self.n_in, "W0") if layer == 0 else (f"a{layer - 1}", self.width, f"W{layer}")
+
+    def prologue(self, store_acts: bool) -> None:
+        """Object k's weight pointers, the samples' inputs ``x`` and the
+        activations ``a0 .. a{H-2}`` of every hidden layer but the last (the
+        caller streams that one), stored to ``acts`` if asked."""
+        self(_PREAMBLE, "const int n = xT.shape[2];", f"const int stride = (n + {self.S - 1}) / {self.S};")
+        for name in ["w0", "wout"] + [f"w{layer}" for layer in range(1, self.n_hidden)]:
+            self(f"const float* __restrict__ {name.upper()} = &wp::index({name}, k, 0, 0);")
+        self(f"float x[{self.S}][{self.n_in}];")
+        self.per_sample(f"#pragma unroll\nfor (int c = 0; c < {self.n_in}; ++c) x[t][c] = ok ? wp::index(xT, k, c, it) : 0.0f;")
+        W = self.width
+        for layer in range(self.n_hidden - 1):
+            source, n_source, weights = self.layer_inputs(layer)
+            self(f"float a{layer}[{self.S}][{W}];", "#pragma unroll", f"for (int j = 0; j < {W}; ++j) {{")
+            self.load_row("w", weights, "j", n_source)
+            self.dot("s", "w", n_source, source)
+            store = f" if (ok) wp::index(acts, k, {layer}, j, it) = a{layer}[t][j];" if store_acts else ""
+            self.per_sample(f"a{layer}[t][j] = s[t] > 0.0f ? s[t] : 0.0f;{store}")
+            self("}")
+
+
+# The last hidden layer is walked one unit at a time, this many units
+# unrolled (independent dot products to interleave); full unrolling of the
+# default network's 64 x 32 loops tripled NVRTC's compile time.
+_STREAM_UNROLL = 2
+
+
+def _forward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples: int) -> str:
+    code = _Code(n_in, width, n_hidden, n_out, samples)
+    code.prologue(store_acts=False)
+    source, n_source, weights = code.layer_inputs(n_hidden - 1)
+    code.zeros("o", n_out)
+    # The last hidden layer one unit j at a time, each added into the outputs.
+    code(f"#pragma unroll {_STREAM_UNROLL}", f"for (int j = 0; j < {width}; ++j) {{")
+    code.load_row("w", weights, "j", n_source)
+    code.dot("s", "w", n_source, source)
+    code("#pragma unroll", f"for (int c = 0; c < {n_out}; ++c) {{", f"const float v = WOUT[c * {width} + j];")
+    code.per_sample("o[t][c] = fmaf(v, s[t] > 0.0f ? s[t] : 0.0f, o[t][c]);")
+    code("}", "}")
+    code.per_sample(f"if (ok) {{\n#pragma unroll\nfor (int c = 0; c < {n_out}; ++c) wp::index(out, k, it, c) = o[t][c];\n}}")
+    return code.text()
+
+
+def _backward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples: int) -> str:
+    code = _Code(n_in, width, n_hidden, n_out, samples)
+    code.prologue(store_acts=True)
+    S, last = code.S, n_hidden - 1
+    source, n_source, weights = code.layer_inputs(last)
+    code(f"float g[{S}][{n_out}];")
+    code.per_sample(f"#pragma unroll\nfor (int c = 0; c < {n_out}; ++c) g[t][c] = ok ? wp::index(grad_out, k, it, c) : 0.0f;")
+    # acc{l}[t]: W_l^T d_l, the cotangent of hidden layer l's input (acc0: of x).
+    code.zeros(f"acc{last}", n_source)
+    # The last hidden layer one unit j at a time: its activation, its cotangent
+    # d_j = [a_j > 0] (W_out^T g)_j, and d_j's share of acc{last}.
+    code(f"#pragma unroll {_STREAM_UNROLL}", f"for (int j = 0; j < {width}; ++j) {{")
+    code.load_row("w", weights, "j", n_source)  # read once, used twice
+    code.dot("s", "w", n_source, source)
+    code(f"float d[{S}];")
+    code.per_sample(
+        "float u = 0.0f;\n"
+        f"#pragma unroll\nfor (int c = 0; c < {n_out}; ++c) u = fmaf(WOUT[c * {width} + j], g[t][c], u);\n"
+        "d[t] = s[t] > 0.0f ? u : 0.0f;\n"
+        f"if (ok) {{ wp::index(acts, k, {last}, j, it) = s[t] > 0.0f ? s[t] : 0.0f; wp::index(deltas, k, {last}, j, it) = d[t]; }}"
     )
-
-
-def _dot_column(name: str, weights: str, column: str, n_rows: int, n_columns: int, vector: str) -> str:
-    """C++ for ``float name = sum_r weights[r * n_columns + column] * vector[r]`` (a column of the matrix)."""
-    return (
-        f"float {name} = 0.0f;\n"
-        "#pragma unroll\n"
-        f"for (int r = 0; r < {n_rows}; ++r) {name} = fmaf({weights}[r * {n_columns} + ({column})], {vector}[r], {name});\n"
-    )
-
-
-# Outer loops whose body reads register arrays only at the inner loops'
-# constant indices are unrolled this far (independent dot products to
-# interleave), not fully: full unrolling of the default network's 64 x 32
-# loops tripled NVRTC's compile time for no fewer instructions.
-_STREAM_UNROLL = 4
-
-
-def _layer_inputs(layer: int, n_in: int, width: int) -> tuple[str, int, str]:
-    """(input vector, its length, weight pointer) of hidden layer ``layer``."""
-    return ("x", n_in, "W0") if layer == 0 else (f"a{layer - 1}", width, f"W{layer}")
-
-
-def _prologue(n_in: int, width: int, n_hidden: int, store_acts: bool) -> str:
-    """Object k's weight pointers, sample i's input ``x`` and the activations
-    ``a0 .. a{H-2}`` of every hidden layer but the last (register arrays; the
-    last layer is streamed by the caller), stored to ``acts`` if asked."""
-    code = ["const float* W0 = &wp::index(w0, k, 0, 0);\n", "const float* WO = &wp::index(wout, k, 0, 0);\n"]
-    code += [f"const float* W{layer} = &wp::index(w{layer}, k, 0, 0);\n" for layer in range(1, n_hidden)]
-    code.append(
-        f"float x[{n_in}];\n"
-        "#pragma unroll\n"
-        f"for (int c = 0; c < {n_in}; ++c) x[c] = wp::index(xT, k, c, i);\n"
-    )
-    for layer in range(n_hidden - 1):
-        source, n_source, weights = _layer_inputs(layer, n_in, width)
-        store = f"wp::index(acts, k, {layer}, j, i) = a{layer}[j];\n" if store_acts else ""
-        code.append(
-            f"float a{layer}[{width}];\n"
-            "#pragma unroll\n"
-            f"for (int j = 0; j < {width}; ++j) {{\n"
-            + _dot("s", weights, "j", n_source, source)
-            + f"a{layer}[j] = s > 0.0f ? s : 0.0f;\n"
-            + store
-            + "}\n"
-        )
-    return "".join(code)
-
-
-def _forward_snippet(n_in: int, width: int, n_hidden: int, n_out: int) -> str:
-    source, n_source, weights = _layer_inputs(n_hidden - 1, n_in, width)
-    return (
-        _prologue(n_in, width, n_hidden, store_acts=False)
-        + f"float o[{n_out}];\n"
-        "#pragma unroll\n"
-        f"for (int c = 0; c < {n_out}; ++c) o[c] = 0.0f;\n"
-        # The last hidden layer one unit at a time, each added into the outputs.
-        f"#pragma unroll {_STREAM_UNROLL}\n"
-        f"for (int j = 0; j < {width}; ++j) {{\n"
-        + _dot("s", weights, "j", n_source, source)
-        + "const float a = s > 0.0f ? s : 0.0f;\n"
-        "#pragma unroll\n"
-        f"for (int c = 0; c < {n_out}; ++c) o[c] = fmaf(WO[c * {width} + j], a, o[c]);\n"
-        "}\n"
-        "#pragma unroll\n"
-        f"for (int c = 0; c < {n_out}; ++c) wp::index(out, k, i, c) = o[c];\n"
-    )
-
-
-def _backward_snippet(n_in: int, width: int, n_hidden: int, n_out: int) -> str:
-    last = n_hidden - 1
-    source, n_source, weights = _layer_inputs(last, n_in, width)
-    code = [
-        _prologue(n_in, width, n_hidden, store_acts=True),
-        f"float g[{n_out}];\n"
-        "#pragma unroll\n"
-        f"for (int c = 0; c < {n_out}; ++c) g[c] = wp::index(grad_out, k, i, c);\n",
-        # acc{l}: W_l^T d_l, the cotangent of hidden layer l's input (acc0: of x).
-        f"float acc{last}[{n_source}];\n"
-        "#pragma unroll\n"
-        f"for (int c = 0; c < {n_source}; ++c) acc{last}[c] = 0.0f;\n",
-        # The last hidden layer one unit j at a time: its activation, its
-        # cotangent d_j = [a_j > 0] (W_out^T g)_j, and d_j's share of its acc.
-        f"#pragma unroll {_STREAM_UNROLL}\n"
-        f"for (int j = 0; j < {width}; ++j) {{\n"
-        + _dot("s", weights, "j", n_source, source)
-        + f"wp::index(acts, k, {last}, j, i) = s > 0.0f ? s : 0.0f;\n"
-        + _dot_column("t", "WO", "j", n_out, width, "g")
-        + "const float d = s > 0.0f ? t : 0.0f;\n"
-        f"wp::index(deltas, k, {last}, j, i) = d;\n"
-        "#pragma unroll\n"
-        f"for (int c = 0; c < {n_source}; ++c) acc{last}[c] = fmaf({weights}[j * {n_source} + c], d, acc{last}[c]);\n"
-        "}\n",
-    ]
+    code.axpy(f"acc{last}", "w", n_source, "d[t]")
+    code("}")
     for layer in range(last - 1, -1, -1):
-        # Layer `layer`'s cotangent d from acc{layer + 1}, then acc{layer} = W_layer^T d.
-        _, n_below, below_weights = _layer_inputs(layer, n_in, width)
-        code.append(
-            f"float d{layer}[{width}];\n"
-            "#pragma unroll\n"
-            f"for (int j = 0; j < {width}; ++j) {{\n"
-            f"d{layer}[j] = a{layer}[j] > 0.0f ? acc{layer + 1}[j] : 0.0f;\n"
-            f"wp::index(deltas, k, {layer}, j, i) = d{layer}[j];\n"
-            "}\n"
-            f"float acc{layer}[{n_below}];\n"
-            "#pragma unroll\n"
-            f"for (int c = 0; c < {n_below}; ++c) {{\n"
-            + _dot_column("s", below_weights, "c", width, n_below, f"d{layer}")
-            + f"acc{layer}[c] = s;\n"
-            "}\n"
-        )
-    code.append(
-        "#pragma unroll\n"
-        f"for (int c = 0; c < {n_in}; ++c) wp::index(grad_x, k, i, c) = acc0[c];\n"
-    )
-    return "".join(code)
+        # Layer `layer`'s cotangent d{layer} from acc{layer + 1}, then acc{layer} = W_layer^T d{layer}.
+        _, n_below, below_weights = code.layer_inputs(layer)
+        code(f"float d{layer}[{S}][{width}];", "#pragma unroll", f"for (int j = 0; j < {width}; ++j) {{")
+        code.per_sample(f"d{layer}[t][j] = a{layer}[t][j] > 0.0f ? acc{layer + 1}[t][j] : 0.0f;"
+                        f" if (ok) wp::index(deltas, k, {layer}, j, it) = d{layer}[t][j];")  # fmt: skip
+        code("}")
+        code.zeros(f"acc{layer}", n_below)
+        code("#pragma unroll", f"for (int r = 0; r < {width}; ++r) {{")
+        code.load_row("w", below_weights, "r", n_below)
+        code.axpy(f"acc{layer}", "w", n_below, f"d{layer}[t][r]")
+        code("}")
+    code.per_sample(f"if (ok) {{\n#pragma unroll\nfor (int c = 0; c < {n_in}; ++c) wp::index(grad_x, k, it, c) = acc0[t][c];\n}}")
+    return code.text()
 
 
 @functools.lru_cache(maxsize=None)
-def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int):
-    """(forward, backward) kernels for one network shape, launched with ``dim=(K, n)``."""
+def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, samples: tuple[int, int]):
+    """(forward, backward) kernels for one network shape whose threads run
+    ``samples = (S_forward, S_backward)`` samples each (1 or 2), launched with
+    ``dim=(K, ceil(n / S))``."""
+    if not all(S in (1, 2) for S in samples) or len(samples) != 2:
+        raise ValueError(f"samples: expected (S_forward, S_backward), each 1 or 2, got {samples!r}")
     if not 1 <= n_hidden <= MAX_HIDDEN_LAYERS:
         raise ValueError(f"n_hidden: expected 1 to {MAX_HIDDEN_LAYERS} hidden layers, got {n_hidden}")
     N_IN, W, H, O = int(n_in), int(width), int(n_hidden), int(n_out)
     if min(N_IN, W, O) < 1:
         raise ValueError(f"layer sizes: expected positive sizes, got n_in={N_IN}, width={W}, n_out={O}")
     # One Warp module per shape holding both passes: one compilation, not two.
-    module = f"prenom_sample_mlp_{N_IN}_{W}_{H}_{O}"
+    module = f"prenom_sample_mlp_{N_IN}_{W}_{H}_{O}_s{samples[0]}{samples[1]}"
 
     def forward_sample(
         xT: wp.array3d(dtype=float),
@@ -232,8 +269,8 @@ def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int):
     # function's __module__: this shape's module, so that each shape's
     # snippets are compiled (and hashed for the kernel cache) with its kernels.
     forward_sample.__module__ = backward_sample.__module__ = module
-    forward_native = wp.func_native(_forward_snippet(N_IN, W, H, O))(forward_sample)
-    backward_native = wp.func_native(_backward_snippet(N_IN, W, H, O))(backward_sample)
+    forward_native = wp.func_native(_forward_snippet(N_IN, W, H, O, samples[0]))(forward_sample)
+    backward_native = wp.func_native(_backward_snippet(N_IN, W, H, O, samples[1]))(backward_sample)
 
     @wp.kernel(module=module, enable_backward=False)
     def sample_mlp_forward(

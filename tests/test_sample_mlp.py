@@ -22,10 +22,11 @@ from prenom_warp.ops import mlp as mlp_ops
 from prenom_warp.ops import sample_mlp
 from prenom_warp.reference import mlp as twin
 
-# (n_in, width, hidden layers): the shipped priors' shapes (16x1, 32x1, 32x2,
-# 32x3), the default 64x1, and input widths other than 32 (fewer and more
-# inputs than neurons: the backward's accumulators take the input's size).
-SHAPES = [(32, 16, 1), (32, 32, 1), (32, 32, 2), (32, 32, 3), (32, 64, 1), (24, 16, 2), (40, 16, 2)]
+# (n_in, width, hidden layers): the shipped priors' shapes the kernels take
+# (16x1, 32x1, 32x2), the default 64x1, and input widths other than 32 (fewer
+# and more inputs than neurons: the backward's accumulators take the input's
+# size; 30: rows that are not 16-byte multiples, read one float at a time).
+SHAPES = [(32, 16, 1), (32, 32, 1), (32, 32, 2), (32, 64, 1), (24, 16, 2), (40, 16, 2), (30, 16, 1)]
 
 # float32 sums of up to 64 products in another order than torch's GEMMs:
 # rounding at ~1e-6 relative.
@@ -69,7 +70,7 @@ def test_forward_and_gradients_match_the_twin(device, n_in, width, n_hidden):
 def test_gradients_match_float64_arithmetic():
     g = torch.Generator().manual_seed(11)
     x = torch.rand(200, 32, generator=g).requires_grad_()
-    weights = _weights(32, 32, 3, g)
+    weights = _weights(32, 32, 2, g)
     cotangent = torch.randn(200, 4, generator=g)
     got = _grads(sample_mlp.sample_mlp_forward(x, weights), [x, *weights], cotangent)
     exact_inputs = [t.detach().double().requires_grad_() for t in (x, *weights)]
@@ -81,11 +82,12 @@ def test_gradients_match_float64_arithmetic():
         torch.testing.assert_close(a.double(), b, rtol=1e-5, atol=1e-5)
 
 
-def test_batched_objects_match_each_object_alone(device):
+@pytest.mark.parametrize("width,n_hidden", [(32, 2), (64, 1)])  # one and two samples a thread
+def test_batched_objects_match_each_object_alone(device, width, n_hidden):
     g = torch.Generator().manual_seed(2)
-    K, n = 3, 257
+    K, n = 3, 257  # odd: a thread's second sample is past the end
     x = torch.rand(K, n, 32, generator=g).to(device).requires_grad_()
-    weights = [w.detach().to(device).requires_grad_() for w in _weights(32, 32, 2, g, lead=(K,))]
+    weights = [w.detach().to(device).requires_grad_() for w in _weights(32, width, n_hidden, g, lead=(K,))]
     got = sample_mlp.sample_mlp_forward_batched(x, weights)
     cotangent = torch.randn(K, n, 4, generator=g).to(device)
     grads = _grads(got, [x, *weights], cotangent)
@@ -98,6 +100,25 @@ def test_batched_objects_match_each_object_alone(device):
         for batched_grad, grad in zip(grads, _grads(alone, [alone_x, *alone_weights], cotangent[k])):
             torch.testing.assert_close(batched_grad[k], grad, rtol=0, atol=0)
     torch.testing.assert_close(got, twin.mlp_forward_batched(x, weights), **TOL)
+
+
+@pytest.mark.parametrize("samples", ["1,1", "2,2", "1,2"])
+def test_samples_per_thread_change_nothing(monkeypatch, samples):
+    g = torch.Generator().manual_seed(9)
+    x = torch.rand(301, 32, generator=g).requires_grad_()
+    weights = _weights(32, 16, 1, g)
+    cotangent = torch.randn(301, 4, generator=g)
+    default = sample_mlp.sample_mlp_forward(x, weights)
+    default_grads = _grads(default, [x, *weights], cotangent)
+    monkeypatch.setenv("PRENOM_MLP_SAMPLES", samples)
+    other = sample_mlp.sample_mlp_forward(x, weights)
+    # Each sample's arithmetic is the same whichever thread runs it.
+    torch.testing.assert_close(other, default, rtol=0, atol=0)
+    for a, b in zip(_grads(other, [x, *weights], cotangent), default_grads):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    monkeypatch.setenv("PRENOM_MLP_SAMPLES", "3,1")
+    with pytest.raises(InputValueError, match="PRENOM_MLP_SAMPLES"):
+        sample_mlp.sample_mlp_forward(x, weights)
 
 
 def test_feature_major_input_is_read_in_place_with_the_same_result():
@@ -132,7 +153,9 @@ def test_bad_input_names_the_argument():
     with pytest.raises(InputValueError, match="weights"):
         sample_mlp.sample_mlp_forward(x, _weights(32, 16, 4, g))  # 4 hidden layers
     with pytest.raises(InputValueError, match="registers"):
-        sample_mlp.sample_mlp_forward(x, _weights(32, 128, 1, g))
+        sample_mlp.sample_mlp_forward(x, _weights(32, 64, 2, g))
+    with pytest.raises(InputValueError, match="registers"):
+        sample_mlp.sample_mlp_forward(x, _weights(32, 32, 3, g))
     with pytest.raises(InputValueError, match="K"):
         sample_mlp.sample_mlp_forward_batched(x[None].expand(2, -1, -1), _weights(32, 16, 1, g, lead=(3,)))
 
@@ -144,13 +167,15 @@ def test_mlp_kind_per_backend_device_and_shape():
         # "auto": one thread per sample on CUDA, torch's layers on the CPU and
         # for shapes that do not fit a thread's registers.
         assert mlp_ops.mlp_kind(cuda, 32, 64, 1) == "per_sample"
-        assert mlp_ops.mlp_kind(cuda, 32, 32, 3) == "per_sample"
+        assert mlp_ops.mlp_kind(cuda, 32, 32, 2) == "per_sample"
+        assert mlp_ops.mlp_kind(cuda, 32, 32, 3) == "torch"  # spills registers: see MAX_REGISTER_FLOATS
         assert mlp_ops.mlp_kind(cpu, 32, 64, 1) == "torch"
-        assert mlp_ops.mlp_kind(cuda, 32, 128, 1) == "torch"
-        assert mlp_ops.mlp_kind(cuda, 32, 64, 3) == "torch"
+        assert mlp_ops.mlp_kind(cuda, 32, 128, 1) == "per_sample"  # the last layer is streamed
+        assert mlp_ops.mlp_kind(cuda, 32, 64, 2) == "torch"
+        assert mlp_ops.mlp_kind(cuda, 32, 256, 1) == "torch"  # wider than any field (MAX_WIDTH)
         mlp_ops.set_mlp_backend("per_sample")
         assert mlp_ops.mlp_kind(cpu, 32, 16, 1) == "per_sample"
-        assert mlp_ops.mlp_kind(cpu, 32, 128, 1) == "torch"
+        assert mlp_ops.mlp_kind(cpu, 32, 128, 2) == "torch"
         mlp_ops.set_mlp_backend("fused")
         assert mlp_ops.mlp_kind(cuda, 32, 128, 1) == "fused"
         assert mlp_ops.mlp_kind(cpu, 32, 64, 3) == "torch"
@@ -197,10 +222,11 @@ _SM90 = textwrap.dedent(
     wp.config.quiet = True
     wp.config.enable_backward = False
     wp.init()
+    from prenom_warp.ops.sample_mlp import samples_per_thread
     from prenom_warp.kernels.sample_mlp import sample_mlp_kernels
     results = []
     for n_in, width, n_hidden in json.loads(sys.argv[1]):
-        forward, _ = sample_mlp_kernels(n_in, width, n_hidden, 4)
+        forward, _ = sample_mlp_kernels(n_in, width, n_hidden, 4, samples_per_thread(n_in, width, n_hidden))
         with tempfile.TemporaryDirectory() as folder:
             paths = wp.compile_aot_module(forward.module, arch=90, module_dir=folder)
             results.append(bool(paths) and all(p.stat().st_size > 0 for p in paths))
@@ -211,9 +237,10 @@ _SM90 = textwrap.dedent(
 
 @pytest.mark.skipif(sys.platform != "linux", reason="Warp's Linux wheels carry NVRTC; others may not")
 def test_kernels_compile_for_sm90():
-    # The default network and the deepest shipped prior's (the largest unrolled code).
-    cases = [(32, 64, 1), (32, 32, 3)]
+    # The default network (two samples a thread), the deepest shipped prior's
+    # the kernels take (one), rows read one float at a time.
+    cases = [(32, 64, 1), (32, 32, 2), (30, 16, 1)]
     run = subprocess.run([sys.executable, "-c", _SM90, json.dumps(cases)], capture_output=True, text=True, timeout=600)
     lines = [line for line in run.stdout.splitlines() if line.startswith("RESULTS ")]
     assert run.returncode == 0 and lines, run.stderr[-3000:]
-    assert json.loads(lines[-1][len("RESULTS ") :]) == [True, True]
+    assert json.loads(lines[-1][len("RESULTS ") :]) == [True, True, True]

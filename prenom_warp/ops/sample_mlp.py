@@ -16,6 +16,7 @@ splits well; a thread cannot). Which MLP the fields run is
 
 from __future__ import annotations
 
+import os
 from typing import Sequence
 
 import torch
@@ -35,18 +36,49 @@ def sample_mlp_fits(n_in: int, width: int, n_hidden: int, n_out: int = 4) -> boo
     return 1 <= n_hidden <= MAX_HIDDEN_LAYERS and register_floats(n_in, width, n_hidden, n_out) <= MAX_REGISTER_FLOATS
 
 
+SAMPLES_ENV = "PRENOM_MLP_SAMPLES"
+
+
+def samples_per_thread(n_in: int, width: int, n_hidden: int, n_out: int = 4) -> tuple[int, int]:
+    """(forward, backward) samples per thread: kernels.sample_mlp.samples_per_thread
+    for both, or ``PRENOM_MLP_SAMPLES="F,B"`` (1 or 2 each; for measuring)."""
+    value = os.environ.get(SAMPLES_ENV)
+    if value is None:
+        from ..kernels.sample_mlp import samples_per_thread as default
+
+        S = default(n_in, width, n_hidden, n_out)
+        return S, S
+    parts = value.split(",")
+    if len(parts) != 2 or any(p not in ("1", "2") for p in parts):
+        raise InputValueError(f"{SAMPLES_ENV}: expected 'F,B' with F and B 1 or 2, got {value!r}")
+    return int(parts[0]), int(parts[1])
+
+
 def _kernels(n_in: int, width: int, n_hidden: int, n_out: int):
+    """(forward, backward, (S_forward, S_backward)) for this shape."""
     warp().init()
     from ..kernels.sample_mlp import sample_mlp_kernels
 
-    return sample_mlp_kernels(n_in, width, n_hidden, n_out)
+    samples = samples_per_thread(n_in, width, n_hidden, n_out)
+    return (*sample_mlp_kernels(n_in, width, n_hidden, n_out, samples), samples)
+
+
+def _threads(n: int, samples: int) -> int:
+    """Threads per object for n samples, ``samples`` a thread."""
+    return (n + samples - 1) // samples
+
+
+def _aligned(weight: torch.Tensor) -> torch.Tensor:
+    """``weight`` itself where it starts on a 16-byte boundary (the kernels read
+    its rows four floats at a time), else an aligned copy."""
+    return weight if weight.data_ptr() % 16 == 0 else weight.clone()
 
 
 def _padded(weights: Sequence[torch.Tensor]) -> list:
     """Descriptors of [W_0, W_1, W_2, W_out], absent hidden layers' slots filled
     with W_0's (compiled out: never read)."""
-    hidden = list(weights[:-1])
-    return [warp_ctype(w) for w in hidden + [hidden[0]] * (3 - len(hidden)) + [weights[-1]]]
+    hidden = [_aligned(w) for w in weights[:-1]]
+    return [warp_ctype(w) for w in hidden + [hidden[0]] * (3 - len(hidden)) + [_aligned(weights[-1])]]
 
 
 class _SampleMLP(torch.autograd.Function):
@@ -56,10 +88,11 @@ class _SampleMLP(torch.autograd.Function):
     def forward(ctx, featuresT, *weights):
         K, n_in, n = featuresT.shape
         width, n_out, n_hidden = weights[0].shape[1], weights[-1].shape[1], len(weights) - 1
-        forward_kernel, _ = _kernels(n_in, width, n_hidden, n_out)
+        forward_kernel, _, (samples, _) = _kernels(n_in, width, n_hidden, n_out)
         out = torch.empty(K, n, n_out, dtype=torch.float32, device=featuresT.device)
         ctx.save_for_backward(featuresT, *weights)
-        launch(forward_kernel, (K, n), [warp_ctype(featuresT), *_padded(weights), warp_ctype(out)], featuresT.device)
+        launch(forward_kernel, (K, _threads(n, samples)),
+               [warp_ctype(featuresT), *_padded(weights), warp_ctype(out)], featuresT.device)  # fmt: skip
         return out
 
     @staticmethod
@@ -68,7 +101,7 @@ class _SampleMLP(torch.autograd.Function):
         featuresT, *weights = ctx.saved_tensors
         K, n_in, n = featuresT.shape
         width, n_out, n_hidden = weights[0].shape[1], weights[-1].shape[1], len(weights) - 1
-        _, backward_kernel = _kernels(n_in, width, n_hidden, n_out)
+        _, backward_kernel, (_, samples) = _kernels(n_in, width, n_hidden, n_out)
         device = featuresT.device
         grad_out = grad_out.contiguous()
         # Point-major (K, n, n_in): what the hash encoding's backward reads.
@@ -77,7 +110,7 @@ class _SampleMLP(torch.autograd.Function):
         deltas = torch.empty_like(acts)
         inputs = [warp_ctype(featuresT), *_padded(weights), warp_ctype(grad_out), warp_ctype(grad_x),
                   warp_ctype(acts), warp_ctype(deltas)]  # fmt: skip
-        launch(backward_kernel, (K, n), inputs, device)
+        launch(backward_kernel, (K, _threads(n, samples)), inputs, device)
         # Weight gradients (out, in) = cotangents of the layer's outputs (out, n)
         # times its inputs (n, in), per object: one GEMM each over all samples
         # (torch.bmm over K > 1 objects ran these long reductions 15x slower:
