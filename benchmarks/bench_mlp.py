@@ -83,7 +83,8 @@ def main(argv=None) -> int:
             twin_fwd_ms = time_median_ms(twin_forward, device, args.warmup, repeats)
             twin_both_ms = time_median_ms(twin_both, device, args.warmup, repeats)
             want = [twin_forward().detach(), *twin_both()]
-            configurations = [("per_sample", None, None)] if "per_sample" in args.kernels else []
+            fits = sample_mlp.sample_mlp_fits(32, width, n_hidden)  # else the fields run torch's layers
+            configurations = [("per_sample", None, None)] if "per_sample" in args.kernels and fits else []
             if "fused" in args.kernels:
                 configurations += [("fused", t, c) for t in args.threads for c in args.chunks]
             for kernels, threads, chunks in configurations:

@@ -82,15 +82,15 @@ def samples_per_thread(n_in: int, width: int, n_hidden: int, n_out: int = 4) -> 
     return 2 if 2 * register_floats(n_in, width, n_hidden, n_out) <= TWO_SAMPLE_FLOATS else 1
 
 
-# Four consecutive weights of a row in one load: one 16-byte read-only load
-# on CUDA (LDG.128 through the non-coherent cache; every thread of a warp
-# reads the same address, so one transaction serves 32 threads), four loads
-# on the CPU. The op keeps every weight row 16-byte aligned.
+# Four consecutive weights of a row in one load: on CUDA one 16-byte load
+# from the block's shared copy of the weights (every thread of a warp reads
+# the same address: a broadcast), four loads on the CPU. Rows are 16-byte
+# aligned (the shared copies are, and the op keeps the tensors so).
 _PREAMBLE = """\
 auto load4 = [](const float* __restrict__ p, float* w) {
 #if defined(__CUDA_ARCH__)
-    const float4 v = __ldg(reinterpret_cast<const float4*>(p));
-    w[0] = v.x; w[1] = v.y; w[2] = v.z; w[3] = v.w;
+    const unsigned address = static_cast<unsigned>(__cvta_generic_to_shared(p));
+    asm("ld.shared.v4.f32 {%0, %1, %2, %3}, [%4];" : "=f"(w[0]), "=f"(w[1]), "=f"(w[2]), "=f"(w[3]) : "r"(address));
 #else
     w[0] = p[0]; w[1] = p[1]; w[2] = p[2]; w[3] = p[3];
 #endif
@@ -114,9 +114,31 @@ class _Code:
         return "\n".join(self.lines) + "\n"
 
     def per_sample(self, body: str) -> None:
-        """``body`` for t = 0..S-1 (``it``: the sample's index, ``ok``: it < n)."""
+        """``body`` for t = 0..S-1 (``it``: the sample's index, ``ok``: a sample
+        to run; threads past ``stride`` are the launch's padding)."""
         self("#pragma unroll", f"for (int t = 0; t < {self.S}; ++t) {{",
-             "const int it = i + t * stride; const bool ok = it < n;", body, "}")
+             "const int it = i + t * stride; const bool ok = i < stride && it < n;", body, "}")
+
+    def shared_weights(self) -> None:
+        """Pointers W0, W1, W2, WOUT to object k's weight matrices: on CUDA the
+        block's copies in shared memory (loaded by all its threads, then a
+        barrier: every thread of a block reaches it, the op pads the launch
+        to whole blocks of one object), on the CPU the arrays themselves.
+        Weights read from global memory were the bottleneck: 56-67 us for the
+        default network's forward over 131072 samples (session 17)."""
+        W, sizes = self.width, {"w0": self.width * self.n_in, "wout": self.n_out * self.width}
+        sizes.update({f"w{layer}": W * W for layer in range(1, self.n_hidden)})
+        self("#if defined(__CUDA_ARCH__)")
+        for name, size in sizes.items():
+            self(f"__shared__ __align__(16) float shared_{name}[{size}];",
+                 f"for (int e = threadIdx.x; e < {size}; e += blockDim.x) shared_{name}[e] = (&wp::index({name}, k, 0, 0))[e];")  # fmt: skip
+        self("__syncthreads();")
+        for name in sizes:
+            self(f"const float* __restrict__ {name.upper()} = shared_{name};")
+        self("#else")
+        for name in sizes:
+            self(f"const float* __restrict__ {name.upper()} = &wp::index({name}, k, 0, 0);")
+        self("#endif")
 
     def load_row(self, name: str, weights: str, row: str, n: int) -> None:
         """``float name[n]`` = weights[row * n .. row * n + n - 1], four at a
@@ -149,8 +171,7 @@ class _Code:
         activations ``a0 .. a{H-2}`` of every hidden layer but the last (the
         caller streams that one), stored to ``acts`` if asked."""
         self(_PREAMBLE, "const int n = xT.shape[2];", f"const int stride = (n + {self.S - 1}) / {self.S};")
-        for name in ["w0", "wout"] + [f"w{layer}" for layer in range(1, self.n_hidden)]:
-            self(f"const float* __restrict__ {name.upper()} = &wp::index({name}, k, 0, 0);")
+        self.shared_weights()
         self(f"float x[{self.S}][{self.n_in}];")
         self.per_sample(f"#pragma unroll\nfor (int c = 0; c < {self.n_in}; ++c) x[t][c] = ok ? wp::index(xT, k, c, it) : 0.0f;")
         W = self.width

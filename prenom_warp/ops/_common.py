@@ -232,6 +232,7 @@ def launch(
     per_ray: bool = False,
     tiled_rays: bool = False,
     tile_threads: Optional[int] = None,
+    block_dim: Optional[int] = None,
 ) -> None:
     """Launch ``kernel`` over ``dim`` threads on ``device`` (torch's current stream on CUDA).
 
@@ -243,6 +244,8 @@ def launch(
     ``tile_threads=T`` marks a kernel of tile operations launched with
     ``wp.launch_tiled`` (one block of T threads per entry of ``dim``; one
     thread per block on the CPU).
+    ``block_dim=B`` runs a kernel in CUDA blocks of B threads (one whose
+    threads cooperate through shared memory and a barrier).
     """
     wp = warp()
     if (isinstance(dim, int) and dim == 0) or (not isinstance(dim, int) and 0 in tuple(dim)):
@@ -262,5 +265,7 @@ def launch(
         wp.launch(kernel, dim=(dim, lanes), inputs=inputs, device=wp_device, stream=stream, block_dim=lanes)
     elif per_ray and device.type == "cuda":
         wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device, stream=stream, block_dim=_ray_block_dim)
+    elif block_dim is not None and device.type == "cuda":
+        wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device, stream=stream, block_dim=int(block_dim))
     else:
         wp.launch(kernel, dim=dim, inputs=inputs, device=wp_device, stream=stream)

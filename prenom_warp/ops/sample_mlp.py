@@ -63,9 +63,16 @@ def _kernels(n_in: int, width: int, n_hidden: int, n_out: int):
     return (*sample_mlp_kernels(n_in, width, n_hidden, n_out, samples), samples)
 
 
-def _threads(n: int, samples: int) -> int:
-    """Threads per object for n samples, ``samples`` a thread."""
-    return (n + samples - 1) // samples
+# CUDA threads per block. A block copies its object's weights into shared
+# memory before a barrier, so on CUDA the launch covers whole blocks of one
+# object: each object's threads are padded to a multiple of the block.
+BLOCK_DIM = 256
+
+
+def _threads(n: int, samples: int, device: torch.device) -> int:
+    """Threads per object for n samples, ``samples`` a thread (padded to whole blocks on CUDA)."""
+    threads = (n + samples - 1) // samples
+    return -(-threads // BLOCK_DIM) * BLOCK_DIM if device.type == "cuda" else threads
 
 
 def _aligned(weight: torch.Tensor) -> torch.Tensor:
@@ -91,8 +98,8 @@ class _SampleMLP(torch.autograd.Function):
         forward_kernel, _, (samples, _) = _kernels(n_in, width, n_hidden, n_out)
         out = torch.empty(K, n, n_out, dtype=torch.float32, device=featuresT.device)
         ctx.save_for_backward(featuresT, *weights)
-        launch(forward_kernel, (K, _threads(n, samples)),
-               [warp_ctype(featuresT), *_padded(weights), warp_ctype(out)], featuresT.device)  # fmt: skip
+        launch(forward_kernel, (K, _threads(n, samples, featuresT.device)),
+               [warp_ctype(featuresT), *_padded(weights), warp_ctype(out)], featuresT.device, block_dim=BLOCK_DIM)  # fmt: skip
         return out
 
     @staticmethod
@@ -110,7 +117,7 @@ class _SampleMLP(torch.autograd.Function):
         deltas = torch.empty_like(acts)
         inputs = [warp_ctype(featuresT), *_padded(weights), warp_ctype(grad_out), warp_ctype(grad_x),
                   warp_ctype(acts), warp_ctype(deltas)]  # fmt: skip
-        launch(backward_kernel, (K, _threads(n, samples)), inputs, device)
+        launch(backward_kernel, (K, _threads(n, samples, device)), inputs, device, block_dim=BLOCK_DIM)
         # Weight gradients (out, in) = cotangents of the layer's outputs (out, n)
         # times its inputs (n, in), per object: one GEMM each over all samples
         # (torch.bmm over K > 1 objects ran these long reductions 15x slower:
