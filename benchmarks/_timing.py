@@ -88,7 +88,15 @@ def environment(device: torch.device) -> dict:
         # and the fused kernel's chunks per block (PRENOM_MLP_CHUNKS).
         "mlp_backend": _mlp_backend(),
         "mlp_chunks": os.environ.get("PRENOM_MLP_CHUNKS", "1"),
+        # The per-sample MLP's stores for the weight gradients (prenom_warp.ops.sample_mlp.set_grad_storage).
+        "mlp_grad_storage": _mlp_grad_storage(),
     }
+
+
+def _mlp_grad_storage() -> str:
+    from prenom_warp.ops.sample_mlp import grad_storage
+
+    return grad_storage()
 
 
 def _mlp_backend() -> str:

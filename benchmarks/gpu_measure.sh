@@ -42,6 +42,8 @@ for v in ${MLP_SAMPLES:-}; do
 done
 step train_step_torch_mlp 120 env PRENOM_MLP=torch python3 benchmarks/bench_train_step.py --device cuda \
   --variants tiled32 --out "$out/train_step_torch_mlp_cuda.json"
+step train_step_f32_grads 60 env PRENOM_MLP_GRAD_STORAGE=float32 python3 benchmarks/bench_train_step.py --device cuda \
+  --variants tiled32 --impls warp_graph --out "$out/train_step_f32_grads_cuda.json"
 TAIL=16 step batched_torch_mlp 150 env PRENOM_MLP=torch python3 benchmarks/bench_batched.py --device cuda \
   --weight-grad per_object --out "$out/batched_torch_mlp_cuda.json"
 # Session 16: the trainers' Adam on Warp kernels (prenom_warp/optim.py) against torch.optim.Adam

@@ -44,8 +44,9 @@ Layouts (K objects trained together; one object is K = 1):
   the ReLU and the cotangents before it.
 """
 
-from __future__ import annotations
 
+# No `from __future__ import annotations`: the kernels' annotations name the
+# factory's local store type, which Warp could not resolve from a string.
 import functools
 
 import warp as wp
@@ -97,14 +98,30 @@ auto load4 = [](const float* __restrict__ p, float* w) {
 };
 """
 
+# bfloat16 bits of a float, rounded to nearest even (the same on the CPU and
+# CUDA: no cuda_bf16.h in a snippet). Stored as uint16, read by torch as bfloat16.
+_BF16 = """\
+auto bf16_bits = [](float f) -> unsigned short {
+    union { float f; unsigned u; } v; v.f = f;
+    return (unsigned short)((v.u + 0x7FFFu + ((v.u >> 16) & 1u)) >> 16);
+};
+"""
+
+STORAGES = ("float32", "bfloat16")
+
 
 class _Code:
     """C++ for one thread's ``S`` samples: sample t of thread i is ``i + t *
     stride`` (each store of a warp coalesced), register arrays ``[S][...]``."""
 
-    def __init__(self, n_in: int, width: int, n_hidden: int, n_out: int, samples: int):
+    def __init__(self, n_in: int, width: int, n_hidden: int, n_out: int, samples: int, storage: str = "float32"):
         self.n_in, self.width, self.n_hidden, self.n_out = n_in, width, n_hidden, n_out
-        self.S = samples
+        self.S, self.storage = samples, storage
+        self.lines: list[str] = []
+
+    def stored(self, value: str) -> str:
+        """``value`` as written to the activation and cotangent stores."""
+        return f"bf16_bits({value})" if self.storage == "bfloat16" else f"({value})"
         self.lines: list[str] = []
 
     def __call__(self, *lines: str) -> None:
@@ -170,17 +187,21 @@ class _Code:
         """Object k's weight pointers, the samples' inputs ``x`` and the
         activations ``a0 .. a{H-2}`` of every hidden layer but the last (the
         caller streams that one), stored to ``acts`` if asked."""
-        self(_PREAMBLE, "const int n = xT.shape[2];", f"const int stride = (n + {self.S - 1}) / {self.S};")
+        self(_PREAMBLE, _BF16 if self.storage == "bfloat16" else "", "const int n = xT.shape[2];",
+             f"const int stride = (n + {self.S - 1}) / {self.S};")  # fmt: skip
         self.shared_weights()
         self(f"float x[{self.S}][{self.n_in}];")
         self.per_sample(f"#pragma unroll\nfor (int c = 0; c < {self.n_in}; ++c) x[t][c] = ok ? wp::index(xT, k, c, it) : 0.0f;")
+        if store_acts and self.storage == "bfloat16":  # the input too, for dW_0's bfloat16 GEMM
+            self.per_sample(f"if (ok) {{\n#pragma unroll\nfor (int c = 0; c < {self.n_in}; ++c) "
+                            f"wp::index(x_store, k, c, it) = bf16_bits(x[t][c]);\n}}")  # fmt: skip
         W = self.width
         for layer in range(self.n_hidden - 1):
             source, n_source, weights = self.layer_inputs(layer)
             self(f"float a{layer}[{self.S}][{W}];", "#pragma unroll", f"for (int j = 0; j < {W}; ++j) {{")
             self.load_row("w", weights, "j", n_source)
             self.dot("s", "w", n_source, source)
-            store = f" if (ok) wp::index(acts, k, {layer}, j, it) = a{layer}[t][j];" if store_acts else ""
+            store = f" if (ok) wp::index(acts, k, {layer}, j, it) = {self.stored(f'a{layer}[t][j]')};" if store_acts else ""
             self.per_sample(f"a{layer}[t][j] = s[t] > 0.0f ? s[t] : 0.0f;{store}")
             self("}")
 
@@ -207,8 +228,8 @@ def _forward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples: 
     return code.text()
 
 
-def _backward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples: int) -> str:
-    code = _Code(n_in, width, n_hidden, n_out, samples)
+def _backward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples: int, storage: str) -> str:
+    code = _Code(n_in, width, n_hidden, n_out, samples, storage)
     code.prologue(store_acts=True)
     S, last = code.S, n_hidden - 1
     source, n_source, weights = code.layer_inputs(last)
@@ -226,7 +247,8 @@ def _backward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples:
         "float u = 0.0f;\n"
         f"#pragma unroll\nfor (int c = 0; c < {n_out}; ++c) u = fmaf(WOUT[c * {width} + j], g[t][c], u);\n"
         "d[t] = s[t] > 0.0f ? u : 0.0f;\n"
-        f"if (ok) {{ wp::index(acts, k, {last}, j, it) = s[t] > 0.0f ? s[t] : 0.0f; wp::index(deltas, k, {last}, j, it) = d[t]; }}"
+        f"if (ok) {{ wp::index(acts, k, {last}, j, it) = {code.stored('s[t] > 0.0f ? s[t] : 0.0f')};"
+        f" wp::index(deltas, k, {last}, j, it) = {code.stored('d[t]')}; }}"
     )
     code.axpy(f"acc{last}", "w", n_source, "d[t]")
     code("}")
@@ -235,7 +257,7 @@ def _backward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples:
         _, n_below, below_weights = code.layer_inputs(layer)
         code(f"float d{layer}[{S}][{width}];", "#pragma unroll", f"for (int j = 0; j < {width}; ++j) {{")
         code.per_sample(f"d{layer}[t][j] = a{layer}[t][j] > 0.0f ? acc{layer + 1}[t][j] : 0.0f;"
-                        f" if (ok) wp::index(deltas, k, {layer}, j, it) = d{layer}[t][j];")  # fmt: skip
+                        f" if (ok) wp::index(deltas, k, {layer}, j, it) = {code.stored(f'd{layer}[t][j]')};")  # fmt: skip
         code("}")
         code.zeros(f"acc{layer}", n_below)
         code("#pragma unroll", f"for (int r = 0; r < {width}; ++r) {{")
@@ -247,10 +269,15 @@ def _backward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples:
 
 
 @functools.lru_cache(maxsize=None)
-def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, samples: tuple[int, int]):
+def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, samples: tuple[int, int],
+                       storage: str = "float32"):  # fmt: skip
     """(forward, backward) kernels for one network shape whose threads run
     ``samples = (S_forward, S_backward)`` samples each (1 or 2), launched with
-    ``dim=(K, ceil(n / S))``."""
+    ``dim=(K, ceil(n / S))``. ``storage``: the dtype of the backward's stores
+    for the weight gradients, "float32" or "bfloat16" (uint16 arrays holding
+    bfloat16 bits; the backward then also stores the input, ``x_store``)."""
+    if storage not in STORAGES:
+        raise ValueError(f"storage: expected one of {STORAGES}, got {storage!r}")
     if not all(S in (1, 2) for S in samples) or len(samples) != 2:
         raise ValueError(f"samples: expected (S_forward, S_backward), each 1 or 2, got {samples!r}")
     if not 1 <= n_hidden <= MAX_HIDDEN_LAYERS:
@@ -259,7 +286,8 @@ def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, samples
     if min(N_IN, W, O) < 1:
         raise ValueError(f"layer sizes: expected positive sizes, got n_in={N_IN}, width={W}, n_out={O}")
     # One Warp module per shape holding both passes: one compilation, not two.
-    module = f"prenom_sample_mlp_{N_IN}_{W}_{H}_{O}_s{samples[0]}{samples[1]}"
+    module = f"prenom_sample_mlp_{N_IN}_{W}_{H}_{O}_s{samples[0]}{samples[1]}_{storage}"
+    store = wp.uint16 if storage == "bfloat16" else float
 
     def forward_sample(
         xT: wp.array3d(dtype=float),
@@ -280,8 +308,9 @@ def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, samples
         wout: wp.array3d(dtype=float),
         grad_out: wp.array3d(dtype=float),
         grad_x: wp.array3d(dtype=float),
-        acts: wp.array4d(dtype=float),
-        deltas: wp.array4d(dtype=float),
+        acts: wp.array4d(dtype=store),
+        deltas: wp.array4d(dtype=store),
+        x_store: wp.array3d(dtype=store),
         k: int,
         i: int,
     ): ...
@@ -291,7 +320,7 @@ def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, samples
     # snippets are compiled (and hashed for the kernel cache) with its kernels.
     forward_sample.__module__ = backward_sample.__module__ = module
     forward_native = wp.func_native(_forward_snippet(N_IN, W, H, O, samples[0]))(forward_sample)
-    backward_native = wp.func_native(_backward_snippet(N_IN, W, H, O, samples[1]))(backward_sample)
+    backward_native = wp.func_native(_backward_snippet(N_IN, W, H, O, samples[1], storage))(backward_sample)
 
     @wp.kernel(module=module, enable_backward=False)
     def sample_mlp_forward(
@@ -314,10 +343,11 @@ def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, samples
         wout: wp.array3d(dtype=float),
         grad_out: wp.array3d(dtype=float),
         grad_x: wp.array3d(dtype=float),
-        acts: wp.array4d(dtype=float),
-        deltas: wp.array4d(dtype=float),
+        acts: wp.array4d(dtype=store),
+        deltas: wp.array4d(dtype=store),
+        x_store: wp.array3d(dtype=store),
     ):
         k, i = wp.tid()
-        backward_native(xT, w0, w1, w2, wout, grad_out, grad_x, acts, deltas, k, i)
+        backward_native(xT, w0, w1, w2, wout, grad_out, grad_x, acts, deltas, x_store, k, i)
 
     return sample_mlp_forward, sample_mlp_backward

@@ -46,6 +46,15 @@ def _grads(out, inputs, cotangent):
     return torch.autograd.grad(out, inputs, cotangent)
 
 
+@pytest.fixture(autouse=True)
+def float32_storage():
+    """Exact comparisons with the twin: the backward's stores in float32
+    (the bfloat16 default is tested on its own below)."""
+    previous = sample_mlp.set_grad_storage("float32")
+    yield
+    sample_mlp.set_grad_storage(previous)
+
+
 @pytest.fixture
 def per_sample_backend():
     previous = mlp_ops.set_mlp_backend("per_sample")
@@ -119,6 +128,32 @@ def test_samples_per_thread_change_nothing(monkeypatch, samples):
     monkeypatch.setenv("PRENOM_MLP_SAMPLES", "3,1")
     with pytest.raises(InputValueError, match="PRENOM_MLP_SAMPLES"):
         sample_mlp.sample_mlp_forward(x, weights)
+
+
+@pytest.mark.parametrize("n_in,width,n_hidden", [(32, 64, 1), (32, 32, 2)])
+def test_bfloat16_storage_rounds_only_the_weight_gradients(device, n_in, width, n_hidden):
+    g = torch.Generator().manual_seed(12)
+    x = torch.rand(300, n_in, generator=g).to(device).requires_grad_()
+    weights = [w.detach().to(device).requires_grad_() for w in _weights(n_in, width, n_hidden, g)]
+    cotangent = torch.randn(300, 4, generator=g).to(device)
+    exact = _grads(sample_mlp.sample_mlp_forward(x, weights), [x, *weights], cotangent)
+    sample_mlp.set_grad_storage("bfloat16")
+    rounded = _grads(sample_mlp.sample_mlp_forward(x, weights), [x, *weights], cotangent)
+    # The features' cotangent is computed in float32 either way: identical.
+    torch.testing.assert_close(rounded[0], exact[0], rtol=0, atol=0)
+    for a, b in zip(rounded[1:], exact[1:]):
+        # Products of inputs rounded to bfloat16 (8 significant bits, relative
+        # error <= 2^-9 each), summed in float32: about 1e-3 of the gradient's
+        # scale over these 300 samples; 1e-2 leaves room, a wrong sum is O(1).
+        scale = float(b.abs().max())
+        assert scale > 0.0
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-2 * scale)
+        assert not torch.equal(a, b)  # the bfloat16 path did run
+
+
+def test_grad_storage_setting_rejects_unknown_names():
+    with pytest.raises(InputValueError, match="PRENOM_MLP_GRAD_STORAGE"):
+        sample_mlp.set_grad_storage("float16")
 
 
 def test_feature_major_input_is_read_in_place_with_the_same_result():
@@ -225,8 +260,9 @@ _SM90 = textwrap.dedent(
     from prenom_warp.ops.sample_mlp import samples_per_thread
     from prenom_warp.kernels.sample_mlp import sample_mlp_kernels
     results = []
-    for n_in, width, n_hidden in json.loads(sys.argv[1]):
-        forward, _ = sample_mlp_kernels(n_in, width, n_hidden, 4, samples_per_thread(n_in, width, n_hidden))
+    for n_in, width, n_hidden, storage in json.loads(sys.argv[1]):
+        samples = samples_per_thread(n_in, width, n_hidden)
+        forward, _ = sample_mlp_kernels(n_in, width, n_hidden, 4, samples, storage)
         with tempfile.TemporaryDirectory() as folder:
             paths = wp.compile_aot_module(forward.module, arch=90, module_dir=folder)
             results.append(bool(paths) and all(p.stat().st_size > 0 for p in paths))
@@ -239,8 +275,8 @@ _SM90 = textwrap.dedent(
 def test_kernels_compile_for_sm90():
     # The default network (two samples a thread), the deepest shipped prior's
     # the kernels take (one), rows read one float at a time.
-    cases = [(32, 64, 1), (32, 32, 2), (30, 16, 1)]
+    cases = [(32, 64, 1, "bfloat16"), (32, 64, 1, "float32"), (32, 32, 2, "bfloat16"), (30, 16, 1, "float32")]
     run = subprocess.run([sys.executable, "-c", _SM90, json.dumps(cases)], capture_output=True, text=True, timeout=600)
     lines = [line for line in run.stdout.splitlines() if line.startswith("RESULTS ")]
     assert run.returncode == 0 and lines, run.stderr[-3000:]
-    assert json.loads(lines[-1][len("RESULTS ") :]) == [True, True, True]
+    assert json.loads(lines[-1][len("RESULTS ") :]) == [True] * len(cases)

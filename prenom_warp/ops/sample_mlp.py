@@ -12,6 +12,18 @@ activations and cotangents feature-major, then each weight gradient is one
 ``torch.mm`` per object over all samples (a long reduction, which cuBLAS
 splits well; a thread cannot). Which MLP the fields run is
 :func:`prenom_warp.ops.mlp.mlp_kind`.
+
+Those stores and GEMMs are most of the backward's time (on an H100, 121 us
+for the kernel and about 100 us for cuBLAS's float32 GEMMs of the default
+network's 131072 samples, session 17). :func:`set_grad_storage` ("bfloat16",
+or ``PRENOM_MLP_GRAD_STORAGE``) stores them as bfloat16 instead and runs the
+weight-gradient GEMMs on bfloat16 inputs with float32 accumulation and
+output (tensor cores on CUDA): half the bytes, the gradients' inputs rounded
+to 8 significant bits, as mixed-precision training does. The features'
+cotangent (what the hash tables' gradients come from) stays float32
+throughout. The default is "bfloat16" (the room's reconstruction with it:
+BENCHMARKS.md, session 17); "float32" gives torch's layers' gradients to
+float32 rounding.
 """
 
 from __future__ import annotations
@@ -25,7 +37,33 @@ from ..errors import InputValueError
 from ._common import launch, warp, warp_ctype
 from .mlp import _check
 
-__all__ = ["sample_mlp_fits", "sample_mlp_forward", "sample_mlp_forward_batched"]
+__all__ = ["GRAD_STORAGES", "grad_storage", "set_grad_storage", "sample_mlp_fits", "sample_mlp_forward",
+           "sample_mlp_forward_batched"]  # fmt: skip
+
+GRAD_STORAGES = ("float32", "bfloat16")
+GRAD_STORAGE_ENV = "PRENOM_MLP_GRAD_STORAGE"
+
+
+def _parse_storage(value) -> str:
+    if value not in GRAD_STORAGES:
+        raise InputValueError(f"{GRAD_STORAGE_ENV}: expected one of {GRAD_STORAGES}, got {value!r}")
+    return value
+
+
+_grad_storage = _parse_storage(os.environ.get(GRAD_STORAGE_ENV, "bfloat16"))
+
+
+def grad_storage() -> str:
+    """The dtype of the backward's stores for the weight gradients (see the module docstring)."""
+    return _grad_storage
+
+
+def set_grad_storage(name: str) -> str:
+    """Choose "float32" or "bfloat16" for the backward's stores; returns the
+    previous choice. CUDA graphs captured before keep the one they captured."""
+    global _grad_storage
+    previous, _grad_storage = _grad_storage, _parse_storage(name)
+    return previous
 
 
 def sample_mlp_fits(n_in: int, width: int, n_hidden: int, n_out: int = 4) -> bool:
@@ -54,19 +92,35 @@ def samples_per_thread(n_in: int, width: int, n_hidden: int, n_out: int = 4) -> 
     return int(parts[0]), int(parts[1])
 
 
-def _kernels(n_in: int, width: int, n_hidden: int, n_out: int):
+def _kernels(n_in: int, width: int, n_hidden: int, n_out: int, storage: str = "float32"):
     """(forward, backward, (S_forward, S_backward)) for this shape."""
     warp().init()
     from ..kernels.sample_mlp import sample_mlp_kernels
 
     samples = samples_per_thread(n_in, width, n_hidden, n_out)
-    return (*sample_mlp_kernels(n_in, width, n_hidden, n_out, samples), samples)
+    return (*sample_mlp_kernels(n_in, width, n_hidden, n_out, samples, storage), samples)
+
+
+def _mm_into(out: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
+    """out (float32) = a @ b; bfloat16 a and b are multiplied with float32
+    accumulation and output (torch.mm's out_dtype on CUDA, upcast elsewhere)."""
+    if a.dtype == torch.float32:
+        torch.mm(a, b, out=out)
+    elif a.is_cuda:
+        out.copy_(torch.mm(a, b, out_dtype=torch.float32))
+    else:
+        torch.mm(a.float(), b.float(), out=out)
 
 
 # CUDA threads per block. A block copies its object's weights into shared
 # memory before a barrier, so on CUDA the launch covers whole blocks of one
 # object: each object's threads are padded to a multiple of the block.
 BLOCK_DIM = 256
+
+
+def _store_type(storage: str):
+    """The Warp dtype of the backward's store arrays."""
+    return warp().uint16 if storage == "bfloat16" else None
 
 
 def _threads(n: int, samples: int, device: torch.device) -> int:
@@ -98,6 +152,7 @@ class _SampleMLP(torch.autograd.Function):
         forward_kernel, _, (samples, _) = _kernels(n_in, width, n_hidden, n_out)
         out = torch.empty(K, n, n_out, dtype=torch.float32, device=featuresT.device)
         ctx.save_for_backward(featuresT, *weights)
+        ctx.storage = _grad_storage  # the backward stores as chosen at the forward
         launch(forward_kernel, (K, _threads(n, samples, featuresT.device)),
                [warp_ctype(featuresT), *_padded(weights), warp_ctype(out)], featuresT.device, block_dim=BLOCK_DIM)  # fmt: skip
         return out
@@ -108,26 +163,35 @@ class _SampleMLP(torch.autograd.Function):
         featuresT, *weights = ctx.saved_tensors
         K, n_in, n = featuresT.shape
         width, n_out, n_hidden = weights[0].shape[1], weights[-1].shape[1], len(weights) - 1
-        _, backward_kernel, (_, samples) = _kernels(n_in, width, n_hidden, n_out)
         device = featuresT.device
         grad_out = grad_out.contiguous()
         # Point-major (K, n, n_in): what the hash encoding's backward reads.
         grad_x = torch.empty(K, n, n_in, dtype=torch.float32, device=device)
-        acts = torch.empty(K, n_hidden, width, n, dtype=torch.float32, device=device)
+        storage = ctx.storage
+        store_dtype = torch.int16 if storage == "bfloat16" else torch.float32  # bfloat16 bits
+        acts = torch.empty(K, n_hidden, width, n, dtype=store_dtype, device=device)
         deltas = torch.empty_like(acts)
+        x_store = torch.empty(K, n_in, n, dtype=torch.int16, device=device) if storage == "bfloat16" else featuresT
+        _, backward_kernel, (_, samples) = _kernels(n_in, width, n_hidden, n_out, storage)
         inputs = [warp_ctype(featuresT), *_padded(weights), warp_ctype(grad_out), warp_ctype(grad_x),
-                  warp_ctype(acts), warp_ctype(deltas)]  # fmt: skip
+                  warp_ctype(acts, _store_type(storage)), warp_ctype(deltas, _store_type(storage)),
+                  warp_ctype(x_store, _store_type(storage))]  # fmt: skip
         launch(backward_kernel, (K, _threads(n, samples, device)), inputs, device, block_dim=BLOCK_DIM)
+        if storage == "bfloat16":
+            acts, deltas, x_store = (t.view(torch.bfloat16) for t in (acts, deltas, x_store))
+            g = grad_out.to(torch.bfloat16)
+        else:
+            g = grad_out
         # Weight gradients (out, in) = cotangents of the layer's outputs (out, n)
         # times its inputs (n, in), per object: one GEMM each over all samples
         # (torch.bmm over K > 1 objects ran these long reductions 15x slower:
         # docs/performance_notes.md, session 8).
         grad_weights = [torch.empty_like(w) for w in weights]
         for k in range(K):
-            torch.mm(deltas[k, 0], featuresT[k].t(), out=grad_weights[0][k])
+            _mm_into(grad_weights[0][k], deltas[k, 0], x_store[k].t())
             for layer in range(1, n_hidden):
-                torch.mm(deltas[k, layer], acts[k, layer - 1].t(), out=grad_weights[layer][k])
-            torch.mm(grad_out[k].t(), acts[k, n_hidden - 1].t(), out=grad_weights[-1][k])
+                _mm_into(grad_weights[layer][k], deltas[k, layer], acts[k, layer - 1].t())
+            _mm_into(grad_weights[-1][k], g[k].t(), acts[k, n_hidden - 1].t())
         return (grad_x.transpose(1, 2), *grad_weights)
 
 
