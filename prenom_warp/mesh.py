@@ -98,8 +98,6 @@ def fill_enclosed_cavities(grid: np.ndarray, threshold: float, seal_gaps: int = 
     Returns:
         A float32 copy in which enclosed empty vertices hold ``grid.max()``.
     """
-    from scipy.ndimage import binary_closing, binary_fill_holes, generate_binary_structure
-
     grid = np.asarray(grid, dtype=np.float32)
     if grid.ndim != 3:
         raise InputValueError(f"grid: expected (R, R, R), got shape {grid.shape}")
@@ -112,15 +110,64 @@ def fill_enclosed_cavities(grid: np.ndarray, threshold: float, seal_gaps: int = 
         # Padded with empty space, so that the closing does not glue the
         # object to the box's faces, then cropped back.
         padded = np.pad(occupied, k)
-        closed = binary_closing(padded, structure=generate_binary_structure(3, 1), iterations=k)[k:-k, k:-k, k:-k]
-        closed |= occupied
-    # scipy floods the empty space from the border with 6-connectivity: a
+        for _ in range(k):
+            padded = _dilate6(padded)
+        for _ in range(k):
+            padded = _erode6(padded)
+        closed = padded[k:-k, k:-k, k:-k] | occupied
+    # The empty space is flooded from the border with 6-connectivity: a
     # pocket that touches the outside only through a grid edge or corner
     # counts as enclosed (such a one-voxel leak is below what the grid resolves).
-    enclosed = binary_fill_holes(closed) & ~occupied
+    enclosed = _fill_holes6(closed) & ~occupied
     out = grid.copy()
     out[enclosed] = grid.max()
     return out
+
+
+# The closing and hole filling above are scipy.ndimage's binary_closing (6-connected structure,
+# border 0) and binary_fill_holes, bit for bit (tests/test_mesh.py), written for 3-D grids of one
+# object: scipy's took 0.09-0.18 s per 128^3 grid, most of the mapper's meshing host time after the
+# field's evaluation (four objects a room; issue 10).
+
+
+def _dilate6(mask: np.ndarray) -> np.ndarray:
+    """One 6-connected binary dilation (outside the array counts as empty)."""
+    out = mask.copy()
+    for axis in range(3):
+        head, tail = [slice(None)] * 3, [slice(None)] * 3
+        head[axis], tail[axis] = slice(1, None), slice(None, -1)
+        out[tuple(head)] |= mask[tuple(tail)]
+        out[tuple(tail)] |= mask[tuple(head)]
+    return out
+
+
+def _erode6(mask: np.ndarray) -> np.ndarray:
+    """One 6-connected binary erosion (outside the array counts as empty, so the faces erode)."""
+    out = mask.copy()
+    for axis in range(3):
+        head, tail, first, last = [slice(None)] * 3, [slice(None)] * 3, [slice(None)] * 3, [slice(None)] * 3
+        head[axis], tail[axis], first[axis], last[axis] = slice(1, None), slice(None, -1), slice(0, 1), slice(-1, None)
+        out[tuple(head)] &= mask[tuple(tail)]
+        out[tuple(tail)] &= mask[tuple(head)]
+        out[tuple(first)] = False
+        out[tuple(last)] = False
+    return out
+
+
+def _fill_holes6(solid: np.ndarray) -> np.ndarray:
+    """``solid`` with every empty region that reaches no face of the array filled (6-connectivity).
+
+    One labelling of the empty space, where binary_fill_holes dilates from the
+    faces until nothing changes (a pass per step of the longest path through it).
+    """
+    from scipy.ndimage import label
+
+    labels, n = label(~solid)  # scipy's default structure: 6-connected
+    faces = np.concatenate([labels[[0, -1]].ravel(), labels[:, [0, -1]].ravel(), labels[:, :, [0, -1]].ravel()])
+    outside = np.zeros(n + 1, dtype=bool)
+    outside[faces] = True
+    outside[0] = False  # label 0: the solid itself
+    return ~outside[labels]
 
 
 def observed_space(views, state: ObjectState, resolution: int, margin: float = 0.004, device=None,
@@ -260,10 +307,8 @@ def fill_unobserved_from_prior(grid: np.ndarray, prior_grid: np.ndarray, hidden:
         )
     if isinstance(inset, bool) or not isinstance(inset, (int, np.integer)) or inset < 0:
         raise InputValueError(f"fill_unobserved_from_prior: inset: expected an integer >= 0 (vertices), got {inset!r}")
-    if inset:
-        from scipy.ndimage import binary_erosion
-
-        hidden = binary_erosion(hidden, iterations=int(inset))  # outside the grid counts as not hidden
+    for _ in range(int(inset)):  # scipy.ndimage.binary_erosion(hidden, iterations=inset), bit for bit
+        hidden = _erode6(hidden)  # outside the grid counts as not hidden
     return np.where(hidden, np.maximum(grid, prior_grid), grid).astype(np.float32)
 
 

@@ -79,6 +79,29 @@ def _observe_box(step, T_world_box, size, T_world_camera, label="book", instance
 # --------------------------------------------------------------------------- association
 
 
+def test_components_are_scipys_connected_components():
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        n, m = int(rng.integers(1, 50)), int(rng.integers(0, 60))
+        pairs = rng.integers(0, n, (m, 2))
+        graph = coo_matrix((np.ones(m, dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+        # The same labels, numbered alike (by each component's smallest node), not only the same partition.
+        np.testing.assert_array_equal(assoc._components(n, pairs), connected_components(graph, directed=False)[1])
+
+
+def test_point_bounds_and_zero_tail_bounds_are_the_extremes():
+    from prenom_warp.datasets.fusion import point_bounds, robust_bounds
+
+    points = np.round(np.random.default_rng(6).normal(size=(777, 3)), 2)  # ties too
+    for lo, hi in (point_bounds(points), robust_bounds(points, 0.0)):
+        np.testing.assert_array_equal(lo, points.min(axis=0))
+        np.testing.assert_array_equal(hi, points.max(axis=0))
+    np.testing.assert_array_equal(robust_bounds(points, 0.0)[0], np.percentile(points, 0.0, axis=0))
+
+
 def test_main_clusters_drop_small_outlier_clusters():
     rng = np.random.default_rng(0)
     main = rng.random((500, 3)) * 0.1
@@ -262,6 +285,16 @@ def test_centroid_ttest_is_scipys_predictive_form_above_the_floor():
     assert assoc.centroid_ttest(flat, flat.mean(axis=0) + 0.005, std_floor=0.01) > 0.1
 
 
+def test_ranksums_pvalues_are_scipys_per_column():
+    from scipy import stats
+
+    rng = np.random.default_rng(4)
+    for n1, n2, decimals in ((100, 100, 8), (37, 100, 1), (1, 5, 2)):  # decimals 1: many ties
+        a, b = np.round(rng.normal(size=(n1, 3)), decimals), np.round(rng.normal(0.2, 1.0, size=(n2, 3)), decimals)
+        # Exact ranks and scipy's formula, all columns at once: equal, not just close.
+        np.testing.assert_array_equal(assoc.ranksums_pvalues(a, b), stats.ranksums(a, b, axis=0).pvalue)
+
+
 def test_viewpoint_range():
     centres = [[np.cos(a), np.sin(a), 0.5] for a in np.radians([0, 45, 90, 350])]
     assert assoc.viewpoint_range_deg(np.array(centres), np.zeros(3), (0, 0, 1)) == pytest.approx(100.0)
@@ -348,6 +381,21 @@ def test_object_lines_keep_the_outline_of_the_object():
         # Every kept segment runs along one of the quad's edges (LSD: within ~1 deg).
         assert np.degrees(ostate._angle_error(angle, edge_angles).min()) < 2.0
     assert np.allclose(obs.anchors[:, 2], 1.5)
+
+
+def test_window_medians_are_numpys_median_per_clipped_window():
+    rng = np.random.default_rng(5)
+    values = rng.uniform(0.5, 3.0, (30, 40)).astype(np.float32)
+    valid = rng.uniform(size=(30, 40)) < 0.6
+    valid[10:20, 10:20] = False  # windows with no valid pixel
+    centres = np.array([[0, 0], [39, 29], [-3, 5], [44, 12], [15, 15], [20, 8], [7, -4], [100, 100], [22, 17]])
+    medians, seen = ostate._window_medians(centres, valid, values, 2)
+    for (u, v), median, any_valid in zip(centres, medians, seen):
+        rows, cols = slice(max(0, v - 2), max(0, min(30, v + 3))), slice(max(0, u - 2), max(0, min(40, u + 3)))
+        window = values[rows, cols][valid[rows, cols]]
+        assert any_valid == (window.size > 0)
+        if window.size:
+            assert median == np.median(window)  # even counts too: the mean of the middle two in float32
 
 
 # --------------------------------------------------------------------------- canonicalisation
@@ -1005,6 +1053,10 @@ def test_free_space_violation_is_how_far_a_view_saw_past_the_points():
     assert canon.free_space_violation(on_silhouette, [edge], 0.01, 0.5, window=1) == pytest.approx(0.09, abs=1e-6)
     assert canon.free_space_violation(on_silhouette, [edge], 0.01, 0.5, window=3) == 0.0
     assert canon.free_space_violation(np.zeros((0, 3)), [wall], 0.01, 0.5) == 0.0
+    # Several sets projected together: each one's value as projected alone (empty sets 0).
+    sets = [near, behind, np.zeros((0, 3)), on_silhouette, np.random.default_rng(0).uniform(-1.0, 2.5, (300, 3))]
+    alone = [canon.free_space_violation(points, [blind, edge], 0.01, 0.5, window=3) for points in sets]
+    assert canon.free_space_violations(sets, [blind, edge], 0.01, 0.5, window=3) == alone
 
 
 def test_free_space_charges_the_hypotheses_whose_prior_mesh_stands_where_the_views_saw_through():

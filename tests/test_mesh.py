@@ -206,6 +206,21 @@ def test_fill_enclosed_cavities_fills_a_closed_shell_and_keeps_an_open_one():
     np.testing.assert_array_equal(fill_enclosed_cavities(bowl, 2.0), bowl)  # its inside is seen from outside
 
 
+def test_grid_morphology_is_scipys_bit_for_bit():
+    from scipy import ndimage
+
+    from prenom_warp.mesh import _dilate6, _erode6, _fill_holes6
+
+    rng = np.random.default_rng(0)
+    six = ndimage.generate_binary_structure(3, 1)
+    for shape in ((1, 1, 1), (1, 7, 3), (9, 11, 13), (24, 24, 24)):
+        for fraction in (0.3, 0.6, 0.9):
+            mask = rng.uniform(size=shape) < fraction
+            np.testing.assert_array_equal(_dilate6(mask), ndimage.binary_dilation(mask, six))
+            np.testing.assert_array_equal(_erode6(_erode6(mask)), ndimage.binary_erosion(mask, six, iterations=2))
+            np.testing.assert_array_equal(_fill_holes6(mask), ndimage.binary_fill_holes(mask))
+
+
 def test_extract_mesh_fills_cavities_unless_asked_not_to(fitted_field):
     filled = extract_mesh(fitted_field, resolution=32)
     raw = extract_mesh(fitted_field, resolution=32, fill_cavities=False)

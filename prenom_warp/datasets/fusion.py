@@ -25,6 +25,7 @@ __all__ = [
     "remove_isolated",
     "PointFusion",
     "fuse_frames",
+    "point_bounds",
     "robust_bounds",
     "fit_box",
 ]
@@ -65,7 +66,9 @@ def backproject(
     keep = depth > 0
     if mask is not None:
         keep &= mask
-    v, u = np.nonzero(keep)
+    # The same pixels in the same order as np.nonzero(keep), ~10x faster: numpy's 2-D nonzero cost
+    # ~1 ms a 640 x 480 mask, most of a detection's back-projection (issue 10).
+    v, u = np.divmod(np.flatnonzero(keep), keep.shape[1])
     z = depth[v, u].astype(np.float64)
     points = np.stack([(u - intrinsics.cx) / intrinsics.fx * z, (v - intrinsics.cy) / intrinsics.fy * z, z], axis=-1)
     return points if T_world_camera is None else transform_points(T_world_camera, points)
@@ -188,10 +191,27 @@ class PointFusion:
         return self._fused()[0]
 
 
+def point_bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis (min, max) of (n_points, 3) points, ``points.min(axis=0)`` and ``points.max(axis=0)``.
+
+    Reduced along contiguous rows of the transposed points: numpy reduces axis
+    0 of an (n, 3) array three values at a time, 20x slower for a fused cloud
+    (0.6 against 0.03 ms at 8000 points; association takes a track's extent
+    for every cloud test). Minima and maxima are exact, so the values are the same.
+    """
+    columns = np.ascontiguousarray(np.asarray(points).T)
+    return columns.min(axis=1), columns.max(axis=1)
+
+
 def robust_bounds(points: np.ndarray, tail: float = 0.001) -> tuple[np.ndarray, np.ndarray]:
     """Per-axis (lo, hi) percentiles leaving a fraction ``tail`` of the points out on each side."""
     if len(points) == 0:
         raise InputValueError("robust_bounds: no points")
+    if tail == 0:
+        # The 0th and 100th percentiles of finite points are their extremes (np.percentile
+        # interpolates there with weight 0), found without its partitions (the mapper's
+        # default tail, ~200 boxes a room sequence).
+        return point_bounds(points)
     lo = np.percentile(points, 100.0 * tail, axis=0)
     hi = np.percentile(points, 100.0 * (1.0 - tail), axis=0)
     return lo, hi

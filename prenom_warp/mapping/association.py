@@ -39,7 +39,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from ..datasets.fusion import PointFusion, backproject, transform_points, voxel_downsample
+from ..datasets.fusion import PointFusion, backproject, point_bounds, transform_points, voxel_downsample
 from ..errors import InputValueError
 from ..frames import CameraIntrinsics, Detection, RGBDFrame
 
@@ -58,6 +58,7 @@ __all__ = [
     "cloud_tests",
     "farthest_point_sample",
     "centroid_ttest",
+    "ranksums_pvalues",
     "viewpoint_range_deg",
 ]
 
@@ -182,18 +183,41 @@ def euclidean_clusters(points: np.ndarray, tolerance: float) -> np.ndarray:
     """
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64)
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
     pairs = cKDTree(points).query_pairs(tolerance, output_type="ndarray")
-    n = len(points)
-    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
+    labels = _components(len(points), pairs)
     counts = np.bincount(labels)
     rank = np.empty_like(counts)
     rank[np.argsort(-counts, kind="stable")] = np.arange(len(counts))
     return rank[labels].astype(np.int64)
+
+
+def _components(n: int, pairs: np.ndarray) -> np.ndarray:
+    """(n,) labels 0, 1, ... of the connected components of the graph on ``n`` nodes with edges ``pairs``
+    ((m, 2) int), numbered in the order of each component's smallest node, as
+    ``scipy.sparse.csgraph.connected_components`` numbers them.
+
+    Union-find in a few array passes (hook each edge's larger root under the
+    smaller, then jump every node to its root; 2-4 rounds for an object's
+    cloud): scipy's sparse-matrix checks and conversions cost more than its
+    search, for ~400 clouds a room sequence (issue 10).
+    """
+    parent = np.arange(n)  # parent[x] <= x throughout, so a component's root is its smallest node
+    i, j = pairs[:, 0], pairs[:, 1]
+    while True:
+        root_i, root_j = parent[i], parent[j]
+        apart = root_i != root_j
+        if not apart.any():
+            break
+        root_i, root_j = root_i[apart], root_j[apart]
+        np.minimum.at(parent, np.maximum(root_i, root_j), np.minimum(root_i, root_j))
+        while True:
+            grandparent = parent[parent]
+            if np.array_equal(grandparent, parent):
+                break
+            parent = grandparent
+    return np.unique(parent, return_inverse=True)[1]
 
 
 def main_clusters(points: np.ndarray, tolerance: float, min_fraction: float) -> np.ndarray:
@@ -336,7 +360,7 @@ def centroid_ttest(history: np.ndarray, centroid: np.ndarray, std_floor) -> floa
         centroid: (3,) metres.
         std_floor: metres, a number or (3,) per axis.
     """
-    from scipy import stats
+    from scipy import special
 
     history = np.asarray(history, dtype=np.float64)
     n = len(history)
@@ -344,7 +368,49 @@ def centroid_ttest(history: np.ndarray, centroid: np.ndarray, std_floor) -> floa
         raise InputValueError("centroid_ttest: needs at least two centroids in the history")
     s = np.maximum(history.std(axis=0, ddof=1), std_floor)
     t = (history.mean(axis=0) - np.asarray(centroid, dtype=np.float64)) / (s * np.sqrt(1.0 + 1.0 / n))
-    return float((2.0 * stats.t.sf(np.abs(t), df=n - 1)).min())
+    # scipy.stats.t.sf(|t|, n - 1) is special.stdtr(n - 1, -|t|); called directly, without the
+    # distribution's argument checks (a third of this function's time, ~380 calls a room sequence).
+    return float((2.0 * special.stdtr(n - 1, -np.abs(t))).min())
+
+
+def ranksums_pvalues(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Two-sided p-values of the Wilcoxon rank-sum test per column: ``scipy.stats.ranksums(a, b, axis=0).pvalue``.
+
+    The same statistic and normal approximation as scipy's ranksums, on all
+    columns at once and without importing scipy.stats: its ``axis`` handling
+    ran the test column by column through ``np.apply_along_axis`` (2 ms of a
+    cloud test's ~2.3 ms), and its import (its distributions' docstrings
+    parsed) cost the room's first association about 1 s (issue 10). The
+    ranks, average ranks of ties, are half-integers and their sums exact in
+    float64, so the p-values are scipy's bit for bit.
+
+    Args:
+        a: (n1, k), b: (n2, k), n1, n2 >= 1, no NaN.
+    """
+    from scipy import special
+
+    n1, n2 = len(a), len(b)
+    s = np.sum(_average_ranks(np.concatenate((a, b)))[:n1], axis=0)
+    z = (s - n1 * (n1 + n2 + 1) / 2.0) / np.sqrt(n1 * n2 * (n1 + n2 + 1) / 12.0)
+    return 2 * special.ndtr(-np.abs(z))
+
+
+def _average_ranks(x: np.ndarray) -> np.ndarray:
+    """(n, k) float64 ranks (1 to n) of each column's values, ties sharing their mean rank
+    (``scipy.stats.rankdata(x, axis=0)``)."""
+    n = len(x)
+    order = np.argsort(x, axis=0, kind="stable")
+    ordered = np.take_along_axis(x, order, axis=0)
+    position = np.broadcast_to(np.arange(n)[:, None], x.shape)
+    starts = np.ones(x.shape, dtype=bool)  # where a run of equal values begins / ends, in sorted order
+    starts[1:] = ordered[1:] != ordered[:-1]
+    ends = np.ones(x.shape, dtype=bool)
+    ends[:-1] = starts[1:]
+    first = np.maximum.accumulate(np.where(starts, position, 0), axis=0)
+    last = np.minimum.accumulate(np.where(ends, position, n)[::-1], axis=0)[::-1]
+    ranks = np.empty(x.shape, dtype=np.float64)
+    np.put_along_axis(ranks, order, 0.5 * (first + last + 2), axis=0)  # the mean of ranks first + 1 ... last + 1
+    return ranks
 
 
 def cloud_tests(
@@ -375,14 +441,13 @@ def _cloud_tests(
     """cloud_tests given the merged cloud (the track's fused cloud with the new
     points) and, if known, the track cloud's farthest-point sample; returns
     the test and the merged cloud's sample (the track's sample once merged)."""
-    from scipy import stats
-
     a = farthest_point_sample(track_points, config.n_test_points) if track_sample is None else track_sample
     b = farthest_point_sample(merged, config.n_test_points)
-    ranksum_p = float(stats.ranksums(a, b, axis=0).pvalue.min())  # per axis, in one call
+    ranksum_p = float(ranksums_pvalues(a, b).min())  # per axis
     ttest_p = None
     if len(centroid_history) >= max(2, config.min_history):
-        extent = track_points.max(axis=0) - track_points.min(axis=0)
+        lo, hi = point_bounds(track_points)
+        extent = hi - lo
         floor = np.maximum(config.centroid_std_floor, config.centroid_std_fraction * extent)
         ttest_p = centroid_ttest(centroid_history, merged.mean(axis=0), floor)
     passed = ranksum_p >= config.ranksum_alpha and (ttest_p is None or ttest_p >= config.ttest_alpha)
@@ -516,8 +581,7 @@ class Track:
         return len(self.sightings)
 
     def aabb(self) -> tuple[np.ndarray, np.ndarray]:
-        points = self.points()
-        return points.min(axis=0), points.max(axis=0)
+        return point_bounds(self.points())
 
     def box3d(self) -> tuple[np.ndarray, np.ndarray]:
         """(T_world_box, size) for projected IoU: the object state's box, else the cloud's AABB."""

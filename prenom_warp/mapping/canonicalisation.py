@@ -381,7 +381,9 @@ def mesh_distance(points: np.ndarray, state: ObjectState, mesh_vertices: np.ndar
     from scipy.spatial import cKDTree
 
     reference = reference_points(mesh_vertices, mesh_faces, state, n_reference, seed)
-    distance, _ = cKDTree(reference).query(np.asarray(points, dtype=np.float64))
+    # workers=-1: the nearest-point queries are independent, so every core takes a share (same
+    # distances; 70 queries of the whole cloud per room sequence were ~1 s of host time on the GPU hosts).
+    distance, _ = cKDTree(reference).query(np.asarray(points, dtype=np.float64), workers=-1)
     return float(np.mean(distance))
 
 
@@ -404,15 +406,31 @@ def free_space_violation(points: np.ndarray, views, margin: float, cap: float, d
         margin, cap: metres.
         device: torch device of the projections (None: the CPU).
     """
+    return free_space_violations([points], views, margin, cap, device, window)[0]
+
+
+def free_space_violations(point_sets, views, margin: float, cap: float, device=None, window: int = 1) -> list:
+    """:func:`free_space_violation` of each of ``point_sets`` ((n_i, 3) world points each), the same values.
+
+    All sets are projected together, one pass per view (a canonicalisation
+    scores its 5-8 hypotheses against the same 16 views: 1120 small
+    projections per room sequence otherwise, each a dozen torch calls).
+    """
     device = torch.device("cpu") if device is None else torch.device(device)
-    world = torch.as_tensor(np.asarray(points, dtype=np.float32), device=device).reshape(-1, 3)
-    if world.shape[0] == 0:
-        return 0.0
+    sets = [np.asarray(points, dtype=np.float32).reshape(-1, 3) for points in point_sets]
+    sizes = [len(points) for points in sets]
+    if sum(sizes) == 0:
+        return [0.0] * len(sets)
+    world = torch.as_tensor(np.concatenate(sets), device=device)
     worst = torch.zeros(world.shape[0], dtype=torch.float32, device=device)
     for view in eroded_views(views, window, device):
         z, depth, seen = depths_in_view(world, np.eye(4), view)
         worst = torch.maximum(worst, torch.where(seen, depth - z - margin, torch.zeros_like(z)))
-    return float(worst.clamp(0.0, cap).mean())
+    # Each set's mean over its own rows in a fresh tensor, as if it had been projected alone (a
+    # reduction's order may depend on where its data starts); one copy to the host for all of them.
+    parts = [part.clone().mean() for part in worst.clamp(0.0, cap).split(sizes) if len(part)]
+    means = iter(torch.stack(parts).cpu().tolist())
+    return [next(means) if size else 0.0 for size in sizes]
 
 
 def eroded_views(views, window: int, device=None) -> list:
@@ -452,9 +470,17 @@ def _eroded_depth(depth, window: int, device: torch.device) -> torch.Tensor:
         _ERODED_CACHE.move_to_end(key)
         return cached[1]
     tensor = depth if isinstance(depth, torch.Tensor) else torch.as_tensor(np.ascontiguousarray(depth, dtype=np.float32))
-    tensor = tensor.to(device=device, dtype=torch.float32)
-    if window > 1:
-        tensor = -torch.nn.functional.max_pool2d(-tensor[None, None], window, stride=1, padding=window // 2)[0, 0]
+    if window > 1 and device.type == "cpu":
+        # OpenCV's erosion: the same minimum (its default border is ignored, as max_pool2d's
+        # padding is; depths are finite), ~50x faster than torch's CPU max_pool2d (14 ms a view).
+        import cv2
+
+        image = np.ascontiguousarray(tensor.detach().cpu().numpy(), dtype=np.float32)
+        tensor = torch.from_numpy(cv2.erode(image, np.ones((window, window), np.uint8)))
+    else:
+        tensor = tensor.to(device=device, dtype=torch.float32)
+        if window > 1:
+            tensor = -torch.nn.functional.max_pool2d(-tensor[None, None], window, stride=1, padding=window // 2)[0, 0]
     try:
         source = weakref.ref(depth)
     except TypeError:  # an object without weak references: not cached
@@ -895,10 +921,12 @@ def canonicalise(
         used_views = eroded_views(evenly_spread(list(views), config.free_space_views), config.free_space_window, device)
     for i in kept:
         distances[i] = mesh_distance(points, candidates[i].state, vertices, prior.mesh_faces, config.n_reference_points, config.seed)
-        if used_views:
-            reference = reference_points(vertices, prior.mesh_faces, candidates[i].state, config.n_reference_points, config.seed)
-            free_space[i] = free_space_violation(reference, used_views, config.free_space_margin, config.free_space_cap, device,
-                                                 config.free_space_window)
+    if used_views:  # every kept hypothesis's placed mesh against the views in one pass per view
+        references = [reference_points(vertices, prior.mesh_faces, candidates[i].state, config.n_reference_points, config.seed)
+                      for i in kept]
+        violations = free_space_violations(references, used_views, config.free_space_margin, config.free_space_cap, device,
+                                           config.free_space_window)
+        free_space = dict(zip(kept, violations))
     scores = {i: distances[i] + config.free_space_weight * free_space.get(i, 0.0) for i in kept}
     order = sorted(kept, key=lambda i: scores[i])  # stable: ties keep the sweep's order
     best = candidates[order[0]]

@@ -407,6 +407,7 @@ class Mapper:
         # degenerate input must be reported, never dropped silently (issue 12).
         self.skipped: list[dict] = []
         self._digest_pool: Optional[ThreadPoolExecutor] = None
+        self._lines_pool: Optional[ThreadPoolExecutor] = None  # detect_lines beside association (_lines_later)
         # Optionally the first object's one-time costs (CUDA context, Warp modules)
         # paid on a thread while the first frames are associated (warmup.py).
         if warm_up is None:
@@ -428,6 +429,7 @@ class Mapper:
         step = self.step_count
         self.step_count += 1
         start = time.perf_counter()
+        lines = self._lines_later(frame)
         if not frame.detections:
             self.skipped.append(dict(kind="frame", step=step, frame_index=frame.index, reason="no detections"))
         observations = []
@@ -440,7 +442,7 @@ class Mapper:
         results = self.associator.associate(observations)
         self._charge("association", start)
         start = time.perf_counter()
-        self._collect_keyframes(frame, step, results)
+        self._collect_keyframes(frame, step, results, lines)
         self._merge_tracks()
         self._charge("keyframes", start)
         if not self.config.offline:
@@ -503,7 +505,21 @@ class Mapper:
 
         return self._digest_pool.submit(frame_digest, view)
 
-    def _collect_keyframes(self, frame: RGBDFrame, step: int, results) -> None:
+    def _lines_later(self, frame: RGBDFrame) -> Optional[Future]:
+        """The frame's line segments (``detect_lines``), detected on a background thread while the
+        frame's detections are associated, when a keyframe is likely: an object would take this view
+        (or none exists yet). OpenCV's LSD (about 15 ms a frame, a second of the room's sequence)
+        releases the GIL, so it runs beside association's Python instead of after it.
+        """
+        if not frame.detections:
+            return None
+        if self.objects and not any(o.wants_keyframe(frame.T_world_camera, self.config) for o in self.objects.values()):
+            return None  # _collect_keyframes detects them itself if a new object takes a keyframe
+        if self._lines_pool is None:
+            self._lines_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="prenom-lines")
+        return self._lines_pool.submit(detect_lines, frame.rgb)
+
+    def _collect_keyframes(self, frame: RGBDFrame, step: int, results, pending_lines: Optional[Future] = None) -> None:
         lines = None
         digest = None
         for observation, track, _ in results:
@@ -512,8 +528,8 @@ class Mapper:
                 obj = self.objects[track.id] = MappedObject(track)
             if not obj.wants_keyframe(frame.T_world_camera, self.config):
                 continue
-            if lines is None:
-                lines = detect_lines(frame.rgb)  # once per frame, shared by its objects
+            if lines is None:  # once per frame, shared by its objects
+                lines = pending_lines.result() if pending_lines is not None else detect_lines(frame.rgb)
             detection = observation.detection
             mask = frame.instance_mask == detection.instance_id
             segments = object_lines(lines, mask, frame.depth, frame.intrinsics, frame.T_world_camera, self._state_config)

@@ -214,29 +214,49 @@ def object_lines(
     support = dilated[rows, cols].mean(axis=1)
     keep = support >= config.min_line_support
     p0, p1, lengths = p0[keep], p1[keep], lengths[keep]
-    anchors, kept = [], []
-    valid = object_mask & (depth > 0)
-    for i, mid in enumerate((p0 + p1) / 2.0):
-        # The object's own depth near the midpoint: an outline segment has
-        # background on one side, so only the object's pixels count.
-        u, v = int(round(mid[0])), int(round(mid[1]))
-        y0, y1, x0, x1 = max(0, v - r - 1), min(h, v + r + 2), max(0, u - r - 1), min(w, u + r + 2)
-        window = valid[y0:y1, x0:x1]
-        if not window.any():
-            continue
-        z = float(np.median(depth[y0:y1, x0:x1][window]))
-        anchors.append([(mid[0] - intrinsics.cx) / intrinsics.fx * z, (mid[1] - intrinsics.cy) / intrinsics.fy * z, z])
-        kept.append(i)
-    kept = np.asarray(kept, dtype=int)
+    mids = (p0 + p1) / 2.0
+    # The object's own depth near each midpoint: an outline segment has
+    # background on one side, so only the object's pixels count.
+    z, seen = _window_medians(np.round(mids).astype(int), object_mask & (depth > 0), depth, r + 1)
+    kept = np.flatnonzero(seen)
+    mids, z = mids[kept], z[kept].astype(np.float64)
+    x, y = (mids[:, 0] - intrinsics.cx) / intrinsics.fx * z, (mids[:, 1] - intrinsics.cy) / intrinsics.fy * z
+    anchors = np.stack([x, y, z], axis=1)
     d = (p1 - p0)[kept] if len(kept) else np.zeros((0, 2))
     return LineObservation(
-        anchors=np.asarray(anchors, dtype=np.float64).reshape(-1, 3),
+        anchors=anchors.reshape(-1, 3),
         angles=np.arctan2(d[:, 1], d[:, 0]),
         lengths=lengths[kept] if len(kept) else np.zeros(0),
         R_camera_world=np.asarray(T_world_camera, dtype=np.float64)[:3, :3].T,
         fx=float(intrinsics.fx),
         fy=float(intrinsics.fy),
     )
+
+
+def _window_medians(centres: np.ndarray, valid: np.ndarray, values: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per (column, row) pixel in ``centres`` ((n, 2) int), the median of ``values`` over the ``valid`` pixels of
+    its window of rows and columns ``[c - half, c + half]`` clipped to the image, as ``np.median`` gives it
+    (the mean of the two middle values in the values' dtype for an even count); and whether it had any.
+
+    All windows at once: one gather and a sort instead of a mask, a
+    selection and ``np.median`` per segment (~20 a keyframe's object, 256
+    objects a room sequence: most of object_lines' time; issue 10).
+    """
+    h, w = valid.shape
+    offsets = np.arange(-half, half + 1)
+    rows = (centres[:, 1, None] + offsets)[:, :, None]  # (n, k, 1)
+    cols = (centres[:, 0, None] + offsets)[:, None, :]  # (n, 1, k)
+    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    rows, cols = np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)
+    shape = (len(centres), len(offsets) ** 2)
+    use = (inside & valid[rows, cols]).reshape(shape)
+    window = np.where(use, values[rows, cols].reshape(shape), np.inf)  # invalid pixels sort last
+    window.sort(axis=1)
+    count = use.sum(axis=1)
+    lower = np.take_along_axis(window, np.maximum(count - 1, 0)[:, None] // 2, axis=1)[:, 0]
+    upper = np.take_along_axis(window, np.minimum(count // 2, window.shape[1] - 1)[:, None], axis=1)[:, 0]
+    medians = np.where(count % 2 == 1, lower, (lower + upper) / 2)
+    return medians, count > 0
 
 
 def _image_directions(obs: LineObservation, directions_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
