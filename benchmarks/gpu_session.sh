@@ -55,15 +55,17 @@ map_room() {  # $1: priors (those in $PRIORS, then the shipped ones), none, warm
   # torch_adam (priors, PRENOM_ADAM=torch: torch.optim.Adam, the trainers' optimizer until session 16)
   # or session15 (priors, torch.optim.Adam, torch.cuda.graph's capture and the loop compositing
   # kernels: session 15's settings) or torch_mlp (priors, PRENOM_MLP=torch: torch's layers, the
-  # fields' MLP on CUDA until session 17); $2: log lines to show. Timed, evaluated.
+  # fields' MLP on CUDA until session 17); a trailing digit repeats a variant (priors2: priors
+  # again, e.g. once the kernel cache is warm); $2: log lines to show. Timed, evaluated.
   local p="$1" s w=0 a=warp c=own k=auto m=auto pr=(--priors "$PRIORS") cache="$WARP_CACHE_PATH"
-  [ "$p" = torch_adam ] && a=torch
-  [ "$p" = session15 ] && a=torch c=torch k=loop
-  [ "$p" = torch_mlp ] && m=torch
-  [ "$p" = none ] && pr=(--no-priors)
-  [ "$p" = synced ] && pr=(--priors "$PRIORS" --config benchmarks/configs/map_sync_timings.json)
-  [ "$p" = warmup ] && w=1
-  [ "$p" = cold ] && cache="$(mktemp -d)"
+  local v="${p%[0-9]}"
+  [ "$v" = torch_adam ] && a=torch
+  [ "$v" = session15 ] && a=torch c=torch k=loop
+  [ "$v" = torch_mlp ] && m=torch
+  [ "$v" = none ] && pr=(--no-priors)
+  [ "$v" = synced ] && pr=(--priors "$PRIORS" --config benchmarks/configs/map_sync_timings.json)
+  [ "$v" = warmup ] && w=1
+  [ "$v" = cold ] && cache="$(mktemp -d)"
   stamp "map room ($p)"
   s=$(date +%s%N)
   WARP_CACHE_PATH="$cache" PRENOM_WARMUP=$w PRENOM_ADAM=$a PRENOM_CAPTURE=$c PRENOM_RENDER_KERNELS=$k PRENOM_MLP=$m prenom map "$ROOM" --format cube-diorama --device "$dev" "${pr[@]}" "${mf[@]}" --out "$W/map_room_$p" \
@@ -212,6 +214,7 @@ map)
   mf=(); [ "$DRY" = 1 ] && mf=(--max-frames 6 --iterations 5 --frame-iterations 2 --rays 256)
   # shellcheck disable=SC2086
   for p in ${MAPS:-cold priors none warmup}; do map_room "$p" 12; done
+  if [ "${PROFILE:-1}" = 1 ]; then  # PROFILE=0: no cProfile'd run
   stamp "map room (priors) under cProfile"
   python3 -m cProfile -o "$W/map_room.prof" -m prenom_warp.cli map "$ROOM" --format cube-diorama --device "$dev" \
     --priors "$PRIORS" "${mf[@]}" --out "$W/map_room_profiled" > "$W/map_room_profiled.log" 2>&1
@@ -222,6 +225,7 @@ stats.sort_stats("cumulative").print_stats(70)
 stats.sort_stats("tottime").print_stats(40)
 PY
   cp "$W/map_room_profile.txt" "$OUT/"
+  fi
   stamp "done"
   pack
   ;;
