@@ -110,6 +110,11 @@ auto bf16_bits = [](float f) -> unsigned short {
 STORAGES = ("float32", "bfloat16")
 
 
+def _unrolled(n: int, body: str, index: str = "c") -> str:
+    """C++ for ``body`` at index = 0 .. n-1, fully unrolled (register arrays need constant indices)."""
+    return f"#pragma unroll\nfor (int {index} = 0; {index} < {n}; ++{index}) {body}"
+
+
 class _Code:
     """C++ for one thread's ``S`` samples: sample t of thread i is ``i + t *
     stride`` (each store of a warp coalesced), register arrays ``[S][...]``."""
@@ -148,7 +153,8 @@ class _Code:
         self("#if defined(__CUDA_ARCH__)")
         for name, size in sizes.items():
             self(f"__shared__ __align__(16) float shared_{name}[{size}];",
-                 f"for (int e = threadIdx.x; e < {size}; e += blockDim.x) shared_{name}[e] = (&wp::index({name}, k, 0, 0))[e];")  # fmt: skip
+                 f"for (int e = threadIdx.x; e < {size}; e += blockDim.x)",
+                 f"    shared_{name}[e] = (&wp::index({name}, k, 0, 0))[e];")  # fmt: skip
         self("__syncthreads();")
         for name in sizes:
             self(f"const float* __restrict__ {name.upper()} = shared_{name};")
@@ -162,18 +168,18 @@ class _Code:
         time where rows are 16-byte multiples (load4), else one by one."""
         self(f"float {name}[{n}];")
         if n % 4 == 0:
-            self("#pragma unroll", f"for (int q = 0; q < {n // 4}; ++q) load4({weights} + ({row}) * {n} + 4 * q, {name} + 4 * q);")
+            self(_unrolled(n // 4, f"load4({weights} + ({row}) * {n} + 4 * q, {name} + 4 * q);", index="q"))
         else:
             self("#pragma unroll", f"for (int c = 0; c < {n}; ++c) {name}[c] = {weights}[({row}) * {n} + c];")
 
     def dot(self, out: str, row: str, n: int, vector: str) -> None:
         """``float out[S]``: out[t] = sum_c row[c] * vector[t][c], c in order."""
         self(f"float {out}[{self.S}];")
-        self.per_sample(f"{out}[t] = 0.0f;\n#pragma unroll\nfor (int c = 0; c < {n}; ++c) {out}[t] = fmaf({row}[c], {vector}[t][c], {out}[t]);")
+        self.per_sample(f"{out}[t] = 0.0f;\n" + _unrolled(n, f"{out}[t] = fmaf({row}[c], {vector}[t][c], {out}[t]);"))
 
     def axpy(self, acc: str, row: str, n: int, scale: str) -> None:
         """acc[t][c] += row[c] * scale for every c and sample t (``scale`` an expression of t)."""
-        self.per_sample(f"#pragma unroll\nfor (int c = 0; c < {n}; ++c) {acc}[t][c] = fmaf({row}[c], {scale}, {acc}[t][c]);")
+        self.per_sample(_unrolled(n, f"{acc}[t][c] = fmaf({row}[c], {scale}, {acc}[t][c]);"))
 
     def zeros(self, name: str, n: int) -> None:
         self(f"float {name}[{self.S}][{n}];", "#pragma unroll",
@@ -191,7 +197,7 @@ class _Code:
              f"const int stride = (n + {self.S - 1}) / {self.S};")  # fmt: skip
         self.shared_weights()
         self(f"float x[{self.S}][{self.n_in}];")
-        self.per_sample(f"#pragma unroll\nfor (int c = 0; c < {self.n_in}; ++c) x[t][c] = ok ? wp::index(xT, k, c, it) : 0.0f;")
+        self.per_sample(_unrolled(self.n_in, "x[t][c] = ok ? wp::index(xT, k, c, it) : 0.0f;"))
         if store_acts and self.storage == "bfloat16":  # the input too, for dW_0's bfloat16 GEMM
             self.per_sample(f"if (ok) {{\n#pragma unroll\nfor (int c = 0; c < {self.n_in}; ++c) "
                             f"wp::index(x_store, k, c, it) = bf16_bits(x[t][c]);\n}}")  # fmt: skip
@@ -224,7 +230,7 @@ def _forward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples: 
     code("#pragma unroll", f"for (int c = 0; c < {n_out}; ++c) {{", f"const float v = WOUT[c * {width} + j];")
     code.per_sample("o[t][c] = fmaf(v, s[t] > 0.0f ? s[t] : 0.0f, o[t][c]);")
     code("}", "}")
-    code.per_sample(f"if (ok) {{\n#pragma unroll\nfor (int c = 0; c < {n_out}; ++c) wp::index(out, k, it, c) = o[t][c];\n}}")
+    code.per_sample("if (ok) {\n" + _unrolled(n_out, "wp::index(out, k, it, c) = o[t][c];") + "\n}")
     return code.text()
 
 
@@ -234,7 +240,7 @@ def _backward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples:
     S, last = code.S, n_hidden - 1
     source, n_source, weights = code.layer_inputs(last)
     code(f"float g[{S}][{n_out}];")
-    code.per_sample(f"#pragma unroll\nfor (int c = 0; c < {n_out}; ++c) g[t][c] = ok ? wp::index(grad_out, k, it, c) : 0.0f;")
+    code.per_sample(_unrolled(n_out, "g[t][c] = ok ? wp::index(grad_out, k, it, c) : 0.0f;"))
     # acc{l}[t]: W_l^T d_l, the cotangent of hidden layer l's input (acc0: of x).
     code.zeros(f"acc{last}", n_source)
     # The last hidden layer one unit j at a time: its activation, its cotangent
@@ -264,7 +270,7 @@ def _backward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples:
         code.load_row("w", below_weights, "r", n_below)
         code.axpy(f"acc{layer}", "w", n_below, f"d{layer}[t][r]")
         code("}")
-    code.per_sample(f"if (ok) {{\n#pragma unroll\nfor (int c = 0; c < {n_in}; ++c) wp::index(grad_x, k, it, c) = acc0[t][c];\n}}")
+    code.per_sample("if (ok) {\n" + _unrolled(n_in, "wp::index(grad_x, k, it, c) = acc0[t][c];") + "\n}")
     return code.text()
 
 

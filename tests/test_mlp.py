@@ -20,24 +20,15 @@ from prenom_warp.batched import StackedFields
 from prenom_warp.errors import InputTypeError, InputValueError
 from prenom_warp.field import NeRFArchitecture, ObjectField
 from prenom_warp.ops import mlp as fused
+from prenom_warp.ops import sample_mlp
 from prenom_warp.reference import mlp as twin
+
+from _mlp_helpers import grads as _grads
+from _mlp_helpers import mlp_weights as _weights
 
 # (n_in, width, hidden layers): the shipped priors' shapes (16x1, 32x1, 32x2,
 # 32x3), a 64-wide and a 128-wide single layer, and an input width other than 32.
 SHAPES = [(32, 16, 1), (32, 32, 2), (32, 32, 3), (32, 64, 1), (32, 128, 1), (24, 16, 2)]
-
-
-def _weights(n_in, width, n_hidden, generator, lead=(), n_out=4):
-    widths = [n_in] + [width] * n_hidden + [n_out]
-    # Scaled like Xavier so activations stay O(1) through the layers.
-    return [
-        (torch.randn(*lead, o, i, generator=generator) * (2.0 / (i + o)) ** 0.5).requires_grad_()
-        for i, o in zip(widths[:-1], widths[1:])
-    ]
-
-
-def _grads(out, inputs, cotangent):
-    return torch.autograd.grad(out, inputs, cotangent)
 
 
 @pytest.fixture
@@ -45,6 +36,21 @@ def fused_backend():
     previous = fused.set_mlp_backend("fused")
     yield
     fused.set_mlp_backend(previous)
+
+
+# The two Warp MLPs, for the tests both must pass: (backend name, single-object op).
+WARP_MLPS = [("fused", fused.mlp_forward), ("per_sample", sample_mlp.sample_mlp_forward)]
+
+
+@pytest.fixture(params=WARP_MLPS, ids=[name for name, _ in WARP_MLPS])
+def warp_mlp(request):
+    """(name, op) of each Warp MLP, with the fields' backend set to it and the
+    per-sample backward's stores in float32 (exact comparisons with torch)."""
+    name, op = request.param
+    previous, previous_storage = fused.set_mlp_backend(name), sample_mlp.set_grad_storage("float32")
+    yield name, op
+    fused.set_mlp_backend(previous)
+    sample_mlp.set_grad_storage(previous_storage)
 
 
 # float32 sums of up to 128 products in another order (the tile GEMM's
@@ -65,14 +71,14 @@ def test_forward_and_gradients_match_the_twin(device, n_in, width, n_hidden):
         torch.testing.assert_close(a, b, **TOL)
 
 
-def test_feature_major_input_is_read_without_a_copy_and_gives_the_same_result():
+def test_feature_major_input_gives_the_same_result(warp_mlp):
+    _, op = warp_mlp
     g = torch.Generator().manual_seed(1)
     buffer = torch.rand(32, 200, generator=g)  # the hash encoding's feature-major layout
     weights = _weights(32, 16, 1, g)
     transposed_view = buffer.t()
     assert not transposed_view.is_contiguous()
-    torch.testing.assert_close(fused.mlp_forward(transposed_view, weights),
-                               fused.mlp_forward(transposed_view.contiguous(), weights), rtol=0, atol=0)  # fmt: skip
+    torch.testing.assert_close(op(transposed_view, weights), op(transposed_view.contiguous(), weights), rtol=0, atol=0)
 
 
 def test_batched_objects_match_each_object_alone():
@@ -113,10 +119,11 @@ def test_blocks_walking_several_chunks_give_the_same_result(monkeypatch, chunks)
         torch.testing.assert_close(a, b, **TOL)
 
 
-def test_empty_batch():
+def test_empty_batch(warp_mlp):
+    _, op = warp_mlp
     weights = _weights(32, 16, 1, torch.Generator().manual_seed(3))
     x = torch.zeros(0, 32, requires_grad=True)
-    out = fused.mlp_forward(x, weights)
+    out = op(x, weights)
     assert out.shape == (0, 4)
     grads = torch.autograd.grad(out.sum(), [x, *weights])
     assert grads[0].shape == (0, 32) and all(float(g.abs().sum()) == 0.0 for g in grads[1:])
@@ -152,22 +159,23 @@ def test_bad_input_names_the_argument():
         fused.set_mlp_backend("cublas")
 
 
-def test_the_field_uses_the_fused_mlp_where_asked_and_matches_the_torch_layers(fused_backend):
+def test_the_field_runs_the_mlp_asked_for_and_matches_the_torch_layers(warp_mlp):
+    name, _ = warp_mlp
     arch = NeRFArchitecture(n_levels=8, log2_hashmap_size=12, base_resolution=8, per_level_scale=1.5,
                             n_neurons=32, n_hidden_layers=2)  # fmt: skip
     field = ObjectField(arch, seed=5)
     points = torch.rand(500, 3, generator=torch.Generator().manual_seed(5))
     results = {}
-    for backend in ("fused", "torch"):
+    for backend in (name, "torch"):
         fused.set_mlp_backend(backend)
-        assert fused.uses_fused_mlp(field.device, 16, 32, 2) is (backend == "fused")
+        assert fused.mlp_kind(field.device, 16, 32, 2) == backend
         field.zero_grad()
         rgb, sigma = field(points)
         (rgb.square().sum() + sigma.sum()).backward()
         results[backend] = (rgb.detach(), sigma.detach(), [p.grad.clone() for p in field.parameters()])
-    for a, b in zip(results["fused"][:2], results["torch"][:2]):
+    for a, b in zip(results[name][:2], results["torch"][:2]):
         torch.testing.assert_close(a, b, **TOL)
-    for a, b in zip(results["fused"][2], results["torch"][2]):
+    for a, b in zip(results[name][2], results["torch"][2]):
         # The hash tables' gradient sums the features' cotangents over points.
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
@@ -185,7 +193,7 @@ def test_fused_never_runs_a_shape_that_does_not_fit():
         fused.set_mlp_backend(previous)
 
 
-def test_batched_field_with_the_fused_mlp_matches_its_fields(fused_backend):
+def test_batched_field_with_a_warp_mlp_matches_its_fields(warp_mlp):
     arch = NeRFArchitecture(n_levels=8, log2_hashmap_size=12, base_resolution=8, per_level_scale=1.5, n_neurons=16)
     fields = [ObjectField(arch, seed=s) for s in (1, 2)]
     batch = StackedFields(fields)

@@ -3,6 +3,8 @@
 Forward outputs and gradients (random cotangents) on the Warp CPU device and,
 where present, CUDA; batched objects against each object alone; the fields'
 choice of MLP (ops.mlp.mlp_kind); bad input; the kernels compile for sm_90.
+The tests both Warp MLPs must pass (empty batches, feature-major input, the
+fields and stacked fields against torch's layers) are in tests/test_mlp.py.
 """
 
 from __future__ import annotations
@@ -15,12 +17,13 @@ import textwrap
 import pytest
 import torch
 
-from prenom_warp.batched import StackedFields
 from prenom_warp.errors import InputTypeError, InputValueError
-from prenom_warp.field import NeRFArchitecture, ObjectField
 from prenom_warp.ops import mlp as mlp_ops
 from prenom_warp.ops import sample_mlp
 from prenom_warp.reference import mlp as twin
+
+from _mlp_helpers import grads as _grads
+from _mlp_helpers import mlp_weights as _weights
 
 # (n_in, width, hidden layers): the shipped priors' shapes the kernels take
 # (16x1, 32x1, 32x2), the default 64x1, and input widths other than 32 (fewer
@@ -33,19 +36,6 @@ SHAPES = [(32, 16, 1), (32, 32, 1), (32, 32, 2), (32, 64, 1), (24, 16, 2), (40, 
 TOL = dict(rtol=1e-5, atol=1e-5)
 
 
-def _weights(n_in, width, n_hidden, generator, lead=(), n_out=4):
-    widths = [n_in] + [width] * n_hidden + [n_out]
-    # Scaled like Xavier so activations stay O(1) through the layers.
-    return [
-        (torch.randn(*lead, o, i, generator=generator) * (2.0 / (i + o)) ** 0.5).requires_grad_()
-        for i, o in zip(widths[:-1], widths[1:])
-    ]
-
-
-def _grads(out, inputs, cotangent):
-    return torch.autograd.grad(out, inputs, cotangent)
-
-
 @pytest.fixture(autouse=True)
 def float32_storage():
     """Exact comparisons with the twin: the backward's stores in float32
@@ -53,13 +43,6 @@ def float32_storage():
     previous = sample_mlp.set_grad_storage("float32")
     yield
     sample_mlp.set_grad_storage(previous)
-
-
-@pytest.fixture
-def per_sample_backend():
-    previous = mlp_ops.set_mlp_backend("per_sample")
-    yield
-    mlp_ops.set_mlp_backend(previous)
 
 
 @pytest.mark.parametrize("n_in,width,n_hidden", SHAPES)
@@ -156,25 +139,6 @@ def test_grad_storage_setting_rejects_unknown_names():
         sample_mlp.set_grad_storage("float16")
 
 
-def test_feature_major_input_is_read_in_place_with_the_same_result():
-    g = torch.Generator().manual_seed(1)
-    buffer = torch.rand(32, 200, generator=g)  # the hash encoding's feature-major layout
-    weights = _weights(32, 16, 1, g)
-    transposed_view = buffer.t()
-    assert not transposed_view.is_contiguous()
-    torch.testing.assert_close(sample_mlp.sample_mlp_forward(transposed_view, weights),
-                               sample_mlp.sample_mlp_forward(transposed_view.contiguous(), weights), rtol=0, atol=0)  # fmt: skip
-
-
-def test_empty_batch():
-    weights = _weights(32, 16, 1, torch.Generator().manual_seed(3))
-    x = torch.zeros(0, 32, requires_grad=True)
-    out = sample_mlp.sample_mlp_forward(x, weights)
-    assert out.shape == (0, 4)
-    grads = torch.autograd.grad(out.sum(), [x, *weights])
-    assert grads[0].shape == (0, 32) and all(float(g.abs().sum()) == 0.0 for g in grads[1:])
-
-
 def test_bad_input_names_the_argument():
     g = torch.Generator().manual_seed(4)
     weights = _weights(32, 16, 1, g)
@@ -218,36 +182,6 @@ def test_mlp_kind_per_backend_device_and_shape():
         assert mlp_ops.mlp_kind(cuda, 32, 16, 1) == "torch"
     finally:
         mlp_ops.set_mlp_backend(previous)
-
-
-def test_the_field_with_the_per_sample_mlp_matches_the_torch_layers(per_sample_backend):
-    arch = NeRFArchitecture(n_levels=8, log2_hashmap_size=12, base_resolution=8, per_level_scale=1.5,
-                            n_neurons=32, n_hidden_layers=2)  # fmt: skip
-    field = ObjectField(arch, seed=5)
-    points = torch.rand(500, 3, generator=torch.Generator().manual_seed(5))
-    results = {}
-    for backend in ("per_sample", "torch"):
-        mlp_ops.set_mlp_backend(backend)
-        assert mlp_ops.mlp_kind(field.device, 16, 32, 2) == backend
-        field.zero_grad()
-        rgb, sigma = field(points)
-        (rgb.square().sum() + sigma.sum()).backward()
-        results[backend] = (rgb.detach(), sigma.detach(), [p.grad.clone() for p in field.parameters()])
-    for a, b in zip(results["per_sample"][:2], results["torch"][:2]):
-        torch.testing.assert_close(a, b, **TOL)
-    for a, b in zip(results["per_sample"][2], results["torch"][2]):
-        # The hash tables' gradient sums the features' cotangents over points.
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
-
-
-def test_batched_field_with_the_per_sample_mlp_matches_its_fields(per_sample_backend):
-    arch = NeRFArchitecture(n_levels=8, log2_hashmap_size=12, base_resolution=8, per_level_scale=1.5, n_neurons=16)
-    fields = [ObjectField(arch, seed=s) for s in (1, 2)]
-    batch = StackedFields(fields)
-    points = torch.rand(2, 300, 3, generator=torch.Generator().manual_seed(6))
-    raw = batch.raw_outputs(points)
-    for k, field in enumerate(fields):
-        torch.testing.assert_close(raw[k], field.raw_outputs(points[k]), rtol=0, atol=0)
 
 
 _SM90 = textwrap.dedent(

@@ -181,13 +181,15 @@ RENDER_KERNELS_ENV = "PRENOM_RENDER_KERNELS"
 TILE_LANES = 32
 
 
-def _parse_render_kernels(value) -> str:
-    if value not in RENDER_KERNEL_SETTINGS:
-        raise InputValueError(f"{RENDER_KERNELS_ENV}: expected one of {RENDER_KERNEL_SETTINGS}, got {value!r}")
+def parse_setting(env: str, choices: tuple, value) -> str:
+    """``value`` if it is one of ``choices``; else an InputValueError naming the
+    setting by its environment variable ``env`` (which also sets it)."""
+    if value not in choices:
+        raise InputValueError(f"{env}: expected one of {choices}, got {value!r}")
     return value
 
 
-_render_kernels = _parse_render_kernels(os.environ.get(RENDER_KERNELS_ENV, "auto"))
+_render_kernels = parse_setting(RENDER_KERNELS_ENV, RENDER_KERNEL_SETTINGS, os.environ.get(RENDER_KERNELS_ENV, "auto"))
 
 
 def render_kernels(device: Optional[torch.device] = None) -> str:
@@ -207,7 +209,7 @@ def set_render_kernels(name: str) -> str:
     ``PRENOM_RENDER_KERNELS`` sets the initial choice. CUDA graphs captured
     before keep the kernels they captured."""
     global _render_kernels
-    previous, _render_kernels = _render_kernels, _parse_render_kernels(name)
+    previous, _render_kernels = _render_kernels, parse_setting(RENDER_KERNELS_ENV, RENDER_KERNEL_SETTINGS, name)
     return previous
 
 

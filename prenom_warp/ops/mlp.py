@@ -35,7 +35,7 @@ from typing import Sequence
 import torch
 
 from ..errors import InputTypeError, InputValueError
-from ._common import check_tensor, launch, warp, warp_ctype
+from ._common import check_tensor, launch, parse_setting, warp, warp_ctype
 
 __all__ = [
     "MLP_BACKENDS",
@@ -57,13 +57,7 @@ MAX_WIDTH = 128
 DEFAULT_THREADS = 128
 
 
-def _parse_backend(value) -> str:
-    if value not in MLP_BACKENDS:
-        raise InputValueError(f"{MLP_BACKEND_ENV}: expected one of {MLP_BACKENDS}, got {value!r}")
-    return value
-
-
-_backend = _parse_backend(os.environ.get(MLP_BACKEND_ENV, "auto"))
+_backend = parse_setting(MLP_BACKEND_ENV, MLP_BACKENDS, os.environ.get(MLP_BACKEND_ENV, "auto"))
 
 
 def mlp_backend() -> str:
@@ -75,7 +69,7 @@ def set_mlp_backend(name: str) -> str:
     """Choose the fields' MLP ("auto", "per_sample", "fused" or "torch"); returns
     the previous choice. CUDA graphs captured before keep the MLP they captured."""
     global _backend
-    previous, _backend = _backend, _parse_backend(name)
+    previous, _backend = _backend, parse_setting(MLP_BACKEND_ENV, MLP_BACKENDS, name)
     return previous
 
 

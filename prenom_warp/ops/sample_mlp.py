@@ -34,7 +34,7 @@ from typing import Sequence
 import torch
 
 from ..errors import InputValueError
-from ._common import launch, warp, warp_ctype
+from ._common import launch, parse_setting, warp, warp_ctype
 from .mlp import _check
 
 __all__ = ["GRAD_STORAGES", "grad_storage", "set_grad_storage", "sample_mlp_fits", "sample_mlp_forward",
@@ -44,13 +44,7 @@ GRAD_STORAGES = ("float32", "bfloat16")
 GRAD_STORAGE_ENV = "PRENOM_MLP_GRAD_STORAGE"
 
 
-def _parse_storage(value) -> str:
-    if value not in GRAD_STORAGES:
-        raise InputValueError(f"{GRAD_STORAGE_ENV}: expected one of {GRAD_STORAGES}, got {value!r}")
-    return value
-
-
-_grad_storage = _parse_storage(os.environ.get(GRAD_STORAGE_ENV, "bfloat16"))
+_grad_storage = parse_setting(GRAD_STORAGE_ENV, GRAD_STORAGES, os.environ.get(GRAD_STORAGE_ENV, "bfloat16"))
 
 
 def grad_storage() -> str:
@@ -62,7 +56,7 @@ def set_grad_storage(name: str) -> str:
     """Choose "float32" or "bfloat16" for the backward's stores; returns the
     previous choice. CUDA graphs captured before keep the one they captured."""
     global _grad_storage
-    previous, _grad_storage = _grad_storage, _parse_storage(name)
+    previous, _grad_storage = _grad_storage, parse_setting(GRAD_STORAGE_ENV, GRAD_STORAGES, name)
     return previous
 
 
