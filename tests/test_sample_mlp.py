@@ -134,6 +134,21 @@ def test_bfloat16_storage_rounds_only_the_weight_gradients(device, n_in, width, 
         assert not torch.equal(a, b)  # the bfloat16 path did run
 
 
+def test_bfloat16_gemms_need_tensor_cores_and_out_dtype(monkeypatch):
+    assert sample_mlp._bfloat16_gemms_run_on(torch.device("cpu"))  # upcast on the CPU
+    monkeypatch.setattr(sample_mlp, "_bfloat16_gemms", {})
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: (7, 5))  # a T4: no bfloat16 GEMMs
+    assert not sample_mlp._bfloat16_gemms_run_on(torch.device("cuda", 0))
+    monkeypatch.setattr(sample_mlp, "_bfloat16_gemms", {})
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: (9, 0))
+    assert sample_mlp._bfloat16_gemms_run_on(torch.device("cuda", 0)) is hasattr(torch.ops.aten.mm, "dtype")
+
+
+def test_shapes_whose_weights_exceed_a_blocks_shared_memory_run_torch():
+    assert sample_mlp.sample_mlp_fits(88, 128, 1)  # 47 KB of weights, 180 floats of registers
+    assert not sample_mlp.sample_mlp_fits(64, 256, 1)  # registers fit (132 floats), the weights (69 KB) do not
+
+
 def test_grad_storage_setting_rejects_unknown_names():
     with pytest.raises(InputValueError, match="PRENOM_MLP_GRAD_STORAGE"):
         sample_mlp.set_grad_storage("float16")

@@ -60,12 +60,34 @@ def set_grad_storage(name: str) -> str:
     return previous
 
 
+# A block's static shared memory (its copy of the weights) may not exceed 48 KiB.
+MAX_SHARED_WEIGHT_FLOATS = 48 * 1024 // 4
+
+
 def sample_mlp_fits(n_in: int, width: int, n_hidden: int, n_out: int = 4) -> bool:
     """Whether a network of this shape runs in one thread's registers (see
-    kernels.sample_mlp.MAX_REGISTER_FLOATS); if not, run the torch layers."""
+    kernels.sample_mlp.MAX_REGISTER_FLOATS) with its weights in a block's
+    shared memory; if not, run the torch layers."""
     from ..kernels.sample_mlp import MAX_HIDDEN_LAYERS, MAX_REGISTER_FLOATS, register_floats
 
-    return 1 <= n_hidden <= MAX_HIDDEN_LAYERS and register_floats(n_in, width, n_hidden, n_out) <= MAX_REGISTER_FLOATS
+    weights = width * n_in + (n_hidden - 1) * width * width + n_out * width
+    return (1 <= n_hidden <= MAX_HIDDEN_LAYERS and register_floats(n_in, width, n_hidden, n_out) <= MAX_REGISTER_FLOATS
+            and weights <= MAX_SHARED_WEIGHT_FLOATS)  # fmt: skip
+
+
+_bfloat16_gemms: dict = {}
+
+
+def _bfloat16_gemms_run_on(device: torch.device) -> bool:
+    """Whether the weight-gradient GEMMs can take bfloat16 inputs on ``device``:
+    the CPU (upcast, for tests), or CUDA with bfloat16 tensor cores (sm_80+)
+    and torch's ``mm`` with ``out_dtype``. Elsewhere the stores stay float32."""
+    if device.type != "cuda":
+        return True
+    key = torch.cuda.get_device_capability(device)
+    if key not in _bfloat16_gemms:
+        _bfloat16_gemms[key] = key >= (8, 0) and hasattr(torch.ops.aten.mm, "dtype")
+    return _bfloat16_gemms[key]
 
 
 SAMPLES_ENV = "PRENOM_MLP_SAMPLES"
@@ -146,7 +168,8 @@ class _SampleMLP(torch.autograd.Function):
         forward_kernel, _, (samples, _) = _kernels(n_in, width, n_hidden, n_out)
         out = torch.empty(K, n, n_out, dtype=torch.float32, device=featuresT.device)
         ctx.save_for_backward(featuresT, *weights)
-        ctx.storage = _grad_storage  # the backward stores as chosen at the forward
+        # The backward stores as chosen at the forward (bfloat16 where its GEMMs can run).
+        ctx.storage = "float32" if not _bfloat16_gemms_run_on(featuresT.device) else _grad_storage
         launch(forward_kernel, (K, _threads(n, samples, featuresT.device)),
                [warp_ctype(featuresT), *_padded(weights), warp_ctype(out)], featuresT.device, block_dim=BLOCK_DIM)  # fmt: skip
         return out
