@@ -28,6 +28,7 @@ float32 rounding.
 
 from __future__ import annotations
 
+import functools
 import os
 from typing import Sequence
 
@@ -64,6 +65,7 @@ def set_grad_storage(name: str) -> str:
 MAX_SHARED_WEIGHT_FLOATS = 48 * 1024 // 4
 
 
+@functools.lru_cache(maxsize=None)  # asked at every field forward on CUDA
 def sample_mlp_fits(n_in: int, width: int, n_hidden: int, n_out: int = 4) -> bool:
     """Whether a network of this shape runs in one thread's registers (see
     kernels.sample_mlp.MAX_REGISTER_FLOATS) with its weights in a block's
@@ -165,11 +167,12 @@ class _SampleMLP(torch.autograd.Function):
     def forward(ctx, featuresT, *weights):
         K, n_in, n = featuresT.shape
         width, n_out, n_hidden = weights[0].shape[1], weights[-1].shape[1], len(weights) - 1
-        forward_kernel, _, (samples, _) = _kernels(n_in, width, n_hidden, n_out)
+        # The backward stores as chosen at the forward (bfloat16 where its GEMMs can run);
+        # both passes come from that storage's module, so a shape compiles one module, not two.
+        ctx.storage = "float32" if not _bfloat16_gemms_run_on(featuresT.device) else _grad_storage
+        forward_kernel, _, (samples, _) = _kernels(n_in, width, n_hidden, n_out, ctx.storage)
         out = torch.empty(K, n, n_out, dtype=torch.float32, device=featuresT.device)
         ctx.save_for_backward(featuresT, *weights)
-        # The backward stores as chosen at the forward (bfloat16 where its GEMMs can run).
-        ctx.storage = "float32" if not _bfloat16_gemms_run_on(featuresT.device) else _grad_storage
         launch(forward_kernel, (K, _threads(n, samples, featuresT.device)),
                [warp_ctype(featuresT), *_padded(weights), warp_ctype(out)], featuresT.device, block_dim=BLOCK_DIM)  # fmt: skip
         return out
