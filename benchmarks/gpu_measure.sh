@@ -29,6 +29,23 @@ step() {  # step NAME SECONDS CMD...: run with a limit, keep its log, show its t
   tail -n "${TAIL:-8}" "$out/$name.log"
   tar czf "$pack.tmp" -C "$(dirname "$out")" "$(basename "$out")" && mv "$pack.tmp" "$pack"
 }
+# Session 18: each kernel's registers and spills (the driver's count; no Nsight on the machine), the
+# step of an earlier tree in the same call (BASE=<folder with its prenom_warp, kernels, benchmarks>:
+# `git archive <commit> prenom_warp kernels benchmarks | tar -x -C build/base`, carried), and the
+# graph step under other settings (VARIANTS, below).
+TAIL=60 step kernel_attributes 120 python3 benchmarks/kernel_attributes.py --device cuda --out "$out/kernel_attributes_cuda.json"
+if [ -n "${BASE:-}" ]; then
+  ln -sfn ../kernels "$BASE/prenom_warp/kernels"
+  step train_step_base 120 env PYTHONPATH="/tmp/site:$PWD/$BASE" python3 "$BASE/benchmarks/bench_train_step.py" --device cuda \
+    --variants tiled32 --impls warp_graph --out "$out/train_step_base_cuda.json"
+fi
+# VARIANTS="name:VAR=value+VAR=value ...": the graph step under each set of settings, e.g.
+# "fs1s1:PRENOM_MLP_FORWARD_STORES=1+PRENOM_MLP_SAMPLES=1,1 b128:PRENOM_MLP_BLOCK=128".
+for v in ${VARIANTS:-}; do
+  IFS=+ read -r -a settings <<< "${v#*:}"
+  step "train_step_${v%%:*}" 60 env "${settings[@]}" python3 benchmarks/bench_train_step.py --device cuda \
+    --variants tiled32 --impls warp_graph --out "$out/train_step_${v%%:*}_cuda.json"
+done
 # Session 17: the fields' MLP with one thread per sample (kernels/sample_mlp.py, the default on CUDA)
 # against torch's layers (PRENOM_MLP=torch, sessions 1-16) in the same call, op level and in the step.
 TAIL=14 step mlp_per_sample 120 python3 benchmarks/bench_mlp.py --device cuda --kernels per_sample --objects 1 8 \

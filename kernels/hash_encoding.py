@@ -342,6 +342,29 @@ def hash_grid_backward_paired(
 
 
 @wp.kernel
+def hash_grid_backward_paired_feature_major(
+    points: wp.array2d(dtype=wp.vec3),
+    grad_out: wp.array3d(dtype=wp.float32),
+    levels: wp.array(dtype=HashLevel),
+    grad_params: wp.array2d(dtype=Any),
+    n_features: int,
+):
+    """hash_grid_backward_paired reading the features' cotangent feature-major,
+    ``grad_out[k, l * F + f, i]`` ((n_objects, n_levels * F, n_points), as the
+    per-sample MLP's backward writes it): the threads of a warp (consecutive
+    points of one level) load consecutive addresses, where point-major rows
+    are n_levels * F floats apart."""
+    l, k, i = wp.tid()
+    level = levels[l]
+    valid, cell, frac = locate(level, points[k, i])
+    if valid:
+        g = grad_params.dtype()
+        for f in range(n_features):
+            g[f] = grad_out[k, l * n_features + f, i]
+        add_cell_paired(grad_params, k, level, cell, frac, g)
+
+
+@wp.kernel
 def hash_grid_backward_aggregated(
     points: wp.array2d(dtype=wp.vec3),
     grad_out: wp.array3d(dtype=Any),
@@ -378,6 +401,8 @@ def _declare_overloads() -> None:
         wp.overload(hash_grid_backward, backward_args)
         if f in PAIRED_FEATURES:
             wp.overload(hash_grid_backward_paired, backward_args)
+            wp.overload(hash_grid_backward_paired_feature_major, [*backward_args[:1], wp.array3d(dtype=wp.float32),
+                                                                  *backward_args[2:], int])  # fmt: skip
             wp.overload(hash_grid_backward_aggregated, backward_args)
 
 

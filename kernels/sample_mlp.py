@@ -18,10 +18,12 @@ time, one 16-byte broadcast load for 32 x 4 (or 64 x 4) multiply-adds.
   ``D_l = (W_l^T D_{l+1}) * [A_l > 0]``, and ``dx = W_0^T D_1``. The weight
   gradients are sums over all samples (``dW_out = G^T A_L^T``, ``dW_l =
   D_{l+1} A_l^T``, ``dW_0 = D_1 X^T``): a reduction a thread cannot do
-  alone, and what a GEMM does well, so the kernel stores each layer's
-  activations ``A`` and cotangents ``D`` feature-major (coalesced: the
-  threads of a warp write consecutive samples) and the op
-  (prenom_warp/ops/sample_mlp.py) hands them to torch.mm.
+  alone, and what a GEMM does well, so the kernel stores every layer's
+  inputs ``[X; A_1; ..; A_L]`` and output cotangents ``[D_1; ..; D_L; G]``
+  feature-major (coalesced: the threads of a warp write consecutive
+  samples), each set in one buffer, and the op
+  (prenom_warp/ops/sample_mlp.py) multiplies the two buffers in one
+  torch.mm per object: every weight gradient is a block of that product.
 
 The network's shape is compiled in (register arrays need constant sizes):
 :func:`sample_mlp_kernels` builds the two kernels of one shape, each shape
@@ -38,10 +40,14 @@ Layouts (K objects trained together; one object is K = 1):
   (K, n_out, width): torch's ``Linear.weight`` (out, in) stacked over
   objects, each object's matrix contiguous; ``w1``/``w2`` are not read
   when the network has fewer hidden layers (pass any float array).
-- ``out`` and ``grad_out`` (K, n, n_out), ``grad_x`` (K, n, n_in):
-  point-major (what the activations and the hash encoding's backward read).
-- ``acts`` and ``deltas`` (K, n_hidden, width, n): the activations after
-  the ReLU and the cotangents before it.
+- ``out`` and ``grad_out`` (K, n, n_out): point-major (what the field's
+  activations write and read).
+- ``grad_x`` (K, n_in, n): feature-major, as ``xT`` (the hash encoding's
+  backward reads this layout coalesced).
+- ``inputs`` (K, n_in + n_hidden * width, n): the input, then each hidden
+  layer's activation after its ReLU; ``cotangents`` (K, n_hidden * width +
+  n_out, n): each hidden layer's cotangent before its ReLU, then the output
+  cotangent (``grad_out`` again, in the store's dtype).
 """
 
 
@@ -107,6 +113,14 @@ auto bf16_bits = [](float f) -> unsigned short {
 };
 """
 
+# The float a bfloat16's bits stand for (exact).
+_BF16_FLOAT = """\
+auto bf16_float = [](unsigned short b) -> float {
+    union { unsigned u; float f; } v; v.u = ((unsigned)b) << 16;
+    return v.f;
+};
+"""
+
 STORAGES = ("float32", "bfloat16")
 
 
@@ -119,15 +133,21 @@ class _Code:
     """C++ for one thread's ``S`` samples: sample t of thread i is ``i + t *
     stride`` (each store of a warp coalesced), register arrays ``[S][...]``."""
 
-    def __init__(self, n_in: int, width: int, n_hidden: int, n_out: int, samples: int, storage: str = "float32"):
+    def __init__(self, n_in: int, width: int, n_hidden: int, n_out: int, samples: int, storage: str = "float32",
+                 dot_chains: int = 1):  # fmt: skip
         self.n_in, self.width, self.n_hidden, self.n_out = n_in, width, n_hidden, n_out
-        self.S, self.storage = samples, storage
+        self.S, self.storage, self.dot_chains = samples, storage, dot_chains
+        self.store_guard = "ok"  # the condition of the prologue's stores
         self.lines: list[str] = []
 
     def stored(self, value: str) -> str:
         """``value`` as written to the activation and cotangent stores."""
         return f"bf16_bits({value})" if self.storage == "bfloat16" else f"({value})"
         self.lines: list[str] = []
+
+    def loaded(self, value: str) -> str:
+        """The float a store's element ``value`` holds."""
+        return f"bf16_float({value})" if self.storage == "bfloat16" else f"({value})"
 
     def __call__(self, *lines: str) -> None:
         self.lines.extend(lines)
@@ -173,9 +193,23 @@ class _Code:
             self("#pragma unroll", f"for (int c = 0; c < {n}; ++c) {name}[c] = {weights}[({row}) * {n} + c];")
 
     def dot(self, out: str, row: str, n: int, vector: str) -> None:
-        """``float out[S]``: out[t] = sum_c row[c] * vector[t][c], c in order."""
+        """``float out[S]``: out[t] = sum_c row[c] * vector[t][c], c in order;
+        with ``dot_chains`` = m > 1 (dividing n) as m partial sums over c mod m,
+        added pairwise at the end: m independent multiply-add chains a sample
+        instead of one n long (the forward and the backward share this code,
+        so their pre-activations, and so the ReLU masks, are the same bits)."""
         self(f"float {out}[{self.S}];")
-        self.per_sample(f"{out}[t] = 0.0f;\n" + _unrolled(n, f"{out}[t] = fmaf({row}[c], {vector}[t][c], {out}[t]);"))
+        m = self.dot_chains
+        if m == 1 or n % m:
+            self.per_sample(f"{out}[t] = 0.0f;\n" + _unrolled(n, f"{out}[t] = fmaf({row}[c], {vector}[t][c], {out}[t]);"))
+            return
+        partial = f"{out}_part"
+        sums = [f"{partial}[{p}]" for p in range(m)]
+        while len(sums) > 1:
+            sums = [f"({a} + {b})" for a, b in zip(sums[::2], sums[1::2])]
+        self.per_sample(f"float {partial}[{m}] = {{}};\n"
+                        + _unrolled(n, f"{partial}[c % {m}] = fmaf({row}[c], {vector}[t][c], {partial}[c % {m}]);")
+                        + f"\n{out}[t] = {sums[0]};")  # fmt: skip
 
     def axpy(self, acc: str, row: str, n: int, scale: str) -> None:
         """acc[t][c] += row[c] * scale for every c and sample t (``scale`` an expression of t)."""
@@ -185,6 +219,10 @@ class _Code:
         self(f"float {name}[{self.S}][{n}];", "#pragma unroll",
              f"for (int t = 0; t < {self.S}; ++t) for (int c = 0; c < {n}; ++c) {name}[t][c] = 0.0f;")  # fmt: skip
 
+    def input_row(self, layer: int) -> int:
+        """First row of layer ``layer``'s input in ``inputs`` (0: x, l: hidden layer l - 1's activation)."""
+        return 0 if layer == 0 else self.n_in + (layer - 1) * self.width
+
     def layer_inputs(self, layer: int) -> tuple[str, int, str]:
         """(input array, its length, weight pointer) of hidden layer ``layer``."""
         return ("x", self.n_in, "W0") if layer == 0 else (f"a{layer - 1}", self.width, f"W{layer}")
@@ -192,22 +230,23 @@ class _Code:
     def prologue(self, store_acts: bool) -> None:
         """Object k's weight pointers, the samples' inputs ``x`` and the
         activations ``a0 .. a{H-2}`` of every hidden layer but the last (the
-        caller streams that one), stored to ``acts`` if asked."""
+        caller streams that one), stored to ``inputs`` if asked."""
         self(_PREAMBLE, _BF16 if self.storage == "bfloat16" else "", "const int n = xT.shape[2];",
              f"const int stride = (n + {self.S - 1}) / {self.S};")  # fmt: skip
         self.shared_weights()
         self(f"float x[{self.S}][{self.n_in}];")
         self.per_sample(_unrolled(self.n_in, "x[t][c] = ok ? wp::index(xT, k, c, it) : 0.0f;"))
-        if store_acts and self.storage == "bfloat16":  # the input too, for dW_0's bfloat16 GEMM
-            self.per_sample(f"if (ok) {{\n#pragma unroll\nfor (int c = 0; c < {self.n_in}; ++c) "
-                            f"wp::index(x_store, k, c, it) = bf16_bits(x[t][c]);\n}}")  # fmt: skip
+        if store_acts:  # the input too: dW_0's rows of the one weight-gradient GEMM
+            self.per_sample(f"if ({self.store_guard}) {{\n#pragma unroll\nfor (int c = 0; c < {self.n_in}; ++c) "
+                            f"wp::index(inputs, k, c, it) = {self.stored('x[t][c]')};\n}}")  # fmt: skip
         W = self.width
         for layer in range(self.n_hidden - 1):
             source, n_source, weights = self.layer_inputs(layer)
             self(f"float a{layer}[{self.S}][{W}];", "#pragma unroll", f"for (int j = 0; j < {W}; ++j) {{")
             self.load_row("w", weights, "j", n_source)
             self.dot("s", "w", n_source, source)
-            store = f" if (ok) wp::index(acts, k, {layer}, j, it) = {self.stored(f'a{layer}[t][j]')};" if store_acts else ""
+            store = (f" if ({self.store_guard}) wp::index(inputs, k, {self.input_row(layer + 1)} + j, it) = {self.stored(f'a{layer}[t][j]')};"
+                     if store_acts else "")  # fmt: skip
             self.per_sample(f"a{layer}[t][j] = s[t] > 0.0f ? s[t] : 0.0f;{store}")
             self("}")
 
@@ -218,15 +257,22 @@ class _Code:
 _STREAM_UNROLL = 2
 
 
-def _forward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples: int) -> str:
-    code = _Code(n_in, width, n_hidden, n_out, samples)
-    code.prologue(store_acts=False)
+def _forward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples: int, dot_chains: int = 1,
+                     storage: str = "float32", stores: bool = False) -> str:  # fmt: skip
+    """The forward; ``stores``: also write every layer's input to ``inputs``
+    (the backward then reads them instead of recomputing the layers)."""
+    code = _Code(n_in, width, n_hidden, n_out, samples, storage, dot_chains)
+    code.store_guard = "ok && store" if stores else "ok"
+    code.prologue(store_acts=stores)
     source, n_source, weights = code.layer_inputs(n_hidden - 1)
     code.zeros("o", n_out)
     # The last hidden layer one unit j at a time, each added into the outputs.
     code(f"#pragma unroll {_STREAM_UNROLL}", f"for (int j = 0; j < {width}; ++j) {{")
     code.load_row("w", weights, "j", n_source)
     code.dot("s", "w", n_source, source)
+    if stores:
+        code.per_sample(f"if (ok && store) wp::index(inputs, k, {code.input_row(n_hidden)} + j, it) = "
+                        f"{code.stored('s[t] > 0.0f ? s[t] : 0.0f')};")  # fmt: skip
     code("#pragma unroll", f"for (int c = 0; c < {n_out}; ++c) {{", f"const float v = WOUT[c * {width} + j];")
     code.per_sample("o[t][c] = fmaf(v, s[t] > 0.0f ? s[t] : 0.0f, o[t][c]);")
     code("}", "}")
@@ -234,13 +280,16 @@ def _forward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples: 
     return code.text()
 
 
-def _backward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples: int, storage: str) -> str:
-    code = _Code(n_in, width, n_hidden, n_out, samples, storage)
+def _backward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples: int, storage: str,
+                      dot_chains: int = 1) -> str:  # fmt: skip
+    code = _Code(n_in, width, n_hidden, n_out, samples, storage, dot_chains)
     code.prologue(store_acts=True)
     S, last = code.S, n_hidden - 1
     source, n_source, weights = code.layer_inputs(last)
     code(f"float g[{S}][{n_out}];")
     code.per_sample(_unrolled(n_out, "g[t][c] = ok ? wp::index(grad_out, k, it, c) : 0.0f;"))
+    code.per_sample(f"if (ok) {{\n" + _unrolled(n_out, f"wp::index(cotangents, k, {n_hidden * width} + c, it) = "
+                                                        f"{code.stored('g[t][c]')};") + "\n}")  # fmt: skip
     # acc{l}[t]: W_l^T d_l, the cotangent of hidden layer l's input (acc0: of x).
     code.zeros(f"acc{last}", n_source)
     # The last hidden layer one unit j at a time: its activation, its cotangent
@@ -253,46 +302,98 @@ def _backward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples:
         "float u = 0.0f;\n"
         f"#pragma unroll\nfor (int c = 0; c < {n_out}; ++c) u = fmaf(WOUT[c * {width} + j], g[t][c], u);\n"
         "d[t] = s[t] > 0.0f ? u : 0.0f;\n"
-        f"if (ok) {{ wp::index(acts, k, {last}, j, it) = {code.stored('s[t] > 0.0f ? s[t] : 0.0f')};"
-        f" wp::index(deltas, k, {last}, j, it) = {code.stored('d[t]')}; }}"
+        f"if (ok) {{ wp::index(inputs, k, {code.input_row(n_hidden)} + j, it) = {code.stored('s[t] > 0.0f ? s[t] : 0.0f')};"
+        f" wp::index(cotangents, k, {last * width} + j, it) = {code.stored('d[t]')}; }}"
     )
     code.axpy(f"acc{last}", "w", n_source, "d[t]")
     code("}")
+    _lower_layers(code, lambda layer: f"a{layer}[t][j]")
+    return code.text()
+
+
+def _lower_layers(code: _Code, activation) -> None:
+    """The backward below the last hidden layer, then the input's cotangent:
+    ``activation(layer)``, a C++ expression of t and j, is hidden layer
+    ``layer``'s activation a_j of sample t (its ReLU mask)."""
+    S, width, last = code.S, code.width, code.n_hidden - 1
     for layer in range(last - 1, -1, -1):
         # Layer `layer`'s cotangent d{layer} from acc{layer + 1}, then acc{layer} = W_layer^T d{layer}.
         _, n_below, below_weights = code.layer_inputs(layer)
         code(f"float d{layer}[{S}][{width}];", "#pragma unroll", f"for (int j = 0; j < {width}; ++j) {{")
-        code.per_sample(f"d{layer}[t][j] = a{layer}[t][j] > 0.0f ? acc{layer + 1}[t][j] : 0.0f;"
-                        f" if (ok) wp::index(deltas, k, {layer}, j, it) = {code.stored(f'd{layer}[t][j]')};")  # fmt: skip
+        code.per_sample(f"d{layer}[t][j] = {activation(layer)} > 0.0f ? acc{layer + 1}[t][j] : 0.0f;"
+                        f" if (ok) wp::index(cotangents, k, {layer * width} + j, it) = {code.stored(f'd{layer}[t][j]')};")  # fmt: skip
         code("}")
         code.zeros(f"acc{layer}", n_below)
         code("#pragma unroll", f"for (int r = 0; r < {width}; ++r) {{")
         code.load_row("w", below_weights, "r", n_below)
         code.axpy(f"acc{layer}", "w", n_below, f"d{layer}[t][r]")
         code("}")
-    code.per_sample("if (ok) {\n" + _unrolled(n_in, "wp::index(grad_x, k, it, c) = acc0[t][c];") + "\n}")
+    code.per_sample("if (ok) {\n" + _unrolled(code.n_in, "wp::index(grad_x, k, c, it) = acc0[t][c];") + "\n}")
+
+
+def _backward_from_stores_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples: int,
+                                  storage: str) -> str:  # fmt: skip
+    """The backward after a forward with ``stores``: each layer's activations
+    (their ReLU masks) read from ``inputs`` instead of recomputed, so no
+    layer's dot products run again and the input is not read; the
+    cotangents as _backward_snippet's. A mask read from a bfloat16 store is
+    the float32 one's except for activations below bfloat16's smallest
+    subnormal (about 9e-41), which round to zero."""
+    code = _Code(n_in, width, n_hidden, n_out, samples, storage)
+    code(_PREAMBLE, _BF16 + _BF16_FLOAT if storage == "bfloat16" else "", "const int n = xT.shape[2];",
+         f"const int stride = (n + {samples - 1}) / {samples};")  # fmt: skip
+    code.shared_weights()
+    S, last = code.S, n_hidden - 1
+    _, n_source, weights = code.layer_inputs(last)
+    code(f"float g[{S}][{n_out}];")
+    code.per_sample(_unrolled(n_out, "g[t][c] = ok ? wp::index(grad_out, k, it, c) : 0.0f;"))
+    code.per_sample(f"if (ok) {{\n" + _unrolled(n_out, f"wp::index(cotangents, k, {n_hidden * width} + c, it) = "
+                                                        f"{code.stored('g[t][c]')};") + "\n}")  # fmt: skip
+    code.zeros(f"acc{last}", n_source)
+    code(f"#pragma unroll {_STREAM_UNROLL}", f"for (int j = 0; j < {width}; ++j) {{")
+    code.load_row("w", weights, "j", n_source)
+    code(f"float d[{S}];")
+    activation = code.loaded(f"wp::index(inputs, k, {code.input_row(n_hidden)} + j, it)")
+    code.per_sample(
+        "float u = 0.0f;\n"
+        f"#pragma unroll\nfor (int c = 0; c < {n_out}; ++c) u = fmaf(WOUT[c * {width} + j], g[t][c], u);\n"
+        f"d[t] = (ok ? {activation} : 0.0f) > 0.0f ? u : 0.0f;\n"
+        f"if (ok) wp::index(cotangents, k, {last * width} + j, it) = {code.stored('d[t]')};"
+    )
+    code.axpy(f"acc{last}", "w", n_source, "d[t]")
+    code("}")
+    _lower_layers(code, lambda layer: f"(ok ? {code.loaded(f'wp::index(inputs, k, {code.input_row(layer + 1)} + j, it)')} : 0.0f)")
     return code.text()
 
 
 @functools.lru_cache(maxsize=None)
 def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, samples: tuple[int, int],
-                       storage: str = "float32"):  # fmt: skip
+                       storage: str = "float32", dot_chains: int = 1, forward_stores: bool = False):  # fmt: skip
     """(forward, backward) kernels for one network shape whose threads run
     ``samples = (S_forward, S_backward)`` samples each (1 or 2), launched with
     ``dim=(K, ceil(n / S))``. ``storage``: the dtype of the backward's stores
     for the weight gradients, "float32" or "bfloat16" (uint16 arrays holding
-    bfloat16 bits; the backward then also stores the input, ``x_store``)."""
+    bfloat16 bits). ``dot_chains``: partial sums per dot product (1, 2 or 4;
+    see _Code.dot). ``forward_stores``: a forward launched with ``store`` = 1
+    writes every layer's input to ``inputs``, and the backward reads the
+    activations from there instead of recomputing them
+    (_backward_from_stores_snippet); with ``store`` = 0 (a forward without a
+    backward) or without ``forward_stores``, the forward's ``inputs`` is not
+    touched (pass any store array)."""
     if storage not in STORAGES:
         raise ValueError(f"storage: expected one of {STORAGES}, got {storage!r}")
     if not all(S in (1, 2) for S in samples) or len(samples) != 2:
         raise ValueError(f"samples: expected (S_forward, S_backward), each 1 or 2, got {samples!r}")
+    if dot_chains not in (1, 2, 4):
+        raise ValueError(f"dot_chains: expected 1, 2 or 4, got {dot_chains!r}")
     if not 1 <= n_hidden <= MAX_HIDDEN_LAYERS:
         raise ValueError(f"n_hidden: expected 1 to {MAX_HIDDEN_LAYERS} hidden layers, got {n_hidden}")
     N_IN, W, H, O = int(n_in), int(width), int(n_hidden), int(n_out)
     if min(N_IN, W, O) < 1:
         raise ValueError(f"layer sizes: expected positive sizes, got n_in={N_IN}, width={W}, n_out={O}")
     # One Warp module per shape holding both passes: one compilation, not two.
-    module = f"prenom_sample_mlp_{N_IN}_{W}_{H}_{O}_s{samples[0]}{samples[1]}_{storage}"
+    module = f"prenom_sample_mlp_{N_IN}_{W}_{H}_{O}_s{samples[0]}{samples[1]}_{storage}" + (
+        f"_d{dot_chains}" if dot_chains > 1 else "") + ("_fs" if forward_stores else "")  # fmt: skip
     store = wp.uint16 if storage == "bfloat16" else float
 
     def forward_sample(
@@ -302,6 +403,8 @@ def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, samples
         w2: wp.array3d(dtype=float),
         wout: wp.array3d(dtype=float),
         out: wp.array3d(dtype=float),
+        inputs: wp.array3d(dtype=store),
+        store: int,
         k: int,
         i: int,
     ): ...
@@ -314,9 +417,8 @@ def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, samples
         wout: wp.array3d(dtype=float),
         grad_out: wp.array3d(dtype=float),
         grad_x: wp.array3d(dtype=float),
-        acts: wp.array4d(dtype=store),
-        deltas: wp.array4d(dtype=store),
-        x_store: wp.array3d(dtype=store),
+        inputs: wp.array3d(dtype=store),
+        cotangents: wp.array3d(dtype=store),
         k: int,
         i: int,
     ): ...
@@ -325,8 +427,13 @@ def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, samples
     # function's __module__: this shape's module, so that each shape's
     # snippets are compiled (and hashed for the kernel cache) with its kernels.
     forward_sample.__module__ = backward_sample.__module__ = module
-    forward_native = wp.func_native(_forward_snippet(N_IN, W, H, O, samples[0]))(forward_sample)
-    backward_native = wp.func_native(_backward_snippet(N_IN, W, H, O, samples[1], storage))(backward_sample)
+    forward_code = _forward_snippet(N_IN, W, H, O, samples[0], dot_chains, storage, forward_stores)
+    if forward_stores:
+        backward_code = _backward_from_stores_snippet(N_IN, W, H, O, samples[1], storage)
+    else:
+        backward_code = _backward_snippet(N_IN, W, H, O, samples[1], storage, dot_chains)
+    forward_native = wp.func_native(forward_code)(forward_sample)
+    backward_native = wp.func_native(backward_code)(backward_sample)
 
     @wp.kernel(module=module, enable_backward=False)
     def sample_mlp_forward(
@@ -336,9 +443,11 @@ def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, samples
         w2: wp.array3d(dtype=float),
         wout: wp.array3d(dtype=float),
         out: wp.array3d(dtype=float),
+        inputs: wp.array3d(dtype=store),
+        store: int,
     ):
         k, i = wp.tid()
-        forward_native(xT, w0, w1, w2, wout, out, k, i)
+        forward_native(xT, w0, w1, w2, wout, out, inputs, store, k, i)
 
     @wp.kernel(module=module, enable_backward=False)
     def sample_mlp_backward(
@@ -349,11 +458,10 @@ def sample_mlp_kernels(n_in: int, width: int, n_hidden: int, n_out: int, samples
         wout: wp.array3d(dtype=float),
         grad_out: wp.array3d(dtype=float),
         grad_x: wp.array3d(dtype=float),
-        acts: wp.array4d(dtype=store),
-        deltas: wp.array4d(dtype=store),
-        x_store: wp.array3d(dtype=store),
+        inputs: wp.array3d(dtype=store),
+        cotangents: wp.array3d(dtype=store),
     ):
         k, i = wp.tid()
-        backward_native(xT, w0, w1, w2, wout, grad_out, grad_x, acts, deltas, x_store, k, i)
+        backward_native(xT, w0, w1, w2, wout, grad_out, grad_x, inputs, cotangents, k, i)
 
     return sample_mlp_forward, sample_mlp_backward

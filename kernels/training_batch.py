@@ -174,8 +174,9 @@ def write_ray_losses(
     lambda_density: float,
     ray_losses: wp.array2d(dtype=float),
 ):
-    """ray_losses[r] = [total, colour, depth, density] of ray r with colour c,
-    depth ray_depth and sum_i |sigma_i| sigma_sum, each divided by n_hit."""
+    """ray_losses[:, r] = [total, colour, depth, density] of ray r with colour c,
+    depth ray_depth and sum_i |sigma_i| sigma_sum, each divided by n_hit
+    (term-major, (4, n_rays): each term's sum over rays is a contiguous row's)."""
     scale = loss_scale(hit[r], n_hit[0])
     colour_term = float(0.0)
     depth_term = float(0.0)
@@ -186,10 +187,10 @@ def write_ray_losses(
         if is_object[r] > 0.0 and target_depth[r] > 0.0:
             depth_term = wp.abs(ray_depth - target_depth[r]) * scale
         density_term = (1.0 - is_object[r]) * sigma_sum * scale
-    ray_losses[r, 0] = colour_term + lambda_depth * depth_term + lambda_density * density_term
-    ray_losses[r, 1] = colour_term
-    ray_losses[r, 2] = depth_term
-    ray_losses[r, 3] = density_term
+    ray_losses[0, r] = colour_term + lambda_depth * depth_term + lambda_density * density_term
+    ray_losses[1, r] = colour_term
+    ray_losses[2, r] = depth_term
+    ray_losses[3, r] = density_term
 
 
 @wp.kernel
@@ -214,7 +215,7 @@ def render_loss_forward(
     ray_losses: wp.array2d(dtype=float),
 ):
     """Composite ray r (as render_rays_forward) and write its loss terms
-    ``ray_losses[r] = [total, colour, depth, density]`` (zeros for a ray
+    ``ray_losses[:, r] = [total, colour, depth, density]`` (zeros for a ray
     outside the loss). The caller sums them over the rays: per-ray terms and
     one reduction instead of four atomics per ray on the same four addresses,
     which also makes the sum's order, and so the loss, reproducible."""

@@ -409,6 +409,45 @@ def test_backward_variants_agree(device, name):
             torch.testing.assert_close(grads["atomic"], grads[variant], **BWD_TOL)  # atomics in any order
 
 
+def _grad_of(out, cotangent, params):
+    return torch.autograd.grad(out, params, cotangent)[0]
+
+
+@pytest.mark.parametrize("name", ["boundary", "fractional", "f8"])
+def test_feature_major_cotangent_gives_the_same_gradient(device, name, monkeypatch):
+    # The per-sample MLP hands back the features' cotangent as the transposed
+    # view of a (n_objects, n_levels * F, n_points) buffer; the paired backward
+    # reads it in place (F = 1, 2; other F through a contiguous copy). Each
+    # thread adds the same values in the same order as from the contiguous
+    # copy: bit-identical on the CPU, one thread adding in a fixed order.
+    config = CONFIGS[name]
+    points, params, cotangent = _stacked(config, 2, device)
+    feature_major = cotangent.transpose(1, 2).contiguous().transpose(1, 2)
+    assert torch.equal(feature_major, cotangent) and not feature_major.is_contiguous()
+    # The batched op on both objects, and the single op on object 0 (whose
+    # gradient reaches row 0 of params only: the twin's with row 1's cotangent zero).
+    single_cotangent = torch.cat([cotangent[:1], torch.zeros_like(cotangent[1:])])
+    cases = ((lambda g: (hash_grid_encode_batched(points, params, config), g), cotangent),
+             (lambda g: (hash_grid_encode(points[0], params[0], config), g[0]), single_cotangent))  # fmt: skip
+    from prenom_warp.ops import hash_encoding as op
+
+    launched = []
+    launch_pass = op._launch_pass
+    monkeypatch.setattr(op, "_launch_pass", lambda kernel, *a, **kw: launched.append(kernel.key) or launch_pass(kernel, *a, **kw))
+    for run, expected_cotangent in cases:
+        launched.clear()
+        grads = [_grad_of(*run(g), params) for g in (cotangent, feature_major)]
+        in_place = config.n_features_per_level in (1, 2)  # the paired kernels' feature counts
+        assert ("feature_major" in launched[-1]) == in_place and "feature_major" not in launched[-3]
+        if points.device.type == "cpu":
+            assert torch.equal(grads[0], grads[1])
+        else:
+            torch.testing.assert_close(grads[0], grads[1], **BWD_TOL)  # atomics in any order
+        out_ref = reference.hash_grid_encode_batched(points, params, config)
+        (expected,) = torch.autograd.grad(out_ref, params, expected_cotangent)
+        torch.testing.assert_close(grads[1], expected, **BWD_TOL)
+
+
 def test_ray_ordered_points_match_twin(device, backward_variant):
     # Samples in order along rays, some repeated: the lanes of a warp share
     # cells and entries, which is where the CUDA warp aggregation sums lanes.

@@ -59,6 +59,45 @@ def test_forward_and_gradients_match_the_twin(device, n_in, width, n_hidden):
         torch.testing.assert_close(a, b, **TOL)
 
 
+def _graph_nodes(tensor: torch.Tensor) -> set:
+    """Names of the autograd nodes that ``tensor`` depends on."""
+    names, stack, seen = set(), [tensor.grad_fn], set()
+    while stack:
+        node = stack.pop()
+        if node is None or node in seen:
+            continue
+        seen.add(node)
+        names.add(type(node).__name__)
+        stack.extend(next_node for next_node, _ in node.next_functions)
+    return names
+
+
+def test_hash_features_through_the_mlp_match_the_twins_without_copies(device):
+    # The field's chain for one object: hash encoding (feature-major output)
+    # -> per-sample MLP. Its cotangent flows back feature-major into the hash
+    # backward with no select or copy node in between (each zero-filled and
+    # copied 16.8 MB a training step; session 17's profile), and the tables'
+    # and weights' gradients are the twins'.
+    from prenom_warp.ops.hash_encoding import HashGridConfig, hash_grid_encode
+    from prenom_warp.reference.hash_encoding import hash_grid_encode as twin_encode
+
+    config = HashGridConfig(n_levels=4, log2_hashmap_size=10, base_resolution=4)
+    g = torch.Generator().manual_seed(5)
+    points = torch.rand(700, 3, generator=g).to(device)
+    params = (torch.rand(config.n_params, generator=g) * 2 - 1).to(device).requires_grad_()
+    weights = [w.detach().to(device).requires_grad_() for w in _weights(config.n_output_dims, 16, 2, g)]
+    cotangent = torch.randn(700, 4, generator=g).to(device)
+    out = sample_mlp.sample_mlp_forward(hash_grid_encode(points, params, config), weights)
+    nodes = _graph_nodes(out)
+    assert {"_SampleMLPBackward", "_HashGridEncodeBackward"} <= nodes
+    assert not any(name.startswith(("Select", "Copy", "Unsqueeze", "Squeeze")) for name in nodes), nodes
+    want = twin.mlp_forward(twin_encode(points, params, config), weights)
+    torch.testing.assert_close(out, want, **TOL)
+    for a, b in zip(_grads(out, [params, *weights], cotangent), _grads(want, [params, *weights], cotangent)):
+        assert float(b.abs().max()) > 0.0
+        torch.testing.assert_close(a, b, **TOL)
+
+
 def test_gradients_match_float64_arithmetic():
     g = torch.Generator().manual_seed(11)
     x = torch.rand(200, 32, generator=g).requires_grad_()
@@ -111,6 +150,55 @@ def test_samples_per_thread_change_nothing(monkeypatch, samples):
     monkeypatch.setenv("PRENOM_MLP_SAMPLES", "3,1")
     with pytest.raises(InputValueError, match="PRENOM_MLP_SAMPLES"):
         sample_mlp.sample_mlp_forward(x, weights)
+
+
+@pytest.mark.parametrize("storage", ["float32", "bfloat16"])
+@pytest.mark.parametrize("n_in,width,n_hidden", [(32, 64, 1), (32, 32, 2), (24, 16, 3), (30, 16, 1)])
+def test_forward_stores_give_the_recomputing_backwards_bits(monkeypatch, storage, n_in, width, n_hidden):
+    # PRENOM_MLP_FORWARD_STORES: the forward writes every layer's input and the
+    # backward reads the ReLU masks from there instead of recomputing the
+    # layers. The same cotangents from the same operations in the same order:
+    # bit-identical outputs and gradients (bfloat16 stores keep every mask
+    # but those of activations below 1e-40, which these inputs do not have).
+    sample_mlp.set_grad_storage(storage)
+    g = torch.Generator().manual_seed(width + n_hidden)
+    x = torch.rand(301, n_in, generator=g).requires_grad_()
+    weights = _weights(n_in, width, n_hidden, g)
+    cotangent = torch.randn(301, 4, generator=g)
+    results = []
+    for stores in (False, True):
+        monkeypatch.setattr(sample_mlp, "FORWARD_STORES", stores)
+        out = sample_mlp.sample_mlp_forward(x, weights)
+        results.append((out.detach(), _grads(out, [x, *weights], cotangent)))
+        with torch.no_grad():  # no backward to follow: nothing stored
+            assert torch.equal(sample_mlp.sample_mlp_forward(x, weights), out.detach())
+    (out, grads), (out_stored, grads_stored) = results
+    assert torch.equal(out, out_stored)
+    for a, b in zip(grads, grads_stored):
+        assert torch.equal(a, b)
+    torch.testing.assert_close(out_stored, twin.mlp_forward(x, weights), **TOL)
+
+
+@pytest.mark.parametrize("chains", [2, 4])
+@pytest.mark.parametrize("n_in,width,n_hidden", [(32, 64, 1), (32, 32, 2), (30, 16, 1)])
+def test_dot_products_in_partial_sums_match_the_twin(monkeypatch, chains, n_in, width, n_hidden):
+    # PRENOM_MLP_DOT_CHAINS: each dot product as 2 or 4 interleaved partial
+    # sums (30 inputs: not a multiple of 4, that layer's dot stays one chain).
+    # Another order of float32 additions than torch's, as with one chain.
+    monkeypatch.setattr(sample_mlp, "DOT_CHAINS", chains)
+    g = torch.Generator().manual_seed(chains + width)
+    x = torch.rand(301, n_in, generator=g).requires_grad_()
+    weights = _weights(n_in, width, n_hidden, g)
+    cotangent = torch.randn(301, 4, generator=g)
+    got, want = sample_mlp.sample_mlp_forward(x, weights), twin.mlp_forward(x, weights)
+    torch.testing.assert_close(got, want, **TOL)
+    for a, b in zip(_grads(got, [x, *weights], cotangent), _grads(want, [x, *weights], cotangent)):
+        torch.testing.assert_close(a, b, **TOL)
+    # The knob reaches the kernels: another summation order gives other bits
+    # somewhere in 301 x 4 outputs, unless no dot product's length divides.
+    monkeypatch.setattr(sample_mlp, "DOT_CHAINS", 1)
+    split = any(size % chains == 0 for size in [n_in] + [width] * (n_hidden - 1))
+    assert torch.equal(sample_mlp.sample_mlp_forward(x, weights), got) != split
 
 
 @pytest.mark.parametrize("n_in,width,n_hidden", [(32, 64, 1), (32, 32, 2)])
@@ -209,9 +297,9 @@ _SM90 = textwrap.dedent(
     from prenom_warp.ops.sample_mlp import samples_per_thread
     from prenom_warp.kernels.sample_mlp import sample_mlp_kernels
     results = []
-    for n_in, width, n_hidden, storage in json.loads(sys.argv[1]):
+    for n_in, width, n_hidden, storage, chains, forward_stores in json.loads(sys.argv[1]):
         samples = samples_per_thread(n_in, width, n_hidden)
-        forward, _ = sample_mlp_kernels(n_in, width, n_hidden, 4, samples, storage)
+        forward, _ = sample_mlp_kernels(n_in, width, n_hidden, 4, samples, storage, chains, forward_stores)
         with tempfile.TemporaryDirectory() as folder:
             paths = wp.compile_aot_module(forward.module, arch=90, module_dir=folder)
             results.append(bool(paths) and all(p.stat().st_size > 0 for p in paths))
@@ -223,8 +311,11 @@ _SM90 = textwrap.dedent(
 @pytest.mark.skipif(sys.platform != "linux", reason="Warp's Linux wheels carry NVRTC; others may not")
 def test_kernels_compile_for_sm90():
     # The default network (two samples a thread), the deepest shipped prior's
-    # the kernels take (one), rows read one float at a time.
-    cases = [(32, 64, 1, "bfloat16"), (32, 64, 1, "float32"), (32, 32, 2, "bfloat16"), (30, 16, 1, "float32")]
+    # the kernels take (one), rows read one float at a time; dot products in
+    # partial sums; the forward storing the layers' inputs.
+    cases = [(32, 64, 1, "bfloat16", 1, False), (32, 64, 1, "float32", 1, False), (32, 32, 2, "bfloat16", 1, False),
+             (30, 16, 1, "float32", 1, False), (32, 64, 1, "bfloat16", 4, False), (32, 64, 1, "bfloat16", 1, True),
+             (32, 32, 2, "bfloat16", 1, True)]  # fmt: skip
     run = subprocess.run([sys.executable, "-c", _SM90, json.dumps(cases)], capture_output=True, text=True, timeout=600)
     lines = [line for line in run.stdout.splitlines() if line.startswith("RESULTS ")]
     assert run.returncode == 0 and lines, run.stderr[-3000:]

@@ -350,14 +350,16 @@ def _forward_feature_major(points, params, config) -> torch.Tensor:
 _overloads: dict = {}
 
 
-def _launch_pass(kernel, points, source, target, config, target_is_vector: bool = True, extra: tuple = ()) -> None:
+def _launch_pass(kernel, points, source, target, config, target_is_vector: bool = True, extra: tuple = (),
+                 source_is_vector: bool = True) -> None:  # fmt: skip
     """One (n_levels, n_objects, n_points) launch of ``kernel(points, source, levels, target, *extra)``.
 
     ``points`` is (n_objects, n_points, 3); ``source`` and ``target`` are
     float32 tensors whose last dim is F, viewed as arrays of vector(F): the
     tables (n_objects, n_entries_total, F) or the features (n_objects,
-    n_points, n_levels, F); ``target_is_vector=False`` passes ``target`` as
-    plain floats (the feature-major output).
+    n_points, n_levels, F); ``target_is_vector=False`` (``source_is_vector``)
+    passes ``target`` (``source``) as plain floats: the feature-major
+    features (n_objects, n_levels * F, n_points).
     """
     n_objects, n_points = points.shape[:2]
     if n_objects == 0 or n_points == 0:
@@ -365,34 +367,50 @@ def _launch_pass(kernel, points, source, target, config, target_is_vector: bool 
     wp = warp()
     vec = _kernels().feature_vector(config.n_features_per_level)
     target_dtype = vec if target_is_vector else None
+    source_dtype = vec if source_is_vector else None
     levels = _level_table(config, points.device)
     dim = (config.n_levels, n_objects, n_points)
-    key = (id(kernel), config.n_features_per_level, target_is_vector, tuple(type(x) for x in extra))
+    key = (id(kernel), config.n_features_per_level, target_is_vector, source_is_vector, tuple(type(x) for x in extra))
     concrete = _overloads.get(key)
     if concrete is None:
-        inputs = [warp_array(points, dtype=wp.vec3), warp_array(source, dtype=vec), levels,
+        inputs = [warp_array(points, dtype=wp.vec3), warp_array(source, dtype=source_dtype), levels,
                   warp_array(target, dtype=target_dtype), *extra]  # fmt: skip
         launch(kernel, dim=dim, inputs=inputs, device=points.device)
         _overloads[key] = kernel.get_overload(kernel.infer_argument_types(inputs)) if kernel.is_generic else kernel
         return
-    inputs = [warp_ctype(points, wp.vec3), warp_ctype(source, vec), levels, warp_ctype(target, target_dtype), *extra]
+    inputs = [warp_ctype(points, wp.vec3), warp_ctype(source, source_dtype), levels, warp_ctype(target, target_dtype),
+              *extra]  # fmt: skip
     launch(concrete, dim=dim, inputs=inputs, device=points.device)
 
 
 class _HashGridEncode(torch.autograd.Function):
-    """Batched over objects: points (n_objects, n_points, 3), params (n_objects, n_params)."""
+    """Batched over objects: points (n_objects, n_points, 3), params (n_objects, n_params).
+
+    One object's points (n_points, 3) and params (n_params,) are taken as
+    one-object batches inside the function, so its result and gradient need
+    no indexing outside it: an outer ``[0]`` would put a SelectBackward in
+    the graph, which zero-fills a batch-sized buffer and copies the
+    features' cotangent into it (16.8 MB each for 131072 samples of 32
+    features: about 15 us of a 0.6 ms training step on an H100, session 17's
+    profile).
+    """
 
     @staticmethod
     def forward(ctx, points, params, config):
+        ctx.single = points.ndim == 2
+        if ctx.single:
+            points, params = points[None], params[None]
         F = config.n_features_per_level
         n_objects, n_points = points.shape[:2]
         ctx.save_for_backward(points)
         ctx.config = config
         if _forward_layout == "feature_major":
-            return _forward_feature_major(points, params, config)
-        out = torch.empty(n_objects, n_points, config.n_levels, F, dtype=torch.float32, device=points.device)
-        _launch_pass(_kernels().hash_grid_forward, points, params.view(n_objects, -1, F), out, config)
-        return out.view(n_objects, n_points, config.n_output_dims)
+            out = _forward_feature_major(points, params, config)
+        else:
+            out = torch.empty(n_objects, n_points, config.n_levels, F, dtype=torch.float32, device=points.device)
+            _launch_pass(_kernels().hash_grid_forward, points, params.view(n_objects, -1, F), out, config)
+            out = out.view(n_objects, n_points, config.n_output_dims)
+        return out[0] if ctx.single else out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -402,9 +420,17 @@ class _HashGridEncode(torch.autograd.Function):
         F = config.n_features_per_level
         n_objects, n_points = points.shape[:2]
         grad_params = torch.zeros(n_objects, config.n_params, dtype=torch.float32, device=points.device)
-        grad_out = grad_out.contiguous().view(n_objects, n_points, config.n_levels, F)
-        _launch_pass(_backward_kernel(config), points, grad_out, grad_params.view(n_objects, -1, F), config)
-        return None, grad_params, None
+        if ctx.single:
+            grad_out = grad_out[None]
+        gradT = grad_out.transpose(1, 2)
+        if _backward_variant == "paired" and F in _kernels().PAIRED_FEATURES and gradT.is_contiguous():
+            # A feature-major cotangent (the per-sample MLP's) read in place.
+            _launch_pass(_kernels().hash_grid_backward_paired_feature_major, points, gradT,
+                         grad_params.view(n_objects, -1, F), config, source_is_vector=False, extra=(F,))  # fmt: skip
+        else:
+            grad_out = grad_out.contiguous().view(n_objects, n_points, config.n_levels, F)
+            _launch_pass(_backward_kernel(config), points, grad_out, grad_params.view(n_objects, -1, F), config)
+        return None, grad_params[0] if ctx.single else grad_params, None
 
 
 def hash_grid_encode(points: torch.Tensor, params: torch.Tensor, config: HashGridConfig) -> torch.Tensor:
@@ -423,7 +449,7 @@ def hash_grid_encode(points: torch.Tensor, params: torch.Tensor, config: HashGri
         (set_forward_layout) a transposed, non-contiguous view.
     """
     check_hash_grid_inputs(points, params, config)
-    return _HashGridEncode.apply(points[None], params[None], config)[0]
+    return _HashGridEncode.apply(points, params, config)
 
 
 def hash_grid_encode_batched(points: torch.Tensor, params: torch.Tensor, config: HashGridConfig) -> torch.Tensor:

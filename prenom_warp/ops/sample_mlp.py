@@ -110,30 +110,51 @@ def samples_per_thread(n_in: int, width: int, n_hidden: int, n_out: int = 4) -> 
     return int(parts[0]), int(parts[1])
 
 
+# Partial sums per dot product (kernels/sample_mlp.py, _Code.dot): 1, 2 or 4;
+# PRENOM_MLP_DOT_CHAINS for measuring.
+DOT_CHAINS_ENV = "PRENOM_MLP_DOT_CHAINS"
+DOT_CHAINS = int(parse_setting(DOT_CHAINS_ENV, ("1", "2", "4"), os.environ.get(DOT_CHAINS_ENV, "1")))
+# Whether a forward that autograd will differentiate stores every layer's
+# input for the backward (which then recomputes no layer): "1", or "0" for
+# the backward recomputing them; PRENOM_MLP_FORWARD_STORES for measuring.
+FORWARD_STORES_ENV = "PRENOM_MLP_FORWARD_STORES"
+FORWARD_STORES = parse_setting(FORWARD_STORES_ENV, ("0", "1"), os.environ.get(FORWARD_STORES_ENV, "0")) == "1"
+
+
 def _kernels(n_in: int, width: int, n_hidden: int, n_out: int, storage: str = "float32"):
     """(forward, backward, (S_forward, S_backward)) for this shape."""
     warp().init()
     from ..kernels.sample_mlp import sample_mlp_kernels
 
     samples = samples_per_thread(n_in, width, n_hidden, n_out)
-    return (*sample_mlp_kernels(n_in, width, n_hidden, n_out, samples, storage), samples)
+    return (*sample_mlp_kernels(n_in, width, n_hidden, n_out, samples, storage, DOT_CHAINS, FORWARD_STORES), samples)
 
 
-def _mm_into(out: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
-    """out (float32) = a @ b; bfloat16 a and b are multiplied with float32
+def _mm_float32(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a @ b in float32; bfloat16 a and b are multiplied with float32
     accumulation and output (torch.mm's out_dtype on CUDA, upcast elsewhere)."""
     if a.dtype == torch.float32:
-        torch.mm(a, b, out=out)
-    elif a.is_cuda:
-        out.copy_(torch.mm(a, b, out_dtype=torch.float32))
-    else:
-        torch.mm(a.float(), b.float(), out=out)
+        return torch.mm(a, b)
+    if a.is_cuda:
+        return torch.mm(a, b, out_dtype=torch.float32)
+    return torch.mm(a.float(), b.float())
 
 
 # CUDA threads per block. A block copies its object's weights into shared
 # memory before a barrier, so on CUDA the launch covers whole blocks of one
 # object: each object's threads are padded to a multiple of the block.
-BLOCK_DIM = 256
+# PRENOM_MLP_BLOCK (a multiple of 32 up to 1024) for measuring.
+BLOCK_ENV = "PRENOM_MLP_BLOCK"
+
+
+def _block_dim() -> int:
+    value = os.environ.get(BLOCK_ENV, "256")
+    if not value.isdigit() or int(value) % 32 or not 32 <= int(value) <= 1024:
+        raise InputValueError(f"{BLOCK_ENV}: expected a multiple of 32 from 32 to 1024, got {value!r}")
+    return int(value)
+
+
+BLOCK_DIM = _block_dim()
 
 
 def _store_type(storage: str):
@@ -160,11 +181,36 @@ def _padded(weights: Sequence[torch.Tensor]) -> list:
     return [warp_ctype(w) for w in hidden + [hidden[0]] * (3 - len(hidden)) + [_aligned(weights[-1])]]
 
 
+def _weight_gradient_blocks(n_in: int, width: int, n_hidden: int, n_out: int) -> list:
+    """Per layer, the (rows, columns) slices of the product ``cotangents @
+    inputs^T`` (kernels/sample_mlp.py's store layouts) holding its weight
+    gradient: rows are the layer's output cotangent, columns its input."""
+    column = [0] + [n_in + layer * width for layer in range(n_hidden)]
+    rows = [slice(layer * width, (layer + 1) * width) for layer in range(n_hidden)]
+    rows.append(slice(n_hidden * width, n_hidden * width + n_out))
+    sizes = [n_in] + [width] * n_hidden
+    return [(r, slice(c, c + size)) for r, c, size in zip(rows, column, sizes)]
+
+
+def _input_stores(K: int, n_in: int, width: int, n_hidden: int, n: int, storage: str, device) -> torch.Tensor:
+    """(K, n_in + n_hidden * width, n) buffer for the layers' inputs, in the
+    store dtype (int16 holding bfloat16 bits, or float32)."""
+    dtype = torch.int16 if storage == "bfloat16" else torch.float32
+    return torch.empty(K, n_in + n_hidden * width, n, dtype=dtype, device=device)
+
+
 class _SampleMLP(torch.autograd.Function):
-    """featuresT (K, n_in, n) any strides, weights (K, out, in) contiguous -> out (K, n, n_out)."""
+    """featuresT (K, n_in, n) any strides, weights (K, out, in) contiguous -> out (K, n, n_out).
+
+    ``single``: one object's featuresT (n_in, n) and weights (out, in), taken
+    as a one-object batch inside the function (no SelectBackward outside it).
+    """
 
     @staticmethod
-    def forward(ctx, featuresT, *weights):
+    def forward(ctx, featuresT, single, *weights):
+        ctx.single = single
+        if single:
+            featuresT, weights = featuresT[None], [w[None] for w in weights]
         K, n_in, n = featuresT.shape
         width, n_out, n_hidden = weights[0].shape[1], weights[-1].shape[1], len(weights) - 1
         # The backward stores as chosen at the forward (bfloat16 where its GEMMs can run);
@@ -173,56 +219,66 @@ class _SampleMLP(torch.autograd.Function):
         forward_kernel, _, (samples, _) = _kernels(n_in, width, n_hidden, n_out, ctx.storage)
         out = torch.empty(K, n, n_out, dtype=torch.float32, device=featuresT.device)
         ctx.save_for_backward(featuresT, *weights)
-        launch(forward_kernel, (K, _threads(n, samples, featuresT.device)),
-               [warp_ctype(featuresT), *_padded(weights), warp_ctype(out)], featuresT.device, block_dim=BLOCK_DIM)  # fmt: skip
-        return out
+        # The layers' inputs, written by the forward (FORWARD_STORES, when a
+        # backward will follow) or by the backward.
+        ctx.stores = None
+        if FORWARD_STORES and any(ctx.needs_input_grad):
+            ctx.stores = _input_stores(K, n_in, width, n_hidden, n, ctx.storage, featuresT.device)
+        stores = ctx.stores if ctx.stores is not None else _input_stores(1, 0, 0, 0, 0, ctx.storage, featuresT.device)
+        args = [warp_ctype(featuresT), *_padded(weights), warp_ctype(out), warp_ctype(stores, _store_type(ctx.storage)),
+                int(ctx.stores is not None)]  # fmt: skip
+        launch(forward_kernel, (K, _threads(n, samples, featuresT.device)), args, featuresT.device, block_dim=BLOCK_DIM)
+        return out[0] if single else out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
         featuresT, *weights = ctx.saved_tensors
+        if ctx.single:
+            grad_out = grad_out[None]
         K, n_in, n = featuresT.shape
         width, n_out, n_hidden = weights[0].shape[1], weights[-1].shape[1], len(weights) - 1
         device = featuresT.device
         grad_out = grad_out.contiguous()
-        # Point-major (K, n, n_in): what the hash encoding's backward reads.
-        grad_x = torch.empty(K, n, n_in, dtype=torch.float32, device=device)
+        # Feature-major (K, n_in, n), as featuresT: coalesced stores, and the
+        # hash encoding's backward reads it in place (its transposed view).
+        grad_xT = torch.empty(K, n_in, n, dtype=torch.float32, device=device)
         storage = ctx.storage
-        store_dtype = torch.int16 if storage == "bfloat16" else torch.float32  # bfloat16 bits
-        acts = torch.empty(K, n_hidden, width, n, dtype=store_dtype, device=device)
-        deltas = torch.empty_like(acts)
-        x_store = torch.empty(K, n_in, n, dtype=torch.int16, device=device) if storage == "bfloat16" else featuresT
+        inputs = ctx.stores if ctx.stores is not None else _input_stores(K, n_in, width, n_hidden, n, storage, device)
+        cotangents = torch.empty(K, n_hidden * width + n_out, n, dtype=inputs.dtype, device=device)
         _, backward_kernel, (_, samples) = _kernels(n_in, width, n_hidden, n_out, storage)
-        inputs = [warp_ctype(featuresT), *_padded(weights), warp_ctype(grad_out), warp_ctype(grad_x),
-                  warp_ctype(acts, _store_type(storage)), warp_ctype(deltas, _store_type(storage)),
-                  warp_ctype(x_store, _store_type(storage))]  # fmt: skip
-        launch(backward_kernel, (K, _threads(n, samples, device)), inputs, device, block_dim=BLOCK_DIM)
+        args = [warp_ctype(featuresT), *_padded(weights), warp_ctype(grad_out), warp_ctype(grad_xT),
+                warp_ctype(inputs, _store_type(storage)), warp_ctype(cotangents, _store_type(storage))]  # fmt: skip
+        launch(backward_kernel, (K, _threads(n, samples, device)), args, device, block_dim=BLOCK_DIM)
         if storage == "bfloat16":
-            acts, deltas, x_store = (t.view(torch.bfloat16) for t in (acts, deltas, x_store))
-            g = grad_out.to(torch.bfloat16)
-        else:
-            g = grad_out
-        # Weight gradients (out, in) = cotangents of the layer's outputs (out, n)
-        # times its inputs (n, in), per object: one GEMM each over all samples
-        # (torch.bmm over K > 1 objects ran these long reductions 15x slower:
-        # docs/performance_notes.md, session 8).
+            inputs, cotangents = inputs.view(torch.bfloat16), cotangents.view(torch.bfloat16)
+        # Every weight gradient (out, in) is a sum over all samples of the
+        # layer's output cotangent times its input: one GEMM per object of
+        # all cotangents (rows) by all inputs (columns) computes them all at
+        # once (the products of other layers' pairs are computed and
+        # unused: for the default network 6528 multiply-adds a sample against
+        # 2304, cheap on tensor cores next to reading the stores once instead
+        # of three times). torch.bmm over K > 1 objects ran such long
+        # reductions 15x slower (docs/performance_notes.md, session 8).
+        blocks = _weight_gradient_blocks(n_in, width, n_hidden, n_out)
         grad_weights = [torch.empty_like(w) for w in weights]
         for k in range(K):
-            _mm_into(grad_weights[0][k], deltas[k, 0], x_store[k].t())
-            for layer in range(1, n_hidden):
-                _mm_into(grad_weights[layer][k], deltas[k, layer], acts[k, layer - 1].t())
-            _mm_into(grad_weights[-1][k], g[k].t(), acts[k, n_hidden - 1].t())
-        return (grad_x.transpose(1, 2), *grad_weights)
+            product = _mm_float32(cotangents[k], inputs[k].t())
+            for grad, (rows, columns) in zip(grad_weights, blocks):
+                grad[k].copy_(product[rows, columns])
+        if ctx.single:
+            return (grad_xT[0], None, *(g[0] for g in grad_weights))
+        return (grad_xT, None, *grad_weights)
 
 
-def _apply(features: torch.Tensor, weights: Sequence[torch.Tensor]) -> torch.Tensor:
+def _apply(features: torch.Tensor, weights: Sequence[torch.Tensor], single: bool) -> torch.Tensor:
     width, n_hidden, n_out = weights[0].shape[-2], len(weights) - 1, weights[-1].shape[-2]
     if not sample_mlp_fits(features.shape[-1], width, n_hidden, n_out):
         raise InputValueError(
             f"weights: {n_hidden} hidden layers of {width} neurons on {features.shape[-1]} inputs do not fit one "
             "thread's registers (see sample_mlp_fits; run the torch layers, prenom_warp.reference.mlp, instead)"
         )
-    return _SampleMLP.apply(features.transpose(1, 2), *weights)
+    return _SampleMLP.apply(features.transpose(-1, -2), single, *weights)
 
 
 def sample_mlp_forward_batched(features: torch.Tensor, weights: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -240,7 +296,7 @@ def sample_mlp_forward_batched(features: torch.Tensor, weights: Sequence[torch.T
         differentiable in ``features`` and ``weights``.
     """
     _check(features, weights, batched=True)
-    return _apply(features, weights)
+    return _apply(features, weights, single=False)
 
 
 def sample_mlp_forward(features: torch.Tensor, weights: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -255,4 +311,4 @@ def sample_mlp_forward(features: torch.Tensor, weights: Sequence[torch.Tensor]) 
         (n_points, n_out) float32 outputs before activation.
     """
     _check(features, weights, batched=False)
-    return _apply(features[None], [w[None] for w in weights])[0]
+    return _apply(features, weights, single=True)

@@ -300,7 +300,7 @@ class _RenderLoss(torch.autograd.Function):
         opacity = torch.empty((n_rays,), dtype=f32, device=device)
         weights = torch.empty((n_rays, n_samples), dtype=f32, device=device)
         transmittance_after = torch.empty((n_rays, n_samples), dtype=f32, device=device)
-        ray_losses = torch.empty((n_rays, 4), dtype=f32, device=device)
+        ray_losses = torch.empty((4, n_rays), dtype=f32, device=device)  # term-major
         inputs = (t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit)
         outputs = (colour, depth, opacity, weights, transmittance_after)
         args = [*_views(inputs, _INPUT_IS_VEC3), l_d, l_s, *_views(outputs, (True, False, False, False, False))]
@@ -308,8 +308,10 @@ class _RenderLoss(torch.autograd.Function):
         launch_compositing(k.render_loss_forward, n_rays, [*args, warp_ctype(ray_losses)], device, tiled=ctx.tiled)
         ctx.save_for_backward(*inputs, *outputs)
         ctx.lambdas = (l_d, l_s)
-        # One reduction of the per-ray terms (a fixed order: reproducible).
-        return ray_losses.sum(dim=0)
+        # One reduction of the per-ray terms (a fixed order: reproducible), over
+        # contiguous rows: torch's column sums of an (n_rays, 4) tensor took
+        # 6.6 us of a 0.6 ms step on an H100 (session 17's profile).
+        return ray_losses.sum(dim=1)
 
     @staticmethod
     def backward(ctx, grad_losses):
