@@ -45,6 +45,10 @@ for v in ${VARIANTS:-}; do
   IFS=+ read -r -a settings <<< "${v#*:}"
   step "train_step_${v%%:*}" 60 env "${settings[@]}" python3 benchmarks/bench_train_step.py --device cuda \
     --variants tiled32 --impls warp_graph --out "$out/train_step_${v%%:*}_cuda.json"
+  if [[ " ${PROFILED:-} " == *" ${v%%:*} "* ]]; then  # PROFILED="name ...": their profiles too
+    TAIL=32 step "profile_step_${v%%:*}" 60 env "${settings[@]}" python3 benchmarks/profile_train_step.py --device cuda \
+      --out "$out/profile_train_step_${v%%:*}.json"
+  fi
 done
 # Session 17: the fields' MLP with one thread per sample (kernels/sample_mlp.py, the default on CUDA)
 # against torch's layers (PRENOM_MLP=torch, sessions 1-16) in the same call, op level and in the step.
