@@ -75,6 +75,8 @@ step train_step_torch_adam 120 env PRENOM_ADAM=torch python3 benchmarks/bench_tr
 step train_step_tf32 120 python3 benchmarks/bench_train_step.py --device cuda --variants tiled32 --impls warp_graph \
   --tf32 --out "$out/train_step_tf32_cuda.json"
 TAIL=32 step profile_step 60 python3 benchmarks/profile_train_step.py --device cuda --out "$out/profile_train_step.json"
+TAIL=32 step profile_step_uniform 60 python3 benchmarks/profile_train_step.py --device cuda --sampling uniform \
+  --out "$out/profile_train_step_uniform.json"
 # Session 15: the fused MLP (kernels/mlp.py) against torch's layers, op level, per shape and block size
 # (MLP=1; measured in session 15, results/gpu/5f565e9 and 2c4e15b).
 if [ "${MLP:-0}" = 1 ]; then

@@ -47,7 +47,8 @@ def _trainer(device, args, cuda_graph: bool):
             trainer.config = dataclasses.replace(trainer.config, cuda_graph=cuda_graph)
         return BatchedTrainer(trainers)
     field = ObjectField(NeRFArchitecture(), device=device, seed=0)
-    config = TrainerConfig(n_rays=args.n_rays, n_samples=32, sampling="cdf", grid_refresh_every=0, cuda_graph=cuda_graph)
+    config = TrainerConfig(n_rays=args.n_rays, n_samples=32, sampling=args.sampling, grid_refresh_every=0,
+                           cuda_graph=cuda_graph)  # fmt: skip
     return ObjectTrainer(field, sphere_views(), ObjectState(np.eye(4), np.full(3, 0.24)), config)
 
 
@@ -78,6 +79,7 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--n-rays", type=int, default=4096)
     parser.add_argument("--batched", type=int, default=0, metavar="K", help="profile a BatchedTrainer of K objects (0: one ObjectTrainer)")
+    parser.add_argument("--sampling", choices=("cdf", "uniform"), default="cdf")
     parser.add_argument("--out", default="build/bench/profile_train_step.json")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
@@ -119,7 +121,7 @@ def main(argv=None) -> int:
     print(f"{'kernel':90s} {'GPU us':>9s} {'calls':>6s}")
     for r in kernels[:25]:
         print(f"{r['name'][:90]:90s} {r['gpu_us_per_step']:9.1f} {r['calls_per_step']:6.1f}")
-    write_json(args.out, {"benchmark": "profile_train_step", "environment": environment(device), "n_rays": args.n_rays,
+    write_json(args.out, {"benchmark": "profile_train_step", "environment": environment(device), "n_rays": args.n_rays, "sampling": args.sampling,
                           "batched": args.batched, "eager_wall_ms": eager_ms, "graph_wall_ms": graph_ms, "gpu_kernel_ms": gpu_us / 1e3,
                           "launches_per_step": launches, "kernels": kernels, "all_rows": rows[:60]})  # fmt: skip
     print(f"wrote {args.out}")
