@@ -55,20 +55,23 @@ map_room() {  # $1: priors (those in $PRIORS, then the shipped ones), none, warm
   # torch_adam (priors, PRENOM_ADAM=torch: torch.optim.Adam, the trainers' optimizer until session 16)
   # or session15 (priors, torch.optim.Adam, torch.cuda.graph's capture and the loop compositing
   # kernels: session 15's settings) or torch_mlp (priors, PRENOM_MLP=torch: torch's layers, the
-  # fields' MLP on CUDA until session 17); a trailing digit repeats a variant (priors2: priors
+  # fields' MLP on CUDA until session 17) or stores (priors, PRENOM_MLP_FORWARD_STORES=1: the
+  # per-sample MLP's forward stores the layers' inputs for the backward); a trailing digit
+  # repeats a variant (priors2: priors
   # again, e.g. once the kernel cache is warm); $2: log lines to show. Timed, evaluated.
-  local p="$1" s w=0 a=warp c=own k=auto m=auto pr=(--priors "$PRIORS") cache="$WARP_CACHE_PATH"
+  local p="$1" s w=0 a=warp c=own k=auto m=auto f="${PRENOM_MLP_FORWARD_STORES:-0}" pr=(--priors "$PRIORS") cache="$WARP_CACHE_PATH"
   local v="${p%[0-9]}"
   [ "$v" = torch_adam ] && a=torch
   [ "$v" = session15 ] && a=torch c=torch k=loop
   [ "$v" = torch_mlp ] && m=torch
+  [ "$v" = stores ] && f=1
   [ "$v" = none ] && pr=(--no-priors)
   [ "$v" = synced ] && pr=(--priors "$PRIORS" --config benchmarks/configs/map_sync_timings.json)
   [ "$v" = warmup ] && w=1
   [ "$v" = cold ] && cache="$(mktemp -d)"
   stamp "map room ($p)"
   s=$(date +%s%N)
-  WARP_CACHE_PATH="$cache" PRENOM_WARMUP=$w PRENOM_ADAM=$a PRENOM_CAPTURE=$c PRENOM_RENDER_KERNELS=$k PRENOM_MLP=$m prenom map "$ROOM" --format cube-diorama --device "$dev" "${pr[@]}" "${mf[@]}" --out "$W/map_room_$p" \
+  WARP_CACHE_PATH="$cache" PRENOM_WARMUP=$w PRENOM_ADAM=$a PRENOM_CAPTURE=$c PRENOM_RENDER_KERNELS=$k PRENOM_MLP=$m PRENOM_MLP_FORWARD_STORES=$f prenom map "$ROOM" --format cube-diorama --device "$dev" "${pr[@]}" "${mf[@]}" --out "$W/map_room_$p" \
     > "$W/map_room_$p.log" 2>&1
   echo "{\"priors\": \"$p\", \"wall_s\": $(( ($(date +%s%N) - s) / 1000000 )).0e-3}" > "$W/map_room_${p}_wall.json"
   tail -"$2" "$W/map_room_$p.log" | tee -a "$log"
