@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from typing import Any, Dict, Optional, Sequence, Union
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
@@ -402,6 +401,11 @@ def earth_movers_distance(reconstruction: Any, ground_truth: Any, n_points: int 
     seed = _check_seed(seed)
     rec = _subsample(rec, m, _stream(seed, _STREAM_EMD_REC))
     gt = _subsample(gt, m, _stream(seed, _STREAM_EMD_GT))
+    # Imported here: scipy.optimize takes about 0.65 s to import, which every
+    # process that imports this module (the CLI's parser, the mapper's
+    # canonicalisation) paid for the EMD alone.
+    from scipy.optimize import linear_sum_assignment
+
     cost = cdist(rec, gt)
     rows, cols = linear_sum_assignment(cost)
     return float(cost[rows, cols].mean() * M_TO_CM)
