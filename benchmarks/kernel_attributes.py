@@ -65,7 +65,8 @@ def loaded_kernel_attributes() -> list[dict]:
                 row = {"module": module_name, "kernel": _hook_name(key), "block_dim": block_dim}
                 for name, attribute in ATTRIBUTES.items():
                     value = ctypes.c_int(0)
-                    status = driver.cuFuncGetAttribute(ctypes.byref(value), attribute, ctypes.c_void_p(hooks.forward))
+                    handle = getattr(hooks.forward, "value", hooks.forward)  # an int or a ctypes pointer
+                    status = driver.cuFuncGetAttribute(ctypes.byref(value), attribute, ctypes.c_void_p(handle))
                     row[name] = value.value if status == 0 else f"error {status}"
                 regs = row["registers_per_thread"]
                 if isinstance(regs, int) and regs > 0:
