@@ -145,9 +145,10 @@ class _Code:
         return f"bf16_bits({value})" if self.storage == "bfloat16" else f"({value})"
         self.lines: list[str] = []
 
-    def loaded(self, value: str) -> str:
-        """The float a store's element ``value`` holds."""
-        return f"bf16_float({value})" if self.storage == "bfloat16" else f"({value})"
+    def stored_input(self, row: str) -> str:
+        """Sample t's element ``row`` of ``inputs`` as a float (0 for padding threads)."""
+        value = f"wp::index(inputs, k, {row}, it)"
+        return f"(ok ? {f'bf16_float({value})' if self.storage == 'bfloat16' else value} : 0.0f)"
 
     def __call__(self, *lines: str) -> None:
         self.lines.extend(lines)
@@ -227,13 +228,18 @@ class _Code:
         """(input array, its length, weight pointer) of hidden layer ``layer``."""
         return ("x", self.n_in, "W0") if layer == 0 else (f"a{layer - 1}", self.width, f"W{layer}")
 
-    def prologue(self, store_acts: bool) -> None:
-        """Object k's weight pointers, the samples' inputs ``x`` and the
-        activations ``a0 .. a{H-2}`` of every hidden layer but the last (the
-        caller streams that one), stored to ``inputs`` if asked."""
-        self(_PREAMBLE, _BF16 if self.storage == "bfloat16" else "", "const int n = xT.shape[2];",
-             f"const int stride = (n + {self.S - 1}) / {self.S};")  # fmt: skip
+    def header(self, read_stores: bool = False) -> None:
+        """The helpers, the sample count and stride, and object k's weight
+        pointers (``read_stores``: also the bfloat16 reader)."""
+        helpers = (_BF16 + (_BF16_FLOAT if read_stores else "")) if self.storage == "bfloat16" else ""
+        self(_PREAMBLE, helpers, "const int n = xT.shape[2];", f"const int stride = (n + {self.S - 1}) / {self.S};")
         self.shared_weights()
+
+    def prologue(self, store_acts: bool) -> None:
+        """The header, the samples' inputs ``x`` and the activations ``a0 ..
+        a{H-2}`` of every hidden layer but the last (the caller streams that
+        one), stored to ``inputs`` if asked."""
+        self.header()
         self(f"float x[{self.S}][{self.n_in}];")
         self.per_sample(_unrolled(self.n_in, "x[t][c] = ok ? wp::index(xT, k, c, it) : 0.0f;"))
         if store_acts:  # the input too: dW_0's rows of the one weight-gradient GEMM
@@ -284,7 +290,17 @@ def _backward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples:
                       dot_chains: int = 1) -> str:  # fmt: skip
     code = _Code(n_in, width, n_hidden, n_out, samples, storage, dot_chains)
     code.prologue(store_acts=True)
-    S, last = code.S, n_hidden - 1
+    _output_and_last_layer(code, recompute=True)
+    _lower_layers(code, lambda layer: f"a{layer}[t][j]")
+    return code.text()
+
+
+def _output_and_last_layer(code: _Code, recompute: bool) -> None:
+    """The output cotangent ``g`` (read, and stored for dW_out), then the last
+    hidden layer one unit j at a time: its cotangent d_j = [a_j > 0] (W_out^T
+    g)_j and d_j's share of acc{last} = W_last^T d. ``recompute``: a_j from
+    the layer's dot product (stored to ``inputs``), else read from ``inputs``."""
+    S, width, n_out, n_hidden, last = code.S, code.width, code.n_out, code.n_hidden, code.n_hidden - 1
     source, n_source, weights = code.layer_inputs(last)
     code(f"float g[{S}][{n_out}];")
     code.per_sample(_unrolled(n_out, "g[t][c] = ok ? wp::index(grad_out, k, it, c) : 0.0f;"))
@@ -292,23 +308,25 @@ def _backward_snippet(n_in: int, width: int, n_hidden: int, n_out: int, samples:
                                                         f"{code.stored('g[t][c]')};") + "\n}")  # fmt: skip
     # acc{l}[t]: W_l^T d_l, the cotangent of hidden layer l's input (acc0: of x).
     code.zeros(f"acc{last}", n_source)
-    # The last hidden layer one unit j at a time: its activation, its cotangent
-    # d_j = [a_j > 0] (W_out^T g)_j, and d_j's share of acc{last}.
     code(f"#pragma unroll {_STREAM_UNROLL}", f"for (int j = 0; j < {width}; ++j) {{")
-    code.load_row("w", weights, "j", n_source)  # read once, used twice
-    code.dot("s", "w", n_source, source)
+    code.load_row("w", weights, "j", n_source)  # read once, used twice when recomputing
+    row = f"{code.input_row(n_hidden)} + j"
+    if recompute:
+        code.dot("s", "w", n_source, source)
+        activation = "s[t]"
+        store = f"wp::index(inputs, k, {row}, it) = {code.stored('s[t] > 0.0f ? s[t] : 0.0f')};"
+    else:
+        activation = code.stored_input(row)
+        store = ""
     code(f"float d[{S}];")
     code.per_sample(
         "float u = 0.0f;\n"
         f"#pragma unroll\nfor (int c = 0; c < {n_out}; ++c) u = fmaf(WOUT[c * {width} + j], g[t][c], u);\n"
-        "d[t] = s[t] > 0.0f ? u : 0.0f;\n"
-        f"if (ok) {{ wp::index(inputs, k, {code.input_row(n_hidden)} + j, it) = {code.stored('s[t] > 0.0f ? s[t] : 0.0f')};"
-        f" wp::index(cotangents, k, {last * width} + j, it) = {code.stored('d[t]')}; }}"
+        f"d[t] = {activation} > 0.0f ? u : 0.0f;\n"
+        f"if (ok) {{ {store} wp::index(cotangents, k, {last * width} + j, it) = {code.stored('d[t]')}; }}"
     )
     code.axpy(f"acc{last}", "w", n_source, "d[t]")
     code("}")
-    _lower_layers(code, lambda layer: f"a{layer}[t][j]")
-    return code.text()
 
 
 def _lower_layers(code: _Code, activation) -> None:
@@ -340,29 +358,9 @@ def _backward_from_stores_snippet(n_in: int, width: int, n_hidden: int, n_out: i
     the float32 one's except for activations below bfloat16's smallest
     subnormal (about 9e-41), which round to zero."""
     code = _Code(n_in, width, n_hidden, n_out, samples, storage)
-    code(_PREAMBLE, _BF16 + _BF16_FLOAT if storage == "bfloat16" else "", "const int n = xT.shape[2];",
-         f"const int stride = (n + {samples - 1}) / {samples};")  # fmt: skip
-    code.shared_weights()
-    S, last = code.S, n_hidden - 1
-    _, n_source, weights = code.layer_inputs(last)
-    code(f"float g[{S}][{n_out}];")
-    code.per_sample(_unrolled(n_out, "g[t][c] = ok ? wp::index(grad_out, k, it, c) : 0.0f;"))
-    code.per_sample(f"if (ok) {{\n" + _unrolled(n_out, f"wp::index(cotangents, k, {n_hidden * width} + c, it) = "
-                                                        f"{code.stored('g[t][c]')};") + "\n}")  # fmt: skip
-    code.zeros(f"acc{last}", n_source)
-    code(f"#pragma unroll {_STREAM_UNROLL}", f"for (int j = 0; j < {width}; ++j) {{")
-    code.load_row("w", weights, "j", n_source)
-    code(f"float d[{S}];")
-    activation = code.loaded(f"wp::index(inputs, k, {code.input_row(n_hidden)} + j, it)")
-    code.per_sample(
-        "float u = 0.0f;\n"
-        f"#pragma unroll\nfor (int c = 0; c < {n_out}; ++c) u = fmaf(WOUT[c * {width} + j], g[t][c], u);\n"
-        f"d[t] = (ok ? {activation} : 0.0f) > 0.0f ? u : 0.0f;\n"
-        f"if (ok) wp::index(cotangents, k, {last * width} + j, it) = {code.stored('d[t]')};"
-    )
-    code.axpy(f"acc{last}", "w", n_source, "d[t]")
-    code("}")
-    _lower_layers(code, lambda layer: f"(ok ? {code.loaded(f'wp::index(inputs, k, {code.input_row(layer + 1)} + j, it)')} : 0.0f)")
+    code.header(read_stores=True)
+    _output_and_last_layer(code, recompute=False)
+    _lower_layers(code, lambda layer: code.stored_input(f"{code.input_row(layer + 1)} + j"))
     return code.text()
 
 

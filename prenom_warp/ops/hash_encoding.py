@@ -391,8 +391,8 @@ class _HashGridEncode(torch.autograd.Function):
     no indexing outside it: an outer ``[0]`` would put a SelectBackward in
     the graph, which zero-fills a batch-sized buffer and copies the
     features' cotangent into it (16.8 MB each for 131072 samples of 32
-    features: about 15 us of a 0.6 ms training step on an H100, session 17's
-    profile).
+    features; session 17's H100 profile: the step's three select nodes took
+    20.8 us of 0.58 ms).
     """
 
     @staticmethod
