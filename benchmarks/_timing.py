@@ -38,6 +38,46 @@ def time_median_ms(fn: Callable[[], object], device: torch.device, warmup: int, 
     return statistics.median(samples)
 
 
+def time_graph_ms(fn: Callable[[], object], device: torch.device, warmup: int, repeats: int, replays: int = 20):
+    """Median device time of ``fn`` per call, replayed from a CUDA graph, in
+    milliseconds; ``(None, reason)`` where ``fn`` cannot be captured.
+
+    ``fn`` is warmed up on a side stream (torch's recipe), captured once with
+    ``torch.cuda.graph`` and replayed ``replays`` times back to back per
+    repeat, so the figure is the GPU work of one call without its host cost
+    (Python, validation, launch), as it runs inside a captured step. Returns
+    ``(ms, None)``.
+    """
+    if device.type != "cuda":
+        return None, "CUDA only"
+    side = torch.cuda.Stream(device)
+    side.wait_stream(torch.cuda.current_stream(device))
+    with torch.cuda.stream(side):
+        for _ in range(warmup):
+            fn()
+    torch.cuda.current_stream(device).wait_stream(side)
+    torch.cuda.synchronize(device)
+    graph = torch.cuda.CUDAGraph()
+    try:
+        with torch.cuda.graph(graph):
+            fn()
+    except Exception as error:  # a host sync or an op that refuses capture: say which
+        torch.cuda.synchronize(device)
+        return None, f"{type(error).__name__}: {str(error).splitlines()[0][:160]}"
+    graph.replay()
+    torch.cuda.synchronize(device)
+    samples = []
+    for _ in range(repeats):
+        torch.cuda.synchronize(device)
+        start = time.perf_counter()
+        for _ in range(replays):
+            graph.replay()
+        torch.cuda.synchronize(device)
+        samples.append((time.perf_counter() - start) * 1e3 / replays)
+    del graph
+    return statistics.median(samples), None
+
+
 def select_devices(choice: str) -> list[str]:
     """Device names for a --device flag: cpu, cuda, all, or auto (cuda if present, else cpu)."""
     if choice == "auto":

@@ -7,6 +7,13 @@ repeat. Writes JSON and prints a table.
 
     python benchmarks/bench_kernels.py --device cuda --out build/bench
     python benchmarks/bench_kernels.py --device cpu --quick      # CPU: small sizes
+
+On CUDA every row also gets the GPU time of each callable replayed from a
+CUDA graph (``warp_graph_ms``, ``torch_graph_ms``, ``graph_speedup``; off
+with ``--no-graph``): the eager figure is bound by host cost for the small
+ops, the graph figure is what the op costs inside the trainer's captured
+step. Callables that cannot be captured (a host sync) get None and the
+reason in ``not_graphed``.
 """
 
 from __future__ import annotations
@@ -19,7 +26,7 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _timing import select_devices, environment, time_median_ms, write_json  # noqa: E402
+from _timing import environment, select_devices, time_graph_ms, time_median_ms, write_json  # noqa: E402
 
 from prenom_warp.ops import density_grid as grid_ops  # noqa: E402
 from prenom_warp.ops import hash_encoding as hash_ops  # noqa: E402
@@ -47,18 +54,31 @@ def _blob_grid(resolution: int, device: torch.device) -> torch.Tensor:
 
 
 class Bench:
-    def __init__(self, device: torch.device, warmup: int, repeats: int):
+    """Rows of Warp-vs-twin timings. Every row has the eager figure (one call,
+    synchronised on both ends: host cost included). With ``graph`` (CUDA), it
+    also has each callable's GPU time replayed from a CUDA graph, which is how
+    the ops run inside the trainer's captured step."""
+
+    def __init__(self, device: torch.device, warmup: int, repeats: int, graph: bool = False):
         self.device, self.warmup, self.repeats = device, warmup, repeats
+        self.graph = graph and device.type == "cuda"
         self.rows: list[dict] = []
 
-    def compare(self, op: str, size: str, n_items: int, unit: str, make_fns, skip_reference: bool = False):
-        """Time the Warp and reference callables that ``make_fns(impl)`` returns."""
-        medians = {}
+    def compare(self, op: str, size: str, n_items: int, unit: str, make_fns, skip_reference: bool = False,
+                graph: bool = True):
+        """Time the Warp and reference callables that ``make_fns(impl)`` returns
+        (``graph=False``: no graph figures, for callables that sync with the host)."""
+        medians, graphed, not_graphed = {}, {}, {}
         for impl in ("warp", "torch"):
             if impl == "torch" and skip_reference:
                 continue
             fn = make_fns(impl)
             medians[impl] = time_median_ms(fn, self.device, self.warmup, self.repeats)
+            if self.graph and graph:
+                # Fewer repeats of 5 replays each: the twins take up to 70 ms a call at 65536 x 32.
+                graphed[impl], not_graphed[impl] = time_graph_ms(fn, self.device, self.warmup, min(self.repeats, 15), 5)
+            elif self.graph:
+                not_graphed[impl] = "not captured: the call syncs with the host (value checks)"
         row = {
             "op": op,
             "size": size,
@@ -69,13 +89,31 @@ class Bench:
             "warp_items_per_s": n_items / (medians["warp"] * 1e-3),
             "speedup": (medians["torch"] / medians["warp"]) if "torch" in medians else None,
         }
+        if self.graph:
+            warp_g, torch_g = graphed.get("warp"), graphed.get("torch")
+            row.update(
+                warp_graph_ms=warp_g,
+                torch_graph_ms=torch_g,
+                graph_speedup=(torch_g / warp_g) if warp_g and torch_g else None,
+                not_graphed={impl: why for impl, why in not_graphed.items() if why},
+            )
         self.rows.append(row)
         print(
             f"{op:28s} {size:18s} warp {row['warp_ms']:9.3f} ms"
             + (f"  torch {row['torch_ms']:9.3f} ms  x{row['speedup']:7.1f}" if row["torch_ms"] else "")
-            + f"  {row['warp_items_per_s'] / 1e9:7.3f} G {unit}/s",
+            + f"  {row['warp_items_per_s'] / 1e9:7.3f} G {unit}/s"
+            + (_graph_columns(row) if self.graph else ""),
             flush=True,
         )
+
+
+def _graph_columns(row: dict) -> str:
+    """The graph-replay figures of a row, for the printed table."""
+    def ms(value):
+        return f"{value:8.4f}" if value is not None else "       -"
+
+    ratio = f"x{row['graph_speedup']:7.1f}" if row["graph_speedup"] else "x      -"
+    return f"  | graph warp {ms(row['warp_graph_ms'])} torch {ms(row['torch_graph_ms'])} {ratio}"
 
 
 def bench_hash_encoding(bench: Bench, n_points: int, log2_table: int, size: str):
@@ -173,8 +211,9 @@ def bench_sampling(bench: Bench, n_rays: int, n_samples: int, size: str):
     # Checked (the default: one host sync for the values) and unchecked (check_values=False,
     # as a caller that made the rays itself); the twins never check.
     for check, suffix in ((True, ""), (False, " unchecked")):
-        bench.compare("ray_box+stratified" + suffix, size, n_rays * n_samples, "samples", box_and_stratified(check))
-        bench.compare("cdf_samples" + suffix, size, n_rays * n_samples, "samples", cdf(check))
+        bench.compare("ray_box+stratified" + suffix, size, n_rays * n_samples, "samples", box_and_stratified(check),
+                      graph=not check)
+        bench.compare("cdf_samples" + suffix, size, n_rays * n_samples, "samples", cdf(check), graph=not check)
 
 
 def bench_density_grid(bench: Bench, n_points: int, size: str):
@@ -257,6 +296,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="build/bench", help="output folder for kernels_<device>.json")
     parser.add_argument("--repeats", type=int, default=None, help="timed repeats (default 50 on CUDA, 3 on CPU)")
     parser.add_argument("--quick", action="store_true", help="4096 x 32 only, table 2^15 only (CPU-friendly)")
+    parser.add_argument("--no-graph", dest="graph", action="store_false",
+                        help="CUDA: skip the CUDA-graph replay timings (GPU time without host cost)")
     args = parser.parse_args(argv)
 
     devices = select_devices(args.device)
@@ -266,7 +307,7 @@ def main(argv=None) -> int:
     for name in devices:
         device = torch.device(name)
         repeats = args.repeats or (50 if device.type == "cuda" else 3)
-        bench = Bench(device, warmup=3 if device.type == "cuda" else 1, repeats=repeats)
+        bench = Bench(device, warmup=3 if device.type == "cuda" else 1, repeats=repeats, graph=args.graph)
         print(f"== {environment(device)['device_name']} ({name}), median of {repeats} ==", flush=True)
         for n_rays, n_samples in sizes:
             size = f"{n_rays}x{n_samples}"

@@ -99,7 +99,7 @@ step tests 150 python3 -m pytest -q -k cuda -p no:cacheprovider --tb=short -rw t
   tests/test_launch_config.py tests/test_training_batch.py
 # Per-op kernels at both block sizes (the rendering, sampler and ray/box rows change with it), and
 # with the loop compositing kernels (the default on CUDA is tiled since session 16).
-TAIL=30 step kernels 90 env PRENOM_RAY_BLOCK_DIM=32 python3 benchmarks/bench_kernels.py --device cuda --out "$out/kernels_block32"
+TAIL=30 step kernels 300 env PRENOM_RAY_BLOCK_DIM=32 python3 benchmarks/bench_kernels.py --device cuda --out "$out/kernels_block32"
 TAIL=30 step kernels_block256 90 env PRENOM_RAY_BLOCK_DIM=256 python3 benchmarks/bench_kernels.py --device cuda \
   --out "$out/kernels_block256"
 TAIL=30 step kernels_loop 90 env PRENOM_RENDER_KERNELS=loop python3 benchmarks/bench_kernels.py --device cuda \

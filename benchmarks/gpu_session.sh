@@ -56,7 +56,9 @@ map_room() {  # $1: priors (those in $PRIORS, then the shipped ones), none, warm
   # or session15 (priors, torch.optim.Adam, torch.cuda.graph's capture and the loop compositing
   # kernels: session 15's settings) or torch_mlp (priors, PRENOM_MLP=torch: torch's layers, the
   # fields' MLP on CUDA until session 17) or stores (priors, PRENOM_MLP_FORWARD_STORES=1: the
-  # per-sample MLP's forward stores the layers' inputs for the backward); a trailing digit
+  # per-sample MLP's forward stores the layers' inputs for the backward) or offline (priors,
+  # --offline: every frame associated first, then every object trained; issue 10's quality
+  # reference for the online run); a trailing digit
   # repeats a variant (priors2: priors
   # again, e.g. once the kernel cache is warm); $2: log lines to show. Timed, evaluated.
   local p="$1" s w=0 a=warp c=own k=auto m=auto f="${PRENOM_MLP_FORWARD_STORES:-0}" pr=(--priors "$PRIORS") cache="$WARP_CACHE_PATH"
@@ -66,6 +68,7 @@ map_room() {  # $1: priors (those in $PRIORS, then the shipped ones), none, warm
   [ "$v" = torch_mlp ] && m=torch
   [ "$v" = stores ] && f=1
   [ "$v" = none ] && pr=(--no-priors)
+  [ "$v" = offline ] && pr=(--priors "$PRIORS" --offline)
   [ "$v" = synced ] && pr=(--priors "$PRIORS" --config benchmarks/configs/map_sync_timings.json)
   [ "$v" = warmup ] && w=1
   [ "$v" = cold ] && cache="$(mktemp -d)"
