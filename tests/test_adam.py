@@ -51,6 +51,40 @@ def test_update_matches_its_twin(device):
         torch.testing.assert_close(p, p2, rtol=0, atol=1e-6, msg=f"after update {k + 1}")
 
 
+def test_four_entries_a_thread_give_the_scalar_kernels_bits(device, monkeypatch):
+    """The 16-byte kernel (tensors of a multiple of 4 entries, 16-byte aligned)
+    against the scalar one, which runs for tensors one float off alignment."""
+    from prenom_warp.ops import adam as adam_ops
+
+    launched = []
+    real_launch = adam_ops.launch
+
+    def recording_launch(kernel, *args, **kwargs):
+        launched.append(kernel.key)
+        return real_launch(kernel, *args, **kwargs)
+
+    monkeypatch.setattr(adam_ops, "launch", recording_launch)
+    n = 1000
+    (p, m, v), grads = _random_state(n, device, seed=3)
+
+    def off_alignment(t):  # the same values, one float past a 16-byte boundary
+        storage = torch.empty(n + 1, device=device)
+        storage[1:] = t
+        return storage[1:]
+
+    aligned = [t.clone() for t in (p, m, v)]
+    shifted = [off_alignment(t) for t in (p, m, v)]
+    step = torch.zeros((), dtype=torch.float32, device=device)
+    for grad in grads:
+        step += 1
+        adam_update(*aligned[:1], grad, *aligned[1:], step, 1e-2, *BETAS, 1e-8)
+        adam_update(*shifted[:1], off_alignment(grad), *shifted[1:], step, 1e-2, *BETAS, 1e-8)
+    assert launched[:2] == ["adam_update_kernel_quad", "adam_update_kernel"]
+    for a, b in zip(aligned, shifted):
+        assert torch.equal(a, b)
+    assert not torch.equal(aligned[0], p)  # it did update
+
+
 def test_optimizer_follows_torch_adam(device):
     """Same trajectory as torch.optim.Adam over several tensors and 40 steps
     (the fused CUDA Adam's arithmetic on CUDA, the single-tensor one on the CPU)."""

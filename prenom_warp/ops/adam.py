@@ -1,4 +1,5 @@
-"""Adam's update as a Warp op: one launch per parameter tensor, in place.
+"""Adam's update as a Warp op: one launch per parameter tensor, in place
+(four entries a thread where the tensors allow 16-byte accesses).
 
 Used by :class:`prenom_warp.optim.Adam` (the trainers' optimizer). Kernel:
 ``kernels/adam.py``; pure-torch twin: :func:`prenom_warp.reference.adam.adam_update`.
@@ -81,4 +82,9 @@ def launch_adam_update(state: list, grad, n: int, hyper: tuple, device: torch.de
     param, exp_avg, exp_avg_sq and step; ``grad``: the gradient's; ``hyper``:
     (lr, beta1, beta2, eps) as floats."""
     param, exp_avg, exp_avg_sq, step = state
-    launch(_kernels().adam_update_kernel, n, [param, grad, exp_avg, exp_avg_sq, step, *hyper], device)
+    kernels = _kernels()
+    if n % 4 == 0 and all(d.data % 16 == 0 for d in (param, grad, exp_avg, exp_avg_sq)):
+        # Four entries a thread through 16-byte accesses, the same bits (kernels/adam.py).
+        launch(kernels.adam_update_kernel_quad, n // 4, [param, grad, exp_avg, exp_avg_sq, step, *hyper], device)
+    else:
+        launch(kernels.adam_update_kernel, n, [param, grad, exp_avg, exp_avg_sq, step, *hyper], device)
