@@ -101,37 +101,6 @@ def lane_occupancy(
     return bin_occupancy(grid, o, d, tn, bin_t, bin_len, i)
 
 
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    return true;
-#else
-    return false;
-#endif
-""")
-def compiled_for_cuda() -> bool:
-    """True in the CUDA build of the module, False in the CPU build (a
-    compile-time constant once inlined, so the branch not taken is dropped)."""
-    ...
-
-
-# One lane's value read by every lane of a 32-lane block (one warp) with a warp
-# shuffle. ``wp.tile_extract`` of a register tile costs two block barriers and
-# a shared-memory round trip per element (Warp's tile.h), and the recurrences
-# below read 32 elements twice per ray. The value read is the same float, so
-# the outputs keep their bits. CUDA only: the CPU build returns ``value``
-# (never called there; see ``shuffles`` in the kernel).
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    return __shfl_sync(0xffffffffu, value, source_lane);
-#else
-    return value;
-#endif
-""")
-def warp_broadcast(value: float, source_lane: int) -> float:
-    """``value`` of lane ``source_lane`` of this warp, in every lane."""
-    ...
-
-
 @wp.func
 def slot_sample(slot: int, lane: int, lanes: int, n: int) -> int:
     """The sample of a lane's walk slot: slots 2g and 2g + 1 are its g-th own
@@ -217,8 +186,6 @@ def training_rays_kernel_tiled(
         bin_t = (tf - tn) * inv_n_coarse
         bin_len = bin_t * d_norm
         n_chunks = (n_coarse + lanes - 1) // lanes
-        # Warp shuffles instead of tile extracts where the block is one warp (CUDA).
-        shuffles = compiled_for_cuda() and lanes == 32
         first = float(0.0)  # this lane's bin of chunk 0, looked up once for both passes
         if lane < n_coarse:
             first = bin_occupancy(grid, o, d, tn, bin_t, bin_len, lane)
@@ -227,14 +194,9 @@ def training_rays_kernel_tiled(
         total = float(0.0)
         trans = float(1.0)
         for chunk in range(n_chunks):
-            own = lane_occupancy(grid, o, d, tn, bin_t, bin_len, n_coarse, chunk, lane, lanes, first)
-            occ = wp.tile(own)
+            occ = wp.tile(lane_occupancy(grid, o, d, tn, bin_t, bin_len, n_coarse, chunk, lane, lanes, first))
             for j in range(wp.min(lanes, n_coarse - chunk * lanes)):
-                occ_i = float(0.0)
-                if shuffles:
-                    occ_i = warp_broadcast(own, j)
-                else:
-                    occ_i = wp.tile_extract(occ, j)
+                occ_i = wp.tile_extract(occ, j)
                 w = occ_i * trans
                 trans = trans * (1.0 - occ_i)
                 total = total + w
@@ -252,15 +214,10 @@ def training_rays_kernel_tiled(
             target = sample_target(k, base, sample_seed, inv_n, total)
             own_t = float(0.0)
             for chunk in range(n_chunks):
-                own = lane_occupancy(grid, o, d, tn, bin_t, bin_len, n_coarse, chunk, lane, lanes, first)
-                occ = wp.tile(own)
+                occ = wp.tile(lane_occupancy(grid, o, d, tn, bin_t, bin_len, n_coarse, chunk, lane, lanes, first))
                 for j in range(wp.min(lanes, n_coarse - chunk * lanes)):
                     i = chunk * lanes + j
-                    occ_i = float(0.0)
-                    if shuffles:
-                        occ_i = warp_broadcast(own, j)
-                    else:
-                        occ_i = wp.tile_extract(occ, j)
+                    occ_i = wp.tile_extract(occ, j)
                     w = occ_i * trans
                     trans = trans * (1.0 - occ_i)
                     w = keep * w + floor_w
