@@ -59,7 +59,10 @@ def time_graph_ms(fn: Callable[[], object], device: torch.device, warmup: int, r
     torch.cuda.synchronize(device)
     graph = torch.cuda.CUDAGraph()
     try:
-        with torch.cuda.graph(graph):
+        # A fresh capture stream each time: in session 19's run the capture after a
+        # failed one (a twin copying a CPU tensor) failed with "operation failed due
+        # to a previous error during capture" on torch's shared capture stream.
+        with torch.cuda.graph(graph, stream=torch.cuda.Stream(device)):
             fn()
     except Exception as error:  # a host sync or an op that refuses capture: say which
         torch.cuda.synchronize(device)
