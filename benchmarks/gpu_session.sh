@@ -58,9 +58,8 @@ map_room() {  # $1: priors (those in $PRIORS, then the shipped ones), none, warm
   # fields' MLP on CUDA until session 17) or stores (priors, PRENOM_MLP_FORWARD_STORES=1: the
   # per-sample MLP's forward stores the layers' inputs for the backward) or offline (priors,
   # --offline: every frame associated first, then every object trained; issue 10's quality
-  # reference for the online run); a trailing digit
-  # repeats a variant (priors2: priors
-  # again, e.g. once the kernel cache is warm); $2: log lines to show. Timed, evaluated.
+  # reference for the online run); a trailing digit repeats a variant (priors2: priors again,
+  # e.g. once the kernel cache is warm); $2: log lines to show. Timed, evaluated.
   local p="$1" s w=0 a=warp c=own k=auto m=auto f="${PRENOM_MLP_FORWARD_STORES:-0}" pr=(--priors "$PRIORS") cache="$WARP_CACHE_PATH"
   local v="${p%[0-9]}"
   [ "$v" = torch_adam ] && a=torch

@@ -26,6 +26,32 @@ import warp as wp
 wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 
 
+@wp.func
+def bias_corrections(step: wp.array(dtype=wp.float32), lr: wp.float32, beta1: wp.float32, beta2: wp.float32):
+    """(lr / (1 - beta1^t), sqrt(1 - beta2^t)) for the step count t = step[0]."""
+    t = step[0]
+    return lr / (1.0 - wp.pow(beta1, t)), wp.sqrt(1.0 - wp.pow(beta2, t))
+
+
+@wp.func
+def adam_entry(
+    g: wp.float32,
+    m: wp.float32,
+    v: wp.float32,
+    p: wp.float32,
+    step_size: wp.float32,
+    bias_correction2_sqrt: wp.float32,
+    beta1: wp.float32,
+    beta2: wp.float32,
+    eps: wp.float32,
+):
+    """One entry's update: its new (exp_avg, exp_avg_sq, param)."""
+    m = beta1 * m + (1.0 - beta1) * g
+    v = beta2 * v + (1.0 - beta2) * (g * g)
+    denom = wp.sqrt(v) / bias_correction2_sqrt + eps
+    return m, v, p - step_size * m / denom
+
+
 @wp.kernel
 def adam_update_kernel(
     param: wp.array(dtype=wp.float32),
@@ -40,65 +66,41 @@ def adam_update_kernel(
 ):
     """One Adam update of entry i of a flattened parameter tensor (in place)."""
     i = wp.tid()
-    g = grad[i]
-    m = beta1 * exp_avg[i] + (1.0 - beta1) * g
-    v = beta2 * exp_avg_sq[i] + (1.0 - beta2) * (g * g)
+    step_size, bc2 = bias_corrections(step, lr, beta1, beta2)
+    m, v, p = adam_entry(grad[i], exp_avg[i], exp_avg_sq[i], param[i], step_size, bc2, beta1, beta2, eps)
     exp_avg[i] = m
     exp_avg_sq[i] = v
-    t = step[0]
-    step_size = lr / (1.0 - wp.pow(beta1, t))
-    bias_correction2_sqrt = wp.sqrt(1.0 - wp.pow(beta2, t))
-    denom = wp.sqrt(v) / bias_correction2_sqrt + eps
-    param[i] = param[i] - step_size * m / denom
+    param[i] = p
 
 
 # Four entries a thread, through 16-byte loads and stores on CUDA (ld/st.v4):
 # the scalar kernel's 7 accesses of 4 bytes per entry ran at about 2 TB/s on
-# an H200 (28 us a step for the default field's 1.9 M parameters). The
-# arithmetic per entry is the scalar kernel's, in the same order and, with
-# this module's fuse_fp=False, without contraction, so both kernels give the
-# same bits. Every pointer must be 16-byte aligned (checked by the caller).
+# an H200 (28 us a step for the default field's 1.9 M parameters). Both
+# kernels run adam_entry per entry (with this module's fuse_fp=False, no
+# contraction), so they give the same bits. Every pointer must be 16-byte
+# aligned (checked by the caller).
 @wp.func_native("""
-    float* p = &wp::index(param, 4 * q);
-    const float* gp = &wp::index(grad, 4 * q);
-    float* mp = &wp::index(exp_avg, 4 * q);
-    float* vp = &wp::index(exp_avg_sq, 4 * q);
-    float x[4], g[4], m[4], v[4];
 #if defined(__CUDA_ARCH__)
-    *reinterpret_cast<float4*>(x) = *reinterpret_cast<const float4*>(p);
-    *reinterpret_cast<float4*>(g) = *reinterpret_cast<const float4*>(gp);
-    *reinterpret_cast<float4*>(m) = *reinterpret_cast<const float4*>(mp);
-    *reinterpret_cast<float4*>(v) = *reinterpret_cast<const float4*>(vp);
+    const float4 x = *reinterpret_cast<const float4*>(&wp::index(a, 4 * q));
+    return wp::vec4(x.x, x.y, x.z, x.w);
 #else
-    for (int c = 0; c < 4; ++c) { x[c] = p[c]; g[c] = gp[c]; m[c] = mp[c]; v[c] = vp[c]; }
-#endif
-    for (int c = 0; c < 4; ++c) {
-        m[c] = beta1 * m[c] + (1.0f - beta1) * g[c];
-        v[c] = beta2 * v[c] + (1.0f - beta2) * (g[c] * g[c]);
-        const float denom = sqrtf(v[c]) / bias_correction2_sqrt + eps;
-        x[c] = x[c] - step_size * m[c] / denom;
-    }
-#if defined(__CUDA_ARCH__)
-    *reinterpret_cast<float4*>(mp) = *reinterpret_cast<const float4*>(m);
-    *reinterpret_cast<float4*>(vp) = *reinterpret_cast<const float4*>(v);
-    *reinterpret_cast<float4*>(p) = *reinterpret_cast<const float4*>(x);
-#else
-    for (int c = 0; c < 4; ++c) { mp[c] = m[c]; vp[c] = v[c]; p[c] = x[c]; }
+    return wp::vec4(wp::index(a, 4 * q), wp::index(a, 4 * q + 1), wp::index(a, 4 * q + 2), wp::index(a, 4 * q + 3));
 #endif
 """)
-def adam_update_quad(
-    param: wp.array(dtype=wp.float32),
-    grad: wp.array(dtype=wp.float32),
-    exp_avg: wp.array(dtype=wp.float32),
-    exp_avg_sq: wp.array(dtype=wp.float32),
-    q: int,
-    step_size: wp.float32,
-    bias_correction2_sqrt: wp.float32,
-    beta1: wp.float32,
-    beta2: wp.float32,
-    eps: wp.float32,
-):
-    """Entries 4q .. 4q + 3 of adam_update_kernel's update, in place."""
+def load_quad(a: wp.array(dtype=wp.float32), q: int) -> wp.vec4:
+    """Entries 4q .. 4q + 3 of ``a`` (one 16-byte load on CUDA)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    *reinterpret_cast<float4*>(&wp::index(a, 4 * q)) = make_float4(value.c[0], value.c[1], value.c[2], value.c[3]);
+#else
+    for (int c = 0; c < 4; ++c) wp::index(a, 4 * q + c) = value.c[c];
+#endif
+""")
+def store_quad(a: wp.array(dtype=wp.float32), q: int, value: wp.vec4):
+    """Entries 4q .. 4q + 3 of ``a`` = value (one 16-byte store on CUDA)."""
     ...
 
 
@@ -117,7 +119,15 @@ def adam_update_kernel_quad(
     """adam_update_kernel for entries 4q .. 4q + 3 (q = thread id) of a flattened
     parameter tensor whose size is a multiple of 4, every array 16-byte aligned."""
     q = wp.tid()
-    t = step[0]
-    step_size = lr / (1.0 - wp.pow(beta1, t))
-    bias_correction2_sqrt = wp.sqrt(1.0 - wp.pow(beta2, t))
-    adam_update_quad(param, grad, exp_avg, exp_avg_sq, q, step_size, bias_correction2_sqrt, beta1, beta2, eps)
+    step_size, bc2 = bias_corrections(step, lr, beta1, beta2)
+    g = load_quad(grad, q)
+    m = load_quad(exp_avg, q)
+    v = load_quad(exp_avg_sq, q)
+    p = load_quad(param, q)
+    m0, v0, p0 = adam_entry(g[0], m[0], v[0], p[0], step_size, bc2, beta1, beta2, eps)
+    m1, v1, p1 = adam_entry(g[1], m[1], v[1], p[1], step_size, bc2, beta1, beta2, eps)
+    m2, v2, p2 = adam_entry(g[2], m[2], v[2], p[2], step_size, bc2, beta1, beta2, eps)
+    m3, v3, p3 = adam_entry(g[3], m[3], v[3], p[3], step_size, bc2, beta1, beta2, eps)
+    store_quad(exp_avg, q, wp.vec4(m0, m1, m2, m3))
+    store_quad(exp_avg_sq, q, wp.vec4(v0, v1, v2, v3))
+    store_quad(param, q, wp.vec4(p0, p1, p2, p3))

@@ -83,8 +83,8 @@ def launch_adam_update(state: list, grad, n: int, hyper: tuple, device: torch.de
     (lr, beta1, beta2, eps) as floats."""
     param, exp_avg, exp_avg_sq, step = state
     kernels = _kernels()
+    kernel, threads = kernels.adam_update_kernel, n
     if n % 4 == 0 and all(d.data % 16 == 0 for d in (param, grad, exp_avg, exp_avg_sq)):
         # Four entries a thread through 16-byte accesses, the same bits (kernels/adam.py).
-        launch(kernels.adam_update_kernel_quad, n // 4, [param, grad, exp_avg, exp_avg_sq, step, *hyper], device)
-    else:
-        launch(kernels.adam_update_kernel, n, [param, grad, exp_avg, exp_avg_sq, step, *hyper], device)
+        kernel, threads = kernels.adam_update_kernel_quad, n // 4
+    launch(kernel, threads, [param, grad, exp_avg, exp_avg_sq, step, *hyper], device)
