@@ -23,6 +23,7 @@ LEVELS = {
     "core": 4,
     "data": 4,
     "priors": 5,
+    "tracking": 5,
     "search": 6,
     "mapping": 7,
     "evaluation": 8,
