@@ -1,11 +1,13 @@
-"""Shapes gallery: a contact sheet of procedural instances and a sample synthetic frame.
+"""Shapes gallery: a contact sheet of procedural instances, one of the shape families, and a sample synthetic frame.
 
 Renders a few instances of each of the nine categories with the Warp ray
 caster (one row per category, seen from the front-left, the user's side,
 so the canonical frame shows: screens face the viewer, mug handles point
 right-back along +x) and one frame of a synthetic table-top scene as RGB,
 depth and instance mask side by side (boxes and categories drawn on the
-mask). Images are composed with numpy and OpenCV.
+mask). The families sheet has one row per category and one instance of
+each of its families (``FAMILIES``) per column, the family named under it.
+Images are composed with numpy and OpenCV.
 
     python examples/shapes_gallery.py [--device cuda] [--small] [--out build/shapes_gallery]
 """
@@ -24,7 +26,7 @@ os.environ.setdefault("WARP_CACHE_PATH", str(_ROOT / "build" / "warp-cache"))
 
 from prenom_warp.data.render import RaycastRenderer, RenderObject, intrinsics_from_fov, look_at  # noqa: E402
 from prenom_warp.data.scenes import SceneConfig, generate_scene  # noqa: E402
-from prenom_warp.data.shapes import CATEGORY_NAMES, ProceduralShapes  # noqa: E402
+from prenom_warp.data.shapes import CATEGORY_NAMES, FAMILIES, ProceduralShapes, make_shape  # noqa: E402
 
 # Viewing direction (from the object towards the camera) per category: the
 # user's side (-x), a little to the right (-y) and above.
@@ -100,6 +102,30 @@ class Example:
             rows.append(row)
         return np.concatenate(rows, axis=0)
 
+    def _tile(self, mesh, category: str, K) -> np.ndarray:
+        direction = np.asarray(_VIEW[category]) / np.linalg.norm(_VIEW[category])
+        distance = 0.55 * np.linalg.norm(mesh.extents) / np.tan(np.radians(17.5))
+        renderer = RaycastRenderer([RenderObject(mesh)], device=self.device)
+        return _bgr8(renderer.render(K, look_at(direction * distance, np.zeros(3))).rgb[0])
+
+    def families_sheet(self) -> np.ndarray:
+        """(rows x tile) BGR uint8 image: one row per category, one instance of each family per column."""
+        w, h = self.tile
+        K = intrinsics_from_fov(w, h, 35.0)
+        width = max(len(f) for f in FAMILIES.values())
+        rows = []
+        for category in CATEGORY_NAMES:
+            tiles = []
+            for family in FAMILIES[category]:
+                tile = self._tile(make_shape(category, seed=[1, 36], detail=self.detail, family=family), category, K)
+                _label(tile, family, (6, h - 8), 0.4)
+                tiles.append(tile)
+            tiles += [np.full((h, w, 3), 255, np.uint8)] * (width - len(tiles))
+            row = np.concatenate(tiles, axis=1)
+            _label(row, category)
+            rows.append(row)
+        return np.concatenate(rows, axis=0)
+
     def sample_frame(self) -> np.ndarray:
         """RGB | depth | instance mask of one synthetic scene frame (BGR uint8)."""
         scale = 0.25 if self.small else 1.0
@@ -118,7 +144,8 @@ class Example:
 
         self.out_dir.mkdir(parents=True, exist_ok=True)
         written = []
-        for name, make in (("contact_sheet.png", self.contact_sheet), ("synthetic_frame.png", self.sample_frame)):
+        for name, make in (("contact_sheet.png", self.contact_sheet), ("families.png", self.families_sheet),
+                           ("synthetic_frame.png", self.sample_frame)):
             start = time.perf_counter()
             path = self.out_dir / name
             cv2.imwrite(str(path), make())
