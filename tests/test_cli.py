@@ -19,7 +19,7 @@ from prenom_warp.apps.commands._common import config_maker
 
 COMMANDS = {m.NAME: m for m in _command_modules()}
 # Commands without a config: no --config / --save-config (their module docstrings say why).
-NO_CONFIG = {"info", "view"}
+NO_CONFIG = {"info", "view", "prior-compress"}
 # The arguments each command needs before its config can be built (paths are not opened for that).
 REQUIRED = {
     "map": ["some_scene", "--out", "unused_out"],
