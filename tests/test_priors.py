@@ -28,6 +28,7 @@ from prenom_warp.priors import (
     CategoryPrior,
     available_priors,
     build_prior,
+    compress_prior,
     contact_sheet,
     find_prior,
     load_prior,
@@ -38,6 +39,7 @@ from prenom_warp.priors import (
 )
 from prenom_warp.priors import collection
 from prenom_warp.priors.prior import canonical_frame_of
+from prenom_warp.priors.quantise import N_CODES, dequantise_table, quantise_table
 
 TINY = NeRFArchitecture(
     n_levels=4, n_features_per_level=2, log2_hashmap_size=10, base_resolution=4, per_level_scale=2.0,
@@ -193,6 +195,144 @@ def test_float16_tables_round_trip_and_halve_the_table(tmp_path):
         CategoryPrior(**{**_fields(_prior()), "table_dtype": "float16"})
 
 
+def _slices(table: np.ndarray, arch: NeRFArchitecture):
+    """(level, feature, values) of every level-feature slice of a flat table."""
+    layout, F = arch.hash_grid_config().layout, arch.n_features_per_level
+    rows = table.reshape(-1, F)
+    for level, (first, n) in enumerate(zip(layout.offsets, layout.n_entries)):
+        for f in range(F):
+            yield level, f, rows[first : first + n, f]
+
+
+def test_uint8_tables_round_trip_within_the_quantisation_bound(tmp_path):
+    p32, p8 = _prior(), _prior(table_dtype="uint8")
+    n_table, _ = parameter_counts(TINY)
+    q = p8.table_quantisation
+    exact, stored = p32.parameters[:n_table].numpy(), p8.parameters[:n_table].numpy()
+    for (level, f, a), (_, _, b) in zip(_slices(exact, TINY), _slices(stored, TINY)):
+        # Rounding to the nearest of 256 codes: at most half a step, plus float32 round-off of offset + scale * code.
+        assert np.abs(b - a).max() <= 0.5 * q.scale[level, f] * (1 + 1e-4) + 1e-7
+        assert q.offset[level, f] == a.min() and len(np.unique(b)) <= N_CODES
+        assert np.abs(b - a).max() > 0  # untrained tables are not on a 256-level grid: the test can fail
+    torch.testing.assert_close(p8.parameters[n_table:], p32.parameters[n_table:], rtol=0, atol=0)  # the MLP is exact
+    # The grid and mesh are those of the quantised parameters: consistent with the file.
+    np.testing.assert_array_equal(p8.density_grid, field_density_grid(p8.make_field(), R).numpy())
+    f8, f32 = save_prior(p8, tmp_path / "a8.safetensors"), save_prior(p32, tmp_path / "a32.safetensors")
+    back = load_prior(f8)
+    assert back.table_dtype == "uint8" and torch.equal(back.parameters, p8.parameters)
+    assert back.table_quantisation == q
+    assert save_prior(back, tmp_path / "again.safetensors").read_bytes() == f8.read_bytes()
+    archive = read_archive(f8, format=PRIOR_FORMAT, version=PRIOR_FORMAT_VERSION, error=PriorFileError)
+    assert archive.arrays["hash_table"].dtype == np.uint8 and archive.document["encoding"]["hash_table"]["dtype"] == "uint8"
+    mesh_bytes = lambda p: p.mesh_vertices.nbytes + p.mesh_faces.nbytes // 2  # noqa: E731  (uint16 faces)
+    saved = f32.stat().st_size - f8.stat().st_size - (mesh_bytes(p32) - mesh_bytes(p8))
+    assert saved == pytest.approx(3 * n_table - 2 * 4 * TINY.n_levels * TINY.n_features_per_level, abs=600)  # + header
+    with pytest.raises(InputValueError, match="uint8"):
+        CategoryPrior(**{**_fields(p32), "table_dtype": "uint8", "table_quantisation": q})  # values off the codes
+    with pytest.raises(InputValueError, match="table_quantisation"):
+        CategoryPrior(**{**_fields(p8), "table_quantisation": None})
+
+
+def test_quantise_table_per_level_and_feature():
+    arch = TINY
+    n_table, _ = parameter_counts(arch)
+    rng = np.random.default_rng(0)
+    table = rng.normal(size=n_table).astype(np.float32)
+    table.reshape(-1, 2)[:, 1] *= 100.0  # feature 1 of every level a hundred times wider
+    config = arch.hash_grid_config()
+    layout = config.layout
+    table[layout.offsets[2] * 2 : (layout.offsets[2] + layout.n_entries[2]) * 2] = 0.25  # a constant level
+    codes, q = quantise_table(table, config)
+    back = dequantise_table(codes, q, config)
+    wide = [level for level in range(arch.n_levels) if level != 2]
+    assert q.offset.shape == (arch.n_levels, 2) and np.all(q.scale[wide, 1] > 50 * q.scale[wide, 0])
+    assert np.all(q.scale[2] == 1.0)  # a constant slice: every value is code 0
+    for (level, f, a), (_, _, b) in zip(_slices(table, arch), _slices(back, arch)):
+        assert np.abs(b - a).max() <= 0.5 * q.scale[level, f] * (1 + 1e-4) + 1e-7
+    assert np.all(back.reshape(-1, 2)[layout.offsets[2] : layout.offsets[2] + layout.n_entries[2]] == 0.25)
+
+
+def test_compress_prior_and_the_cli(tmp_path, capsys):
+    from prenom_warp.apps.cli import main
+
+    p16 = _prior(table_dtype="float16")
+    p8 = compress_prior(p16, grid_dtype="float16", note={"why": "test"})
+    assert (p8.table_dtype, p8.grid_dtype) == ("uint8", "float16")
+    np.testing.assert_array_equal(p8.density_grid, p16.density_grid.astype(np.float16).astype(np.float32))
+    record = p8.provenance["encodings"][-1]
+    assert record["table_dtype"] == ["float16", "uint8"] and record["why"] == "test" and 0 < record["table_rms_change"]
+    assert torch.equal(compress_prior(p8).parameters, p8.parameters)  # compressing again changes nothing
+    np.testing.assert_array_equal(p8.mesh_vertices, p16.mesh_vertices)  # M_k kept
+    hot = CategoryPrior(**{**_fields(p16), "density_grid": p16.density_grid * 0 + 1e6})
+    with pytest.raises(InputValueError, match="above float16"):
+        compress_prior(hot, grid_dtype="float16")
+    source = save_prior(p16, tmp_path / "in" / "mug.safetensors")
+    assert main(["prior-compress", str(source), "--out", str(tmp_path / "out"), "--grid-dtype", "float16"]) == 0
+    assert "mug:" in capsys.readouterr().out
+    back = load_prior(tmp_path / "out" / "mug.safetensors")
+    assert torch.equal(back.parameters, p8.parameters) and back.grid_dtype == "float16"
+    assert not (tmp_path / "out" / "prenom.log").exists()  # --out holds priors only
+    assert main(["prior-compress", str(source)]) == 2  # neither --out nor --in-place
+
+
+def test_version_1_files_still_load(prior, tmp_path):
+    """A file as format version 1 wrote it: float16 tables, float32 grid, int32 faces, no encoding."""
+    p16 = _prior(table_dtype="float16")
+    n_table, _ = parameter_counts(TINY)
+    flat = p16.parameters.numpy()
+    arrays = {"hash_table": flat[:n_table].astype(np.float16), "mlp": flat[n_table:], "density_grid": p16.density_grid,
+              "mesh_vertices": p16.mesh_vertices, "mesh_faces": p16.mesh_faces}
+    document = {"category": "mug", "canonical_frame": p16.canonical_frame, "symmetric": p16.symmetric,
+                "architecture": TINY.to_dict(), "table_dtype": "float16", "n_parameters": p16.n_parameters,
+                "n_table_parameters": n_table, "grid_resolution": R, "training": p16.training, "provenance": p16.provenance}
+    old = write_archive(tmp_path / "v1.safetensors", arrays, document, format=PRIOR_FORMAT, version=1)
+    back = load_prior(old)
+    assert torch.equal(back.parameters, p16.parameters) and back.mesh_faces.dtype == np.int32
+    np.testing.assert_array_equal(back.density_grid, p16.density_grid)
+    assert (back.table_dtype, back.grid_dtype, back.table_quantisation) == ("float16", "float32", None)
+    for bad, message in (({"table_dtype": "uint8"}, "version 1"), ({"encoding": {}}, "version 1")):
+        path = write_archive(tmp_path / "bad1.safetensors", arrays, {**document, **bad}, format=PRIOR_FORMAT, version=1)
+        with pytest.raises(PriorFileError, match=message):
+            load_prior(path)
+
+
+def test_encoding_header_is_validated(tmp_path):
+    p8 = compress_prior(_prior(), grid_dtype="float16")
+    good = save_prior(p8, tmp_path / "p8.safetensors")
+    archive = read_archive(good, format=PRIOR_FORMAT, version=PRIOR_FORMAT_VERSION, error=PriorFileError)
+    encoding = archive.document["encoding"]
+    assert encoding["mesh_faces"] == {"dtype": "uint16"} and archive.arrays["mesh_faces"].dtype == np.uint16
+    assert encoding["hash_table"]["scheme"] == "affine" and encoding["density_grid"] == {"dtype": "float16"}
+    table = archive.arrays["hash_table"]
+    cases = {
+        "no encoding": ({}, {"encoding": None}, "lacks 'encoding'"),
+        "inconsistent": ({}, {"table_dtype": "float16"}, "inconsistent header"),
+        "unknown dtype": ({}, {"encoding": {**encoding, "density_grid": {"dtype": "bfloat16"}}}, "density_grid"),
+        "scheme": ({}, {"encoding": {**encoding, "hash_table": {**encoding["hash_table"], "per": "level"}}}, "hash_table"),
+        "keys": ({}, {"encoding": {k: v for k, v in encoding.items() if k != "mesh_faces"}}, "exactly"),
+        "scale": ({"hash_table_scale": -archive.arrays["hash_table_scale"]}, {}, "scale"),
+        "scale shape": ({"hash_table_scale": archive.arrays["hash_table_scale"][:1]}, {}, "hash_table_scale"),
+        "float table with codes' arrays": ({"hash_table": table.astype(np.float32)},
+                                           {"table_dtype": "float32", "encoding": {**encoding, "hash_table": {"dtype": "float32"}}},
+                                           "inconsistent file"),
+        "faces dtype": ({"mesh_faces": archive.arrays["mesh_faces"].astype(np.int32)}, {}, "mesh_faces"),
+    }
+    for name, (arrays, document, message) in cases.items():
+        out = tmp_path / f"{name}.safetensors"
+        if document.get("encoding", 0) is None:
+            doc = {k: v for k, v in archive.document.items() if k != "encoding"}
+            write_archive(out, archive.arrays, doc, format=PRIOR_FORMAT, version=PRIOR_FORMAT_VERSION)
+        else:
+            _rewrite(good, out, arrays=arrays, document=document)
+        with pytest.raises(PriorFileError, match=message) as info:
+            load_prior(out)
+        assert str(out) in str(info.value), name
+    missing = {k: v for k, v in archive.arrays.items() if k != "hash_table_offset"}
+    write_archive(tmp_path / "missing.safetensors", missing, archive.document, format=PRIOR_FORMAT, version=PRIOR_FORMAT_VERSION)
+    with pytest.raises(PriorFileError, match="hash_table_offset"):
+        load_prior(tmp_path / "missing.safetensors")
+
+
 def _fields(p: CategoryPrior) -> dict:
     return {k: getattr(p, k) for k in p.__dataclass_fields__}
 
@@ -343,6 +483,12 @@ def test_shipped_collection_folder_exists():
     assert collection.DATA_DIR.is_dir() and collection.DATA_DIR.name == "data"
     for path in collection.DATA_DIR.glob("*.safetensors"):  # whatever is shipped must load
         assert load_prior(path).category == path.stem
+
+
+def test_shipped_priors_are_at_most_5_mb():
+    """Issue 36: every shipped prior file <= 5 MB (10^6 bytes), the download a user gets per category."""
+    sizes = {p.name: p.stat().st_size for p in collection.DATA_DIR.glob("*.safetensors")}
+    assert sizes and all(n <= 5_000_000 for n in sizes.values()), sizes
 
 
 # ---- pictures and import hygiene ------------------------------------------------------------------

@@ -7,7 +7,8 @@ Public API (docs/priors.md; the mapper loads priors through these names only):
   frame), symmetric, canonical_frame, training, provenance; ``mesh()``,
   ``make_field(device)``, ``density_grid_tensor(device)``.
 - :func:`build_prior`: the grid and mesh of a trained field;
-  :func:`rebuild_prior_mesh`: the same prior meshed again from its stored grid.
+  :func:`rebuild_prior_mesh`: the same prior meshed again from its stored grid;
+  :func:`compress_prior`: the same prior with uint8 tables (and a float16 grid).
 - :func:`save_prior` / :func:`load_prior`: the versioned, checksummed
   safetensors file (:mod:`.format`); every problem is a PriorFileError.
 - :func:`find_prior` / :func:`available_priors`: lookup by label in user
@@ -23,9 +24,12 @@ from .preview import contact_sheet, plot_curves, render_prior
 from .prior import (
     CANONICAL_FRAME_RULE,
     DEFAULT_GRID_RESOLUTION,
+    GRID_DTYPES,
     TABLE_DTYPES,
     CategoryPrior,
+    TableQuantisation,
     build_prior,
+    compress_prior,
     canonical_frame_of,
     rebuild_prior_mesh,
     parameter_counts,
@@ -35,6 +39,8 @@ __all__ = [
     "CategoryPrior",
     "build_prior",
     "rebuild_prior_mesh",
+    "compress_prior",
+    "TableQuantisation",
     "save_prior",
     "load_prior",
     "find_prior",
@@ -53,4 +59,5 @@ __all__ = [
     "CANONICAL_FRAME_RULE",
     "DEFAULT_GRID_RESOLUTION",
     "TABLE_DTYPES",
+    "GRID_DTYPES",
 ]

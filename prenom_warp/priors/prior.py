@@ -19,6 +19,7 @@ import torch
 from prenom_warp.base.errors import InputTypeError, InputValueError
 from prenom_warp.core.field import NeRFArchitecture, ObjectField
 from prenom_warp.core.mesh import DEFAULT_MESH_THRESHOLD, field_density_grid, mesh_density_grid
+from .quantise import TableQuantisation, dequantise_table, quantise_table, table_codes
 
 __all__ = [
     "CategoryPrior",
@@ -27,7 +28,10 @@ __all__ = [
     "parameter_counts",
     "canonical_frame_of",
     "CANONICAL_FRAME_RULE",
+    "compress_prior",
+    "TableQuantisation",
     "TABLE_DTYPES",
+    "GRID_DTYPES",
     "DEFAULT_GRID_RESOLUTION",
 ]
 
@@ -38,8 +42,11 @@ CANONICAL_FRAME_RULE = (
 )
 DEFAULT_GRID_RESOLUTION = 64  # R of the prior density grid (paper, IV-A)
 # Storage precision of the hash tables (the MLP is always float32): float16 halves the file
-# (tiny-cuda-nn trains hash tables in half precision too); docs/priors.md.
-TABLE_DTYPES = ("float32", "float16")
+# (tiny-cuda-nn trains hash tables in half precision too), uint8 (affine codes per level and
+# feature, priors/quantise.py) halves it again; docs/priors.md.
+TABLE_DTYPES = ("float32", "float16", "uint8")
+# Storage precision of the density grid F_k: float16 halves its 1 MiB (64^3 float32).
+GRID_DTYPES = ("float32", "float16")
 _CATEGORY_NAME = re.compile(r"^[a-z0-9][a-z0-9_\-]{0,63}$")
 
 
@@ -59,12 +66,31 @@ def canonical_frame_of(category: str) -> tuple[str, bool]:
     return f"{CANONICAL_FRAME_RULE}; +x: {spec.forward}", bool(spec.rotationally_symmetric)
 
 
-def _round_table(parameters: torch.Tensor, n_table: int, table_dtype: str) -> torch.Tensor:
+def _round_table(parameters: torch.Tensor, architecture: NeRFArchitecture, table_dtype: str):
+    """(parameters with the tables as stored in ``table_dtype``, their TableQuantisation or None)."""
+    n_table, _ = parameter_counts(architecture)
     if table_dtype == "float32":
-        return parameters
+        return parameters, None
     out = parameters.clone()
-    out[:n_table] = out[:n_table].to(torch.float16).to(torch.float32)
-    return out
+    if table_dtype == "float16":
+        out[:n_table] = out[:n_table].to(torch.float16).to(torch.float32)
+        return out, None
+    config = architecture.hash_grid_config()
+    codes, quant = quantise_table(parameters[:n_table].numpy(), config)
+    out[:n_table] = torch.from_numpy(dequantise_table(codes, quant, config))
+    return out, quant
+
+
+def _round_grid(grid: np.ndarray, grid_dtype: str) -> np.ndarray:
+    if grid_dtype == "float32":
+        return grid
+    top = float(np.finfo(np.float16).max)
+    if grid.size and float(grid.max()) > top:
+        raise InputValueError(
+            f"density_grid: its largest density {float(grid.max()):.4g} is above float16's {top:.0f};"
+            " keep grid_dtype='float32' for this prior"
+        )
+    return grid.astype(np.float16).astype(np.float32)
 
 
 @dataclasses.dataclass
@@ -83,9 +109,15 @@ class CategoryPrior:
         canonical_frame: the object-frame convention the prior was trained in.
         training: hyper-parameters of the run (JSON-safe).
         provenance: command, commit, seed, task count, duration, device (JSON-safe).
-        table_dtype: storage precision of the hash tables in the file ("float32"
-            or "float16"); with "float16" the table values must already be
-            float16 numbers (build_prior rounds them), so a file round trip is exact.
+        table_dtype: storage precision of the hash tables in the file ("float32",
+            "float16" or "uint8"); with "float16" the table values must already be
+            float16 numbers, with "uint8" values ``offset + scale * code`` of
+            ``table_quantisation`` (build_prior and compress_prior round them),
+            so a file round trip is exact.
+        table_quantisation: the uint8 tables' per level and feature affine
+            parameters (TableQuantisation); None for float tables.
+        grid_dtype: storage precision of the density grid ("float32" or
+            "float16"; with "float16" the grid must hold float16 numbers).
     """
 
     category: str
@@ -99,6 +131,8 @@ class CategoryPrior:
     training: dict = dataclasses.field(default_factory=dict)
     provenance: dict = dataclasses.field(default_factory=dict)
     table_dtype: str = "float32"
+    table_quantisation: Optional[TableQuantisation] = None
+    grid_dtype: str = "float32"
 
     def __post_init__(self):
         if not isinstance(self.category, str) or not _CATEGORY_NAME.match(self.category):
@@ -107,6 +141,12 @@ class CategoryPrior:
             raise InputTypeError(f"architecture: expected a NeRFArchitecture, got {type(self.architecture).__name__}")
         if self.table_dtype not in TABLE_DTYPES:
             raise InputValueError(f"table_dtype: expected one of {TABLE_DTYPES}, got {self.table_dtype!r}")
+        if self.grid_dtype not in GRID_DTYPES:
+            raise InputValueError(f"grid_dtype: expected one of {GRID_DTYPES}, got {self.grid_dtype!r}")
+        if (self.table_dtype == "uint8") != (self.table_quantisation is not None):
+            raise InputValueError("table_quantisation: required with table_dtype 'uint8' and only then")
+        if self.table_quantisation is not None and not isinstance(self.table_quantisation, TableQuantisation):
+            raise InputTypeError(f"table_quantisation: expected a TableQuantisation, got {type(self.table_quantisation).__name__}")
         self._check_parameters()
         self._check_grid()
         self._check_mesh()
@@ -139,6 +179,11 @@ class CategoryPrior:
                     "parameters: table_dtype is float16 but the hash tables are not float16 values"
                     " (build the prior with table_dtype='float16', which rounds them)"
                 )
+        if self.table_dtype == "uint8":
+            try:
+                table_codes(self.parameters[:n_table].numpy(), self.table_quantisation, self.architecture.hash_grid_config())
+            except InputValueError as exc:
+                raise InputValueError(f"parameters: table_dtype is uint8 but {exc} (use compress_prior)") from None
 
     def _check_grid(self) -> None:
         g = self.density_grid
@@ -147,6 +192,9 @@ class CategoryPrior:
         if not np.all(np.isfinite(g)) or np.any(g < 0):
             raise InputValueError("density_grid: raw densities must be finite and >= 0")
         self.density_grid = np.ascontiguousarray(g)
+        if self.grid_dtype == "float16" and not np.array_equal(g.astype(np.float16).astype(np.float32), g):
+            raise InputValueError("density_grid: grid_dtype is float16 but the grid holds values that are not float16"
+                                  " numbers (or are above float16's range)")
 
     def _check_mesh(self) -> None:
         v, f = self.mesh_vertices, self.mesh_faces
@@ -207,6 +255,7 @@ def build_prior(
     grid_resolution: int = DEFAULT_GRID_RESOLUTION,
     threshold: float = DEFAULT_MESH_THRESHOLD,
     table_dtype: str = "float32",
+    grid_dtype: str = "float32",
     symmetric: Optional[bool] = None,
     canonical_frame: Optional[str] = None,
     close_box_faces: bool = True,
@@ -221,9 +270,12 @@ def build_prior(
         grid_resolution: R of F_k (paper: 64).
         threshold: marching-cubes level on raw density (authors: 2.0); the
             value is recorded in ``training["mesh_threshold"]``.
-        table_dtype: "float16" rounds the hash tables to float16 *before* the
-            grid and the mesh are computed, so the stored grid and mesh are
-            exactly those of the stored parameters.
+        table_dtype: "float16" rounds the hash tables to float16, "uint8"
+            quantises them (priors/quantise.py), *before* the grid and the
+            mesh are computed, so the stored grid and mesh are exactly those
+            of the stored parameters.
+        grid_dtype: "float16" rounds F_k to float16 before M_k is meshed
+            (InputValueError where a density is above float16's range).
         symmetric, canonical_frame: required for a category outside the nine.
         close_box_faces: mesh M_k closed where the density reaches the unit
             cube's faces (``mesh_density_grid(close_box_faces=True)``; recorded in
@@ -241,15 +293,16 @@ def build_prior(
         raise InputTypeError(f"field: expected an ObjectField, got {type(field).__name__}")
     if table_dtype not in TABLE_DTYPES:
         raise InputValueError(f"table_dtype: expected one of {TABLE_DTYPES}, got {table_dtype!r}")
+    if grid_dtype not in GRID_DTYPES:
+        raise InputValueError(f"grid_dtype: expected one of {GRID_DTYPES}, got {grid_dtype!r}")
     if symmetric is None or canonical_frame is None:
         frame, sym = canonical_frame_of(category)
         canonical_frame = frame if canonical_frame is None else canonical_frame
         symmetric = sym if symmetric is None else symmetric
-    n_table, _ = parameter_counts(field.architecture)
-    parameters = _round_table(field.flat_parameters().cpu(), n_table, table_dtype)
+    parameters, quantisation = _round_table(field.flat_parameters().cpu(), field.architecture, table_dtype)
     work = ObjectField(field.architecture, device=field.device, use_reference=field.use_reference)
     work.load_flat_parameters(parameters)
-    grid = field_density_grid(work, grid_resolution).cpu().numpy()
+    grid = _round_grid(field_density_grid(work, grid_resolution).cpu().numpy(), grid_dtype)
     vertices, faces = mesh_density_grid(grid, threshold, close_box_faces=close_box_faces)  # M_k = MC(F_k)
     training = dict(training or {})
     training["mesh_threshold"] = float(threshold)
@@ -266,7 +319,61 @@ def build_prior(
         training=training,
         provenance=dict(provenance or {}),
         table_dtype=table_dtype,
+        table_quantisation=quantisation,
+        grid_dtype=grid_dtype,
     )
+
+
+def _max_relative_change(new: np.ndarray, old: np.ndarray) -> float:
+    # Over densities in float16's normal range: smaller ones (sigma * step ~ 1e-6 and less, no
+    # weight in any sample or mesh) become float16 subnormals or 0, a relative change of up to 1.
+    keep = old >= np.finfo(np.float16).tiny
+    return float(np.max(np.abs(new[keep] - old[keep]) / old[keep])) if keep.any() else 0.0
+
+
+def compress_prior(prior: CategoryPrior, *, table_dtype: str = "uint8", grid_dtype: Optional[str] = None,
+                   note: Optional[dict] = None) -> CategoryPrior:
+    """The same prior with its hash tables (and optionally F_k) stored in another precision.
+
+    The tables are re-encoded from the prior's values: "uint8" quantises them
+    per level and feature (priors/quantise.py; a uint8 prior keeps its
+    quantisation, so compressing twice changes nothing), "float16" rounds them,
+    "float32" keeps the values. ``grid_dtype`` "float16" rounds F_k (None:
+    keep the prior's). M_k and F_k are *not* computed again: they stay those
+    of the prior's (finer) parameters, which the mapper uses as F_k and M_k
+    as before; the field of the stored tables is what training starts from.
+    The rms and largest change of the tables and of the grid are appended,
+    with ``note`` (JSON-safe), to ``provenance["encodings"]``.
+
+    Raises:
+        InputValueError: an unknown dtype, or a grid above float16's range.
+    """
+    if not isinstance(prior, CategoryPrior):
+        raise InputTypeError(f"prior: expected a CategoryPrior, got {type(prior).__name__}")
+    if table_dtype not in TABLE_DTYPES:
+        raise InputValueError(f"table_dtype: expected one of {TABLE_DTYPES}, got {table_dtype!r}")
+    grid_dtype = prior.grid_dtype if grid_dtype is None else grid_dtype
+    if grid_dtype not in GRID_DTYPES:
+        raise InputValueError(f"grid_dtype: expected one of {GRID_DTYPES}, got {grid_dtype!r}")
+    if table_dtype == prior.table_dtype:  # already stored so: unchanged (a uint8 prior keeps its codes)
+        parameters, quantisation = prior.parameters, prior.table_quantisation
+    else:
+        parameters, quantisation = _round_table(prior.parameters, prior.architecture, table_dtype)
+    grid = _round_grid(prior.density_grid, grid_dtype)
+    n_table, _ = parameter_counts(prior.architecture)
+    change = (parameters[:n_table] - prior.parameters[:n_table]).double()
+    record = {
+        "table_dtype": [prior.table_dtype, table_dtype],
+        "grid_dtype": [prior.grid_dtype, grid_dtype],
+        "table_rms_change": float(change.pow(2).mean().sqrt()) if n_table else 0.0,
+        "table_max_change": float(change.abs().max()) if n_table else 0.0,
+        "grid_max_relative_change": _max_relative_change(grid, prior.density_grid),
+        **dict(note or {}),
+    }
+    provenance = dict(prior.provenance or {})
+    provenance["encodings"] = list(provenance.get("encodings", [])) + [record]
+    return dataclasses.replace(prior, parameters=parameters, density_grid=grid, provenance=provenance,
+                               table_dtype=table_dtype, table_quantisation=quantisation, grid_dtype=grid_dtype)
 
 
 def rebuild_prior_mesh(prior: CategoryPrior, *, close_box_faces: bool = True, note: Optional[dict] = None) -> CategoryPrior:
