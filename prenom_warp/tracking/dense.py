@@ -42,6 +42,13 @@ __all__ = ["OdometryConfig", "OdometryResult", "RGBDPyramid", "dense_odometry", 
 
 # ITU-R BT.601 luma, open3d's RGB-to-intensity conversion.
 _LUMA = (0.299, 0.587, 0.114)
+# A 2x2 block whose depths differ by more than this fraction of their mean spans an occlusion edge.
+_EDGE_JUMP = 0.1
+# Below this many inlier correspondences a level's step is not taken (a 6-DoF system needs many more than 6).
+_MIN_INLIERS = 30
+# The largest Gauss-Newton step (metres, radians): a step beyond it is shortened (a trust region
+# against a near-singular system; frame-to-frame motion is centimetres).
+_MAX_STEP = 0.1
 
 
 @dataclass(frozen=True)
@@ -128,6 +135,25 @@ def _sobel(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return F.conv2d(padded, kx[None, None])[0, 0], F.conv2d(padded, kx.T[None, None])[0, 0]
 
 
+def _minmod_gradient(depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """d/du, d/dv of depth per pixel: of the two one-sided differences, the smaller (0 where their signs differ).
+
+    At an occlusion edge one side is the flat surface, so the gradient stays
+    that of the surface; a central difference (or Sobel) would be the depth
+    jump over two pixels, whose huge Jacobian lets the few points landing on
+    the edge dominate the normal equations and bias the estimate.
+    """
+
+    def minmod(a, b):
+        return torch.where(a * b > 0, torch.where(a.abs() < b.abs(), a, b), torch.zeros_like(a))
+
+    padded = F.pad(depth[None, None], (1, 1, 1, 1), mode="replicate")[0, 0]
+    centre = padded[1:-1, 1:-1]
+    gu = minmod(padded[1:-1, 2:] - centre, centre - padded[1:-1, :-2])
+    gv = minmod(padded[2:, 1:-1] - centre, centre - padded[:-2, 1:-1])
+    return gu, gv
+
+
 def _down(gray: torch.Tensor, depth: torch.Tensor, depth_diff_max: float):
     """Half-size intensity (blur + 2x2 mean) and depth (mean of valid, invalid across a depth edge)."""
     h, w = (gray.shape[0] // 2) * 2, (gray.shape[1] // 2) * 2
@@ -137,7 +163,9 @@ def _down(gray: torch.Tensor, depth: torch.Tensor, depth_diff_max: float):
     count = F.avg_pool2d(valid, 2) * 4
     mean = F.avg_pool2d(d, 2) * 4 / count.clamp(min=1)
     spread = F.max_pool2d(d, 2) + F.max_pool2d(torch.where(d > 0, -d, torch.full_like(d, -1e9)), 2)
-    keep = (count > 0) & (spread < depth_diff_max)
+    # A block across an occlusion edge would be a surface that is not there; a slanted surface spans
+    # a few centimetres per coarse pixel, so the edge test is relative to the depth.
+    keep = (count > 0) & (spread < torch.clamp(_EDGE_JUMP * mean, min=depth_diff_max))
     return gray, torch.where(keep, mean, torch.zeros_like(mean))[0, 0]
 
 
@@ -179,7 +207,7 @@ class RGBDPyramid:
             # A depth gradient next to a hole is meaningless: invalid where any 3x3 neighbour is.
             solid = -F.max_pool2d(-valid[None, None], 3, stride=1, padding=1)[0, 0]
             gx_i, gy_i = _sobel(_gaussian3(gray))
-            gx_d, gy_d = _sobel(depth)
+            gx_d, gy_d = _minmod_gradient(depth)
             depth = torch.where(solid > 0, depth, torch.zeros_like(depth))
             self._targets[level] = torch.stack([gray, depth, gx_i, gy_i, gx_d, gy_d])[None]
         return self._targets[level]
@@ -258,9 +286,12 @@ def dense_odometry(
         points, gray = source.source(level)
         tgt = target.target(level)
         for _ in range(config.iterations[len(config.iterations) - 1 - level]):
-            H, b, _, _ = _normal_equations(tgt, points, gray, T.to(torch.float32), k, config)
+            H, b, n_inliers, _ = _normal_equations(tgt, points, gray, T.to(torch.float32), k, config)
             H, b = H.to(torch.float64), b.to(torch.float64)
             step = -torch.linalg.solve(H + damping * (1.0 + H.diagonal().mean()), b)
+            # Without synchronising the device: no step from too few inliers, a shortened step beyond the trust region.
+            scale = torch.clamp(_MAX_STEP / step.abs().max().clamp(min=1e-12), max=1.0) * (n_inliers >= _MIN_INLIERS)
+            step = step * scale
             T = se3_exp(step) @ T
     points, gray = source.source(0)
     _, _, n_inliers, sq = _normal_equations(target.target(0), points, gray, T.to(torch.float32), _level_intrinsics(source.intrinsics, 0), config)
