@@ -16,6 +16,9 @@ from prenom_warp.base.errors import DatasetError, InputValueError
 from prenom_warp.data.shapes import (
     CATEGORIES,
     CATEGORY_NAMES,
+    CLASSIC,
+    FAMILIES,
+    check_family,
     MeshFolderShapes,
     ProceduralShapes,
     canonical_rotation,
@@ -253,3 +256,129 @@ def test_importing_shapes_render_tasks_scenes_loads_no_warp_or_open3d(tmp_path: 
     env = dict(os.environ, WARP_CACHE_PATH=str(tmp_path))
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert json.loads(out.stdout.strip().splitlines()[-1]) == {"warp": False, "open3d": False, "skimage": False}
+
+
+# ---- shape families ---------------------------------------------------------------------------
+
+# sha256 (first 16 hex digits) of make_shape(category, seed=(0, 7), detail=0.5): vertices rounded
+# to 1 um (far above float noise, far below the 0.5 mm voxel), faces, face colours; computed with
+# the generator before the families existed. The scenes, the tests and the shipped priors were
+# made from these shapes: family=None must keep them.
+CLASSIC_DIGESTS = {
+    "display": "8111ae1eb021d647", "laptop": "c298d61f662e33e2", "chair": "6a16de55545ca23c",
+    "mug": "79760aec00b9ab8b", "ball": "1021241507d0b157", "keyboard": "7c0032840546fcfe",
+    "mouse": "af73dd87e537f508", "book": "fbfe6ed1ac863ebd", "plant": "af9ef4c8316264d3",
+}
+FAMILY_SEED = (3, 36)  # the seed of the family tests (the thresholds below were chosen on seeds (0..2, 36))
+_FAMILY_MESHES: dict = {}
+
+
+def _digest(mesh) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    h.update(np.round(np.asarray(mesh.vertices, dtype=np.float64), 6).tobytes())
+    h.update(np.asarray(mesh.faces, dtype=np.int64).tobytes())
+    h.update(np.asarray(mesh.visual.face_colors, dtype=np.uint8).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _family_meshes(category: str) -> dict:
+    """family -> mesh of FAMILY_SEED (generated once per category)."""
+    if category not in _FAMILY_MESHES:
+        _FAMILY_MESHES[category] = {f: make_shape(category, seed=FAMILY_SEED, family=f) for f in FAMILIES[category]}
+    return _FAMILY_MESHES[category]
+
+
+def test_families_registry_and_names():
+    assert tuple(FAMILIES) == CATEGORY_NAMES
+    for category, families in FAMILIES.items():
+        assert len(families) >= 4 and families[0] == CLASSIC and len(set(families)) == len(families)
+        assert all(f.isidentifier() and "_" not in f for f in families)  # the family is a token of the instance ids
+        assert check_family(category, None) == CLASSIC
+    with pytest.raises(InputValueError, match="known: classic"):
+        make_shape("mug", family="teapot")
+    with pytest.raises(InputValueError):
+        check_family("teapot", None)
+
+
+@pytest.mark.parametrize("category", CATEGORY_NAMES)
+def test_family_none_is_the_classic_generator_unchanged(category):
+    mesh = make_shape(category, seed=[0, 7], detail=0.5)
+    assert _digest(mesh) == CLASSIC_DIGESTS[category]
+    named = make_shape(category, seed=[0, 7], detail=0.5, family=CLASSIC)
+    np.testing.assert_array_equal(named.vertices, mesh.vertices)
+    np.testing.assert_array_equal(named.visual.face_colors, mesh.visual.face_colors)
+
+
+@pytest.mark.parametrize("category", CATEGORY_NAMES)
+def test_every_family_is_a_watertight_solid_in_the_canonical_frame(category):
+    mean = np.array(CATEGORIES[category].mean_size)
+    for family, mesh in _family_meshes(category).items():
+        where = f"{category}/{family}"
+        assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0, where
+        assert len(mesh.split(only_watertight=False)) == 1, where  # one piece: every part attached
+        assert mesh.visual.kind == "face", where
+        np.testing.assert_allclose(mesh.bounds.mean(axis=0), 0.0, atol=1e-8, err_msg=where)  # centred on its box
+        # Proportions differ by family (a vertical mouse is tall, a tome thick), the size stays near the
+        # category's: every extent within 0.25-2.5x the mean's, the diagonal within 0.6-1.8x.
+        ratio = mesh.extents / mean
+        assert np.all(ratio > 0.25) and np.all(ratio < 2.5), (where, ratio)
+        assert 0.6 < np.linalg.norm(mesh.extents) / np.linalg.norm(mean) < 1.8, where
+
+
+def _unit_surface_points(mesh, n=4000) -> np.ndarray:
+    scaled = mesh.copy()
+    scaled.apply_scale(1.0 / np.linalg.norm(scaled.extents))
+    return trimesh.sample.sample_surface(scaled, n, seed=0)[0]
+
+
+@pytest.mark.parametrize("category", CATEGORY_NAMES)
+def test_families_differ_in_structure(category):
+    """Every two families differ in shape, not only in colour: at unit box diagonal their surfaces are
+    apart (symmetric mean surface distance), and a structural statistic (box proportions, fill of the
+    box and of the convex hull, Euler number) tells most pairs apart."""
+    from scipy.spatial import cKDTree
+
+    meshes = _family_meshes(category)
+    points = {f: _unit_surface_points(m) for f, m in meshes.items()}
+    stats = {f: np.concatenate([m.extents / np.linalg.norm(m.extents),
+                                [m.volume / np.prod(m.extents), m.volume / m.convex_hull.volume]]) for f, m in meshes.items()}
+    euler = {f: m.euler_number for f, m in meshes.items()}
+    told_apart = 0
+    pairs = [(a, b) for i, a in enumerate(meshes) for b in list(meshes)[i + 1:]]
+    for a, b in pairs:
+        distance = 0.5 * (cKDTree(points[b]).query(points[a])[0].mean() + cKDTree(points[a]).query(points[b])[0].mean())
+        # 0.4% of the diagonal: the closest pair on seeds 0-2 (a ball's seams against its panels) is 0.6-0.8%;
+        # two seeds of one sphere family are 0.0% apart, 0.2% is the sampling noise of 4000 points.
+        assert distance > 0.004, (category, a, b, distance)
+        told_apart += euler[a] != euler[b] or np.abs(stats[a] - stats[b]).max() > 0.03
+    assert told_apart >= 0.5 * len(pairs), (category, told_apart, len(pairs))
+
+
+@pytest.mark.parametrize("category", ["display", "laptop", "chair", "mug", "keyboard", "book", "ball", "plant"])
+def test_families_keep_the_category_frame(category):
+    """The frame rule for every family: +z up, the user at -x (screens face -x, a chair's back and a
+    mug's handle at +x), a keyboard's and a book's long side along y."""
+    for family, mesh in _family_meshes(category).items():
+        where = f"{category}/{family}"
+        ex = mesh.extents
+        if category in ("display", "laptop"):
+            parts, _ = shape_parts(category, np.random.default_rng(FAMILY_SEED), family)
+            screen = _faces_of_color(mesh, [p for p in parts if p.role == "decal"][-1].color)
+            assert screen.sum() > 100 and _area_normal(mesh, screen)[0] < -0.6, where
+        elif category == "chair":
+            high = mesh.vertices[:, 2] > mesh.bounds[0, 2] + 0.8 * ex[2]
+            assert mesh.vertices[high, 0].mean() > 0.05 * ex[0], where  # the back is at +x
+        elif category == "mug" and family != "tumbler":  # the tumbler has no handle
+            axis = mesh.bounds[0, 0] + ex[1] / 2
+            assert mesh.bounds[1, 0] - axis > ex[1] / 2 + 0.015, where
+        elif category == "keyboard":
+            assert ex[1] > ex[0] > ex[2] and ex[1] > 1.4 * ex[0], where
+        elif category == "book":
+            assert ex[1] > ex[0] > ex[2], where
+        elif category == "ball":
+            assert abs(ex[0] - ex[1]) < 0.02 * ex[0], where  # symmetric about z
+        elif category == "plant":
+            bottom = (mesh.face_normals[:, 2] < -0.99) & (mesh.triangles_center[:, 2] < mesh.bounds[0, 2] + 1e-3)
+            assert mesh.area_faces[bottom].sum() > 1e-3, where  # the pot's flat foot is down

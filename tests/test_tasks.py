@@ -172,3 +172,51 @@ def test_cache_validation(task, tmp_path: pathlib.Path):
     (folder / "views.npz").write_bytes(b"not a zip")
     with pytest.raises(DatasetError):
         load_task(folder)
+
+
+# ---- shape families and leave-one-family-out splits ---------------------------------------------
+
+
+def test_family_source_ids_carry_the_family_and_do_not_depend_on_the_others():
+    from prenom_warp.data.tasks import FamilyShapes
+
+    both = FamilyShapes("mug", ("barrel", "stein"), n_per_family=3, seed=2, detail=0.5)
+    assert both.instance_ids == [f"mug_{f}_{i:04d}" for f in ("barrel", "stein") for i in range(3)]
+    assert both.family_of("mug_stein_0001") == "stein"
+    alone = FamilyShapes("mug", "stein", n_per_family=3, seed=2, detail=0.5)
+    np.testing.assert_array_equal(both.mesh("mug_stein_0001").vertices, alone.mesh("mug_stein_0001").vertices)
+    assert not np.array_equal(both.mesh("mug_stein_0000").vertices, both.mesh("mug_stein_0001").vertices)
+    train, test = both.split("train"), both.split("test")
+    assert set(train).isdisjoint(test) and len(train) + len(test) == 6 and len(test) == 1
+    for bad in (("barrel", "barrel"), ("teapot",), ()):
+        with pytest.raises(InputValueError):
+            FamilyShapes("mug", bad)
+    with pytest.raises(InputValueError):
+        FamilyShapes("mug", "barrel", n_per_family=0)
+
+
+def test_leave_one_family_out_never_trains_on_the_held_out_family():
+    from prenom_warp.data.shapes import FAMILIES
+    from prenom_warp.data.tasks import FamilySplit, family_folds, leave_one_family_out
+    from prenom_warp.priors.meta_learning import TaskPool
+
+    for category, families in FAMILIES.items():
+        folds = family_folds(category)
+        assert [f.test_families for f in folds] == [(f,) for f in families]  # each family held out once
+        for split in folds:
+            assert set(split.train_families) | set(split.test_families) == set(families)
+            assert not set(split.train_families) & set(split.test_families)
+            train, test = split.sources(n_per_family=4)
+            trained_on = {train.family_of(i) for i in train.instance_ids}
+            assert trained_on == set(split.train_families) and not trained_on & set(split.test_families)
+            assert {test.family_of(i) for i in test.instance_ids} == set(split.test_families)
+        assert leave_one_family_out(category).test_families == (families[-1],)  # the default: the last family
+    # What meta-learning draws (a task pool over the training split) holds no held-out instance.
+    split = leave_one_family_out("book", "open")
+    train, _ = split.sources(n_per_family=10)
+    pool = TaskPool(train, 40, split="train", seed=3, config=CONFIG)
+    assert {train.family_of(instance) for instance, _ in pool.specs} == set(split.train_families)
+    with pytest.raises(InputValueError, match="both"):
+        FamilySplit("book", ("classic", "open"), ("open",))
+    with pytest.raises(InputValueError):
+        leave_one_family_out("book", "hardback")

@@ -11,6 +11,12 @@ the object's size around its category mean (+-10% scale).
 Tasks are generated on the fly (:func:`make_task`, :func:`iter_tasks`) or
 cached on disk (:func:`save_task`, :func:`load_task`; format in
 docs/shapes.md: JSON + compressed npz read with ``allow_pickle=False`` + PLY).
+
+Generalisation across shape families: :class:`FamilyShapes` is a shape
+source of chosen procedural families (``data.shapes.FAMILIES``), and
+:func:`leave_one_family_out` / :func:`family_folds` say which families a
+prior meta-learns on and which one its test tasks come from (never one of
+the former).
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from __future__ import annotations
 import json
 import pathlib
 import time
+import zlib
 from dataclasses import asdict, dataclass, field
 from typing import Iterator, Optional
 
@@ -26,6 +33,7 @@ import numpy as np
 from prenom_warp.base.configs import check_known_keys
 from prenom_warp.base.errors import DatasetError, InputTypeError, InputValueError
 from prenom_warp.base.frames import CameraIntrinsics, RGBDFrame, check_rigid_transform
+from .shapes import FAMILIES, ShapeSource, category_spec, check_family
 from .render import (
     RaycastRenderer,
     RenderObject,
@@ -46,6 +54,10 @@ __all__ = [
     "load_task",
     "TASK_FORMAT",
     "TASK_FORMAT_VERSION",
+    "FamilyShapes",
+    "FamilySplit",
+    "leave_one_family_out",
+    "family_folds",
 ]
 
 TASK_FORMAT = "prenom_warp.task"
@@ -403,3 +415,102 @@ def load_task(folder) -> ReconstructionTask:
         train_views=frames[:n_train],
         test_views=frames[n_train:],
     )
+
+
+# ---- shape families: sources and leave-one-family-out splits -----------------------------------
+
+
+class FamilyShapes(ShapeSource):
+    """``n_per_family`` procedural instances of each of ``families`` of one category.
+
+    Instance ``"{category}_{family}_{i:04d}"`` is
+    ``make_shape(category, seed=(seed, category index, crc32(family), i), detail, family)``:
+    the family is in the id, and an instance does not depend on which other
+    families the source holds. ``split("train"/"test")`` is the seeded 95/5
+    split of all the source's instances (:func:`~prenom_warp.data.shapes.split_instances`);
+    the meshes are not cached on disk (ProceduralShapes' cache is for the
+    classic family).
+    """
+
+    def __init__(self, category: str, families, n_per_family: int = 50, seed: int = 0, detail: float = 1.0,
+                 cache_size: int = 16):
+        category_spec(category)
+        if isinstance(families, str):
+            families = (families,)
+        families = tuple(check_family(category, f) for f in families)
+        if not families or len(set(families)) != len(families):
+            raise InputValueError(f"{category}: families must be distinct and at least one, got {families}")
+        if not isinstance(n_per_family, int) or n_per_family < 1:
+            raise InputValueError(f"n_per_family must be an integer >= 1, got {n_per_family!r}")
+        if detail <= 0:
+            raise InputValueError(f"detail must be > 0, got {detail}")
+        self.families, self.n_per_family, self.seed, self.detail = families, n_per_family, int(seed), float(detail)
+        self._spec_of = {f"{category}_{f}_{i:04d}": (f, i) for f in families for i in range(n_per_family)}
+        super().__init__(category, list(self._spec_of), cache_size)
+
+    def family_of(self, instance_id: str) -> str:
+        """The family of one of this source's instances."""
+        if instance_id not in self._spec_of:
+            raise InputValueError(f"{self.category}: unknown instance id {instance_id!r}")
+        return self._spec_of[instance_id][0]
+
+    def _load(self, instance_id: str):
+        from .shapes import make_shape
+
+        family, i = self._spec_of[instance_id]
+        seed = [self.seed, self.spec.index, zlib.crc32(family.encode()), i]
+        return make_shape(self.category, seed=seed, detail=self.detail, family=family)
+
+
+@dataclass(frozen=True)
+class FamilySplit:
+    """Which families of ``category`` a prior meta-learns on and which its test tasks come from.
+
+    Attributes:
+        category: the category.
+        train_families: the families of the meta-learning tasks.
+        test_families: the held-out families (disjoint from ``train_families``).
+    """
+
+    category: str
+    train_families: tuple
+    test_families: tuple
+
+    def __post_init__(self):
+        for f in self.train_families + self.test_families:
+            check_family(self.category, f)
+        if not self.train_families or not self.test_families:
+            raise InputValueError(f"{self.category}: a family split needs training and test families")
+        if set(self.train_families) & set(self.test_families):
+            raise InputValueError(f"{self.category}: families {sorted(set(self.train_families) & set(self.test_families))}"
+                                  " are in both the training and the test families")
+
+    @property
+    def name(self) -> str:
+        """``"<category>-without-<held-out families>"``: a file or folder name for the fold."""
+        return f"{self.category}-without-{'+'.join(self.test_families)}"
+
+    def sources(self, n_per_family: int = 50, seed: int = 0, detail: float = 1.0) -> tuple:
+        """(training source, test source): :class:`FamilyShapes` of the two family sets."""
+        return (FamilyShapes(self.category, self.train_families, n_per_family, seed, detail),
+                FamilyShapes(self.category, self.test_families, n_per_family, seed, detail))
+
+    def to_dict(self) -> dict:
+        return {"category": self.category, "train_families": list(self.train_families),
+                "test_families": list(self.test_families)}
+
+
+def leave_one_family_out(category: str, held_out: Optional[str] = None) -> FamilySplit:
+    """Meta-learn on all of ``category``'s families but ``held_out``, test on ``held_out``.
+
+    ``held_out`` defaults to the category's last family in ``FAMILIES``
+    (never the classic one, whose shapes the shipped priors and the scenes use).
+    """
+    families = FAMILIES[category_spec(category).name]
+    held_out = families[-1] if held_out is None else check_family(category, held_out)
+    return FamilySplit(category, tuple(f for f in families if f != held_out), (held_out,))
+
+
+def family_folds(category: str) -> list:
+    """One :func:`leave_one_family_out` split per family of ``category`` (each held out once)."""
+    return [leave_one_family_out(category, f) for f in FAMILIES[category_spec(category).name]]
