@@ -1124,7 +1124,9 @@ def book_tome_parts(rng):
 def ball_basketball_parts(rng):
     """Basketball: grooves along two great circles and two side circles (the seams), dark seam colour."""
     r = _u(rng, 0.1, 0.12)
-    w, depth = _u(rng, 0.005, 0.008), _u(rng, 0.002, 0.0035)
+    # Grooves wider and deeper than a real ball's (8-12 x 4-6 mm): at least two voxels of the
+    # prior's 128^3 grid deep, so the pattern is geometry a reconstruction can see.
+    w, depth = _u(rng, 0.008, 0.012), _u(rng, 0.004, 0.006)
     s = _u(rng, 0.6, 0.75)  # the side seams' circles at |x| = s r
     R = rotation("z", _u(rng, 0, np.pi)) @ rotation("x", _u(rng, -0.3, 0.3))
     ball = _sphere((0, 0, 0), r)
@@ -1154,30 +1156,30 @@ def _truncated_icosahedron_centres() -> np.ndarray:
 
 
 def ball_panelled_parts(rng):
-    """Stitched football: 32 slightly domed panels (pentagons and hexagons) with grooves between them."""
+    """Stitched football: 32 pillowed panels (pentagons and hexagons), the surface dipping towards every seam."""
     r = _u(rng, 0.1, 0.115)
-    w, depth = _u(rng, 0.005, 0.008), _u(rng, 0.002, 0.0035)
+    depth, falloff = _u(rng, 0.005, 0.008), _u(rng, 0.018, 0.026)  # the dip at a seam and its width
     C = _truncated_icosahedron_centres() @ rotation("z", _u(rng, 0, np.pi)).T
     dark, light = (25, 25, 25), _pick(rng, [(235, 235, 235), (240, 230, 120), (230, 230, 240)], 8)
     two_tone = rng.random() < 0.6
 
-    def seams(q):
+    def pillows(q):
         n = np.sqrt(np.einsum("ij,ij->i", q, q))
-        out = r - depth - n  # > 0 deeper than the grooves: outside the cut whatever the panels
-        shell = np.flatnonzero(out < 0.01)  # the panel search only near the surface (10x fewer points)
+        out = n - r  # the sphere's distance, exact far from the surface
+        shell = np.flatnonzero(np.abs(out) < depth + 0.01)  # the panel search only near the surface
         cos = np.clip((q[shell] / np.maximum(n[shell], 1e-12)[:, None]) @ C.T, -1.0, 1.0)
         top2 = np.sort(np.partition(cos, -2, axis=1)[:, -2:], axis=1)
-        # Half the angle between the two nearest panel centres: the distance to their shared edge.
-        edge = 0.5 * r * (np.arccos(top2[:, 0]) - np.arccos(top2[:, 1]))
-        out[shell] = np.maximum(edge - w / 2, out[shell])
+        # Half the angle between the two nearest panel centres times r: the distance to their shared seam.
+        seam = 0.5 * r * (np.arccos(top2[:, 0]) - np.arccos(top2[:, 1]))
+        dip = depth * np.clip(1.0 - seam / falloff, 0.0, 1.0) ** 2
+        out[shell] = n[shell] - (r - dip)  # slope <= 2 depth / falloff < 0.9: close to a distance
         return out
 
     def colors(q):
         k = np.argmax((q / np.linalg.norm(q, axis=1, keepdims=True)) @ C.T, axis=1)
         return np.where(((k < 12) & two_tone)[:, None], dark, light)
 
-    parts = [solid(*_sphere((0, 0, 0), r), colors), cut(seams, (np.full(3, -r), np.full(3, r)), (120, 120, 120))]
-    return parts, float(min(w / 2.6, 0.0028))
+    return [solid(pillows, (np.full(3, -r), np.full(3, r)), colors)], float(min(depth / 2.2, 0.0028))
 
 
 def ball_squashed_parts(rng):
