@@ -294,7 +294,7 @@ def test_map_a_recording_without_poses_or_masks_says_what_is_missing_in_one_line
     argv = ["map", str(tmp_path / "rec"), "--out", out, *_FAST, "--detector", f"python:{tmp_path / 'mask_detector_37.py'}:masks"]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "the recording has no camera poses" in err[0] and "tracking" in err[0] and "not available yet" in err[0]
+    assert len(err) == 1 and "the recording has no camera poses" in err[0] and "--poses track" in err[0]
 
 
 def test_map_takes_the_camera_from_flags(tmp_path, capsys):

@@ -2,7 +2,8 @@
 
 Reads a sequence (Cube Diorama, ScanNet, TUM/PRENOM or TUM RGB-D layout),
 takes each frame's instances from the dataset or a ``--detector``
-(:mod:`prenom_warp.data.detectors`), runs the
+(:mod:`prenom_warp.data.detectors`) and its pose from the dataset or the
+tracker (``--poses track``, :mod:`prenom_warp.tracking`), runs the
 online mapper (or the offline mode), writes the output folder
 (:mod:`prenom_warp.mapping.output`) and prints a summary table; when the
 dataset has ground-truth objects, also their pose and size errors.
@@ -41,6 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detector", default="dataset", metavar="dataset|python:MODULE:FUNCTION",
                         help="where instance masks come from: the dataset's own, or a Python callable frame -> instances "
                              "(MODULE a module name or a .py file; docs/mapping.md)")
+    parser.add_argument("--poses", choices=("dataset", "track"), default="dataset",
+                        help="camera poses: the dataset's own, or tracked from the RGB-D frames (docs/mapping.md, 'Camera tracking')")
     parser.add_argument("--score-threshold", type=float, default=0.0, help="drop detections scoring below this (0 to 1)")
     parser.add_argument("--camera", default=None, metavar="FILE|freiburg1|freiburg2|freiburg3|ros-default",
                         help="tum-rgbd: the camera (JSON/YAML fx fy cx cy [width height depth_scale]) or a TUM preset")
@@ -136,11 +139,13 @@ def _check_inputs(args, sequence, detector) -> None:
             f"{args.scene}: the {sequence.format} recording has no instance masks; map it with "
             f"--detector python:MODULE:FUNCTION (a callable frame -> instances, docs/mapping.md)"
         )
-    if not sequence.has_poses:
+    if not sequence.has_poses and args.poses != "track":
         raise InputValueError(
-            f"{args.scene}: the recording has no camera poses (no groundtruth.txt) and camera tracking "
-            f"(--poses track) is not available yet; add a groundtruth.txt (timestamp tx ty tz qx qy qz qw)"
+            f"{args.scene}: the recording has no camera poses (no groundtruth.txt); map it with --poses track "
+            f"(camera tracking) or add a groundtruth.txt (timestamp tx ty tz qx qy qz qw)"
         )
+    if args.poses == "track" and args.resume:
+        raise InputValueError("--resume with --poses track: the tracker's state is not checkpointed; rerun without --resume")
 
 
 def _up(data: dict, text: str) -> None:
@@ -280,12 +285,20 @@ def run(args: argparse.Namespace) -> int:
     annotations_future = ground_truth.submit(lambda: truth.annotations)
     ground_truth.shutdown(wait=False)  # the thread ends with its one task
     mapper, resumed = _mapper(args, config, sequence, n_frames, detect)
+    frames = sequence.prefetched(mapper.step_count, n_frames)  # the next frames load during this one's work
+    tracker = None
+    if args.poses == "track":
+        from prenom_warp.tracking import Tracker, track_frames
+
+        # Tracked on a background thread beside the mapping; lost frames never reach the mapper.
+        tracker = Tracker(sequence.intrinsics, device=device)
+        frames = track_frames(frames, tracker)
     try:
         bar = tqdm(total=n_frames, initial=mapper.step_count, desc="frames", unit="frame", file=sys.stderr)
-        for frame in sequence.prefetched(mapper.step_count, n_frames):  # the next frames load during this one's work
+        for frame in frames:
             stats = mapper.process_frame(detect(frame))
-            bar.update(1)
-            bar.set_postfix(objects=stats["objects"], training=stats["training"])
+            bar.update(1)  # with tracking, lost frames are not mapped: the bar stops short by their number
+            bar.set_postfix(objects=stats["objects"], training=stats["training"], **({} if tracker is None else {"lost": len(tracker.lost)}))
         bar.close()
         frames_seconds = time.perf_counter() - start
         with tqdm(total=len(mapper.objects), desc="finish", unit="object", file=sys.stderr) as finish_bar:
@@ -317,9 +330,12 @@ def run(args: argparse.Namespace) -> int:
         evaluation=evaluation,
         skipped=mapper.skipped,  # degenerate frames, detections and tracks, with reasons
         resumed=resumed,
+        poses=args.poses,
         # torch.optim's first use imports it (seconds of start-up); the trainers' Adam should not.
         imported_torch_dynamo="torch._dynamo" in sys.modules,
     )
+    if tracker is not None:
+        run_info["tracking"] = tracker.report()  # lost frames and why, keyframes, timing, errors against the dataset's poses
     written = write_output(args.out, records, [o.mesh for o in objects], run_info)
     pathlib.Path(mapper.checkpoint_path).unlink(missing_ok=True)  # gone with OUT's old content unless --work-dir is elsewhere
     _print_summary(objects, written, evaluation)
@@ -327,6 +343,9 @@ def run(args: argparse.Namespace) -> int:
     if kinds:
         counts = ", ".join(f"{kinds.count(k)} {k}s" for k in sorted(set(kinds)))
         print(f"\nskipped: {counts} (reasons in run.json)")
+    if tracker is not None:
+        print(f"\ntracking ({tracker.backend}): {len(tracker.poses)} of {n_frames} frames tracked, {len(tracker.lost)} lost "
+              f"(reasons in run.json), {len(tracker.keyframes)} keyframes")
     print(f"\n{len(objects)} objects from {n_frames} frames, mapped in {mapping_seconds:.1f} s on {device}; wrote {args.out}")
     return 0
 
@@ -348,6 +367,8 @@ def _mapper(args, config, sequence, n_frames: int, detect):
     checkpoint = (args.work_dir or pathlib.Path(args.out) / "work") / CHECKPOINT_NAME
     identity = dict(scene=str(pathlib.Path(args.scene).resolve()), format=sequence.format, stride=args.stride, frames=n_frames,
                     label_map=_label_map(args.label_map))
+    if args.poses != "dataset":
+        identity.update(poses=args.poses)
     if args.detector != "dataset" or args.score_threshold:  # a default run's identity is unchanged (older checkpoints resume)
         identity.update(detector=args.detector, score_threshold=args.score_threshold)
     if not args.resume:
