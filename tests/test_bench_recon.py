@@ -1,15 +1,17 @@
 """``prenom bench-recon --small`` on the CPU: Table I and Table IV files, rows, columns and numbers.
 
 One tiny scene (a mug, whose category gets a tiny untrained prior written
-here, and a book, whose category has none), two seeds, a few iterations:
+here, and a book, whose category has none), one seed, a few iterations:
 both the with-prior path (canonicalisation, prior field and grid) and the
-no-prior fallback run. open3d is blocked during the run: the GPU machine has
-none, so the command must not need it.
+no-prior fallback run, with the online mapper (the default, as ``prenom
+map``) and the TSDF peer (open3d). Without open3d the peer is left out
+(tested without a run) and the mapper's ICP falls back to numpy.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import json
 import math
@@ -17,8 +19,8 @@ import sys
 
 import pytest
 
-from prenom_warp.evaluation.bench_recon import ABLATION_ROWS, SMALL, BenchReconConfig, TABLE_I_METHODS
-from prenom_warp.base.errors import InputTypeError, InputValueError
+from prenom_warp.evaluation.bench_recon import ABLATION_ROWS, MAPPER_METHODS, SMALL, BenchReconConfig, TABLE_I_METHODS
+from prenom_warp.base.errors import InputTypeError, InputValueError, PrenomError
 
 ITERATIONS = 30
 SEEDS = 1  # the spread over seeds is tested on known rows below (each seed costs a full run)
@@ -54,7 +56,6 @@ def bench(tmp_path_factory):
             "--suite", str(root / "suite"), "--scenes", "s0", "--seeds", str(SEEDS), "--iterations", str(ITERATIONS)]
     stdout = io.StringIO()
     with pytest.MonkeyPatch.context() as patch, contextlib.redirect_stdout(stdout):
-        patch.setitem(sys.modules, "open3d", None)  # "import open3d" raises ImportError
         # Only the tiny mug prior: the shipped collection (which has a book prior) is not searched, so
         # the book takes the no-prior path whatever the package ships.
         from prenom_warp.priors import collection
@@ -87,34 +88,50 @@ def test_writes_both_tables_and_a_summary(bench):
     out, stdout = bench
     # The tables, and the CLI's log and effective config; no suite (--suite gave one).
     assert {p.name for p in out.iterdir()} == {"table_i.json", "table_i.md", "table_iv.json", "table_iv.md", "prenom.log", "config.json"}
-    assert "Table I" in stdout and "Table IV" in stdout and "prenom vs prior_free CD" in stdout
+    assert "Table I (online mapper)" in stdout and "Table IV" in stdout and "prenom vs prior_free CD" in stdout
+    assert "prenom vs tsdf CD" in stdout
     for name in ("table_i.json", "table_iv.json"):
         doc = _load(out, name)
         assert doc["budget"] == {"iterations": ITERATIONS, "seconds": None, "n_rays": SMALL.n_rays}
         assert doc["seeds"] == list(range(SEEDS)) and doc["device"].startswith("cpu") and doc["commit"]
         assert doc["wall_seconds"] > 0 and doc["config"]["scenes"] == ["s0"]
+        assert doc["noise"] is None  # a given suite: its errors are whatever it was written with
+        assert doc["config"]["mapper"] == "online"
 
 
 def test_table_i_rows_columns_and_numbers(bench):
     out, _ = bench
     doc = _load(out, "table_i.json")
-    assert list(doc["methods"]) == list(TABLE_I_METHODS)
-    assert len(doc["runs"]) == 1 * SEEDS * 2  # scenes x seeds x methods
+    assert list(doc["methods"]) == list(TABLE_I_METHODS) == ["prenom", "prior_free", "tsdf"]
+    assert len(doc["runs"]) == 1 * SEEDS * 2 + 1  # scenes x seeds x mapper methods, and the peer once per scene
     for method, entry in doc["methods"].items():
-        assert list(entry["per_scene"]) == ["s0"]
+        runs = SEEDS if method in MAPPER_METHODS else 1
+        assert list(entry["per_scene"]) == ["s0"] and entry["runs_per_scene"] == runs
         for where, stats in (("s0", entry["per_scene"]["s0"]), ("average", entry["average_per_object"])):
-            assert stats["n_objects"] == 2 * SEEDS and stats["n_failed"] == 0 and stats["n_missed"] == 0, (method, where)
+            assert stats["n_objects"] == 2 * runs and stats["n_failed"] == 0 and stats["n_missed"] == 0, (method, where)
             _check_stats(stats, (method, where))
     # The prior is used only by prenom, and only for the category that has one.
     for run in doc["runs"]:
         used = {o["category"]: o["prior"] for o in run["objects"]}
         assert used == ({"mug": True, "book": False} if run["method"] == "prenom" else {"mug": False, "book": False})
+    # The peer: fused once, evaluated as the mapper's objects; the ratios are of the averages.
+    tsdf = doc["methods"]["tsdf"]["average_per_object"]
+    for method in MAPPER_METHODS:
+        ratio = doc["versus_tsdf"][method]["chamfer_cm"]
+        assert ratio == pytest.approx(doc["methods"][method]["average_per_object"]["chamfer_cm"]["mean"] / tsdf["chamfer_cm"]["mean"])
+    assert doc["tsdf_config"]["voxel_size"] == SMALL.tsdf_voxel_size == 0.003
+    # The online runs are prenom map's: the command lines are recorded.
+    assert doc["mapper"] == "online" and doc["map_commands"]["prior_free"].endswith("--no-priors")
+    assert all(not c["offline"] for c in doc["mapper_configs"].values())
     assert doc["priors"]["mug"]["prior"] and not doc["priors"]["mug"]["default_architecture"] and not doc["priors"]["book"]["prior"]
     assert math.isfinite(doc["chamfer_change_pct"])
     assert any("book" in note for note in doc["notes"])  # the mapper's no-prior warning is recorded
     md = (out / "table_i.md").read_text()
     assert "| Method | S0 (2 obj.) CD | S0 (2 obj.) CR | Average/obj. CD | Average/obj. CR | Time (s) |" in md
-    assert md.count("| prenom |") == 3 and md.count("| prior_free |") == 3  # paper layout, per scene, average
+    # paper layout, per scene, average
+    assert md.count("| prenom |") == 3 and md.count("| prior_free |") == 3 and md.count("| tsdf |") == 3
+    assert "| S0 | tsdf | 2 / 2 |" in md and f"| S0 | prenom | {2 * SEEDS} / {2 * SEEDS} |" in md
+    assert "Online mapper as `prenom map` runs it by default" in md and "`prenom` against `tsdf`" in md
     for label in ("CD (cm)", "acc. (cm)", "comp. (cm)", "CR < 0.4 cm", "CR < 1 cm", "matched / truth"):
         assert label in md
 
@@ -186,6 +203,12 @@ def test_config_round_trip():
         ({"iterations": 2.5}, InputValueError),
         ({"width": 4}, InputValueError),
         ({"icp_backend": "pcl"}, InputValueError),
+        ({"mapper": "batch"}, InputValueError),
+        ({"tsdf": "yes"}, InputValueError),
+        ({"tsdf_voxel_size": 0.0}, InputValueError),
+        ({"sensor": "kinect"}, InputValueError),
+        ({"poses": "ideal"}, InputValueError),  # the pose presets are exact, jitter, drift
+        ({"suite_dir": "x", "masks": "segmenter"}, InputValueError),  # a given suite is used as written
     ],
 )
 def test_config_rejects_bad_values(changes, error):
@@ -242,3 +265,79 @@ def test_command_line_errors_exit_2(tmp_path, capsys, extra, text):
     extra = [arg.format(**files) for arg in extra]
     assert main(["bench-recon", "--small", "--device", "cpu", "--out", str(tmp_path / "out")] + extra) == 2
     assert text in capsys.readouterr().err
+
+
+# ---- the mapper mode, the noise presets, the peer without open3d -----------------------------------
+
+
+@pytest.mark.parametrize("method", MAPPER_METHODS)
+@pytest.mark.parametrize("budget", [dict(iterations=30), dict(iterations=None, seconds=1.5)])
+def test_online_mapper_config_is_prenom_maps(tmp_path, method, budget):
+    """The online run's MapperConfig equals the one `prenom map` builds from the recorded command line."""
+    from prenom_warp.apps.cli import main
+    from prenom_warp.evaluation.bench_recon import map_command, mapper_config
+
+    config = dataclasses.replace(SMALL, **budget)
+    priors = (str(tmp_path / "priors"),)
+    saved = tmp_path / "map.json"
+    argv = ["map", str(tmp_path / "scene"), "--out", str(tmp_path / "out")] + map_command(config, method, 7, "cpu", priors)
+    assert main(argv + ["--save-config", str(saved)]) == 0  # prenom map's own parser and config; nothing runs
+    ours = mapper_config(config, method, 7, "cpu", priors)
+    assert json.loads(json.dumps(ours.to_dict())) == json.loads(saved.read_text())
+    assert not ours.offline and ours.use_priors == (method == "prenom")
+
+
+def test_offline_mode_and_its_flag():
+    import argparse
+
+    from prenom_warp.apps.commands import bench_recon as command
+    from prenom_warp.evaluation.bench_recon import mapper_config
+    from prenom_warp.mapping import MapperConfig
+
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    config = command.make_config(parser.parse_args(["--small", "--mapper", "offline", "--sensor", "stereo", "--masks", "segmenter",
+                                                    "--poses", "jitter", "--tsdf", "off", "--tsdf-voxel", "0.004"]))
+    assert (config.mapper, config.noise, config.tsdf, config.tsdf_voxel_size) == (
+        "offline", {"sensor": "stereo", "masks": "segmenter", "poses": "jitter"}, "off", 0.004)
+    for method, sampling in (("prenom", "cdf"), ("prior_free", "uniform")):
+        offline = mapper_config(config, method, 3, "cpu")
+        assert offline.offline and offline.trainer.sampling == sampling and offline.trainer.seed == 3
+        assert offline.canonicalisation.icp_backend == "numpy"  # offline numbers do not depend on open3d
+    online = mapper_config(dataclasses.replace(config, mapper="online"), "prenom", 3, "cpu")
+    assert online.canonicalisation == MapperConfig().canonicalisation and online.frame_iterations == MapperConfig().frame_iterations
+    assert dataclasses.replace(SMALL).mapper == BenchReconConfig().mapper == "online"
+
+
+def test_noise_presets_reach_the_generated_scenes():
+    from prenom_warp.data.sensors import MaskNoise, PoseNoise, SensorNoise
+    from prenom_warp.evaluation.bench_recon import _scene_config
+
+    clean = _scene_config(SMALL)
+    assert clean.noise is None and clean.mask_noise is None and clean.pose_noise is None
+    noisy = _scene_config(dataclasses.replace(SMALL, sensor="structured_light", masks="segmenter", poses="drift"))
+    assert noisy.noise == SensorNoise.preset("structured_light") and noisy.mask_noise == MaskNoise.preset("segmenter")
+    assert noisy.pose_noise == PoseNoise.preset("drift")
+    # Only the errors change: the same cameras and suite.
+    assert dataclasses.replace(noisy, noise=None, mask_noise=None, pose_noise=None) == clean
+
+
+def test_tsdf_without_open3d(tmp_path, monkeypatch):
+    from prenom_warp.evaluation.bench_recon import run_bench_recon, table_i_methods
+
+    monkeypatch.setitem(sys.modules, "open3d", None)  # "import open3d" raises ImportError
+    assert table_i_methods(SMALL) == list(MAPPER_METHODS)  # auto: left out (a note says so)
+    assert table_i_methods(dataclasses.replace(SMALL, tsdf="off")) == list(MAPPER_METHODS)
+    assert table_i_methods(dataclasses.replace(SMALL, tsdf="on"))[-1] == "tsdf"
+    # on: refused before any scene is generated or mapped.
+    with pytest.raises(PrenomError, match="open3d"):
+        run_bench_recon(tmp_path / "out", dataclasses.replace(SMALL, tsdf="on", tables=("i",)), device="cpu", progress=False)
+    assert not (tmp_path / "out" / "suite").exists()
+
+
+def test_noise_flags_with_a_given_suite_exit_2(tmp_path, capsys):
+    from prenom_warp.apps.cli import main
+
+    assert main(["bench-recon", "--small", "--device", "cpu", "--out", str(tmp_path / "out"), "--suite", str(tmp_path),
+                 "--sensor", "stereo"]) == 2
+    assert "apply to a generated suite" in capsys.readouterr().err

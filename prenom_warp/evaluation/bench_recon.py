@@ -8,21 +8,46 @@ mapper (association subsets, fields, rays); the scenes and the evaluation
 samples stay fixed, so the spread over seeds is the training's.
 
 **Table I** (paper Table I, "comparison with prior-free methods"): the
-offline mapper (:class:`prenom_warp.mapping.Mapper`, ``offline=True``) runs
-every scene twice per seed at the same per-object training budget
-(``iterations`` and/or ``seconds``):
+mapper (:class:`prenom_warp.mapping.Mapper`) runs every scene twice per seed
+at the same per-object training budget (``iterations`` and/or ``seconds``),
+and a classical peer runs once per scene:
 
 - ``prenom``: priors on. An object of a category with a prior is
   canonicalised and its NeRF starts from the prior: its architecture, its
   meta-learned parameters, CDF sampling from its density grid. An object
-  without a prior gets the default architecture and a random
-  initialisation (the mapper's fallback, CDF from the field's own grid).
+  without a prior gets the default architecture, a random initialisation
+  and uniform sampling (the mapper's fallback, ``sampling_without_prior``).
 - ``prior_free``: priors off: every object gets the default
   :class:`~prenom_warp.core.field.NeRFArchitecture`, a random initialisation and
   uniform stratified sampling.
+- ``tsdf``: per-object TSDF fusion (open3d, :mod:`.tsdf_peer`) of the same
+  frames, masks and poses, the dataset's instance ids trusted. It has no
+  seed (no random draw), so it runs once per scene and its spread over
+  seeds is not defined. Left out, with a note, when open3d cannot be
+  imported and ``tsdf`` is ``"auto"``.
 
-The mapped objects are evaluated with :func:`prenom_warp.evaluation.evaluate.evaluate_objects`
-(matching, vMAP crop, metrics of :mod:`prenom_warp.core.metrics`).
+The mapper runs in one of two modes (``mapper``):
+
+- ``online`` (the default): the mapper exactly as ``prenom map SCENE``
+  runs it by default (frames streamed, ``frame_iterations`` of training per
+  frame, every object topped up to the budget at the end), with only the
+  budget, rays, mesh resolution, seed and priors of the table set, as
+  ``prenom map --iterations/--seconds --rays --mesh-resolution --seed
+  [--priors DIR | --no-priors]`` sets them (:func:`mapper_config`; the
+  tables record that command line).
+- ``offline``: ``offline=True`` (every frame associated first, then every
+  object trained to the budget), CDF sampling for ``prenom`` and uniform for
+  ``prior_free``, the trainer seeded by the run's seed, ICP on numpy unless
+  ``icp_backend`` says otherwise.
+
+Generated suites take the sensor, segmenter and pose error presets of
+:mod:`prenom_warp.data.sensors` (``sensor``, ``masks``, ``poses``; the
+scenes' geometry, shapes and orbits are the same for every preset), so the
+three methods can be compared under noise; the ground truth stays exact.
+
+The mapped (or fused) objects are evaluated with
+:func:`prenom_warp.evaluation.evaluate.evaluate_objects` (matching, vMAP crop,
+metrics of :mod:`prenom_warp.core.metrics`), the same call for every method.
 
 **Table IV** (paper Table IV, ablation): the upper bound with *ground-truth*
 object states (no association or canonicalisation error): per ground-truth
@@ -43,11 +68,12 @@ crop box, is counted as ``failed`` and left out of the means; a missed
 object, in Table I, as ``missed``); per scene the mean over that scene's
 objects, and "average per object" the mean over all objects of all scenes;
 then the mean and the standard deviation (ddof = 1) of those per-seed values
-over the seeds.
+over the seeds (the ``tsdf`` peer: its one run per scene).
 
 Outputs (each written atomically): ``OUT/table_i.json``, ``OUT/table_i.md``,
 ``OUT/table_iv.json``, ``OUT/table_iv.md``, with the budget, the device, the
-commit, the seeds, the priors used and the wall time.
+commit, the seeds, the mapper mode, the noise presets, the priors used and
+the wall time.
 """
 
 from __future__ import annotations
@@ -64,7 +90,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from prenom_warp.base.configs import check_known_keys
-from prenom_warp.base.errors import InputTypeError, InputValueError
+from prenom_warp.base.errors import InputTypeError, InputValueError, PrenomError
 
 __all__ = [
     "BenchReconConfig",
@@ -72,7 +98,12 @@ __all__ = [
     "SUITE_SCENES",
     "METRICS",
     "TABLE_I_METHODS",
+    "MAPPER_METHODS",
+    "MAPPER_MODES",
     "ABLATION_ROWS",
+    "mapper_config",
+    "map_command",
+    "table_i_methods",
     "AblationRow",
     "prepare_suite",
     "run_table_i",
@@ -102,9 +133,14 @@ METRICS = (
 _METRIC_KEYS = tuple(key for key, _, _ in METRICS)
 
 TABLE_I_METHODS = {
-    "prenom": "PRENOM (priors: architecture, meta-learned init., CDF sampling; default for categories without)",
+    "prenom": "PRENOM (priors: architecture, meta-learned init., CDF sampling; default arch., random init., uniform for categories without)",
     "prior_free": "prior-free (default architecture, random init., uniform sampling)",
+    "tsdf": "TSDF fusion (open3d VoxelBlockGrid, per object, dataset instance ids trusted; one run per scene, no seed)",
 }
+# The methods that run the mapper (once per seed); the others run once per scene.
+MAPPER_METHODS = ("prenom", "prior_free")
+MAPPER_MODES = ("online", "offline")
+_TSDF_MODES = ("auto", "on", "off")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,6 +166,9 @@ def _is_int(value, low: int) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= low
 
 
+_NO_NOISE = {"sensor": "ideal", "masks": "ideal", "poses": "exact"}
+
+
 @dataclasses.dataclass(frozen=True)
 class BenchReconConfig:
     """Settings of a bench-recon run; defaults are paper-size (Cube Diorama images).
@@ -150,8 +189,19 @@ class BenchReconConfig:
             where it is detected.
         mesh_resolution, mesh_threshold: marching cubes (raw density).
         eval_samples: surface samples per mesh of the evaluation.
-        icp_backend: the canonicalisation's ICP ("numpy" by default, so the
-            numbers do not depend on whether open3d is installed).
+        icp_backend: the canonicalisation's ICP; None: the mode's default
+            (online: the mapper's own, as ``prenom map``; offline: "numpy",
+            so that its numbers do not depend on whether open3d is installed).
+        mapper: Table I's mapper mode, "online" (as ``prenom map`` runs it
+            by default) or "offline" (module docstring).
+        sensor, masks, poses: error presets of the generated suite
+            (:data:`prenom_warp.data.sensors.SENSOR_PRESETS`, ``MASK_PRESETS``,
+            ``POSE_PRESETS``); a given ``suite_dir`` is used as written, so
+            they must stay at "ideal", "ideal", "exact" with it.
+        tsdf: Table I's TSDF peer: "auto" (when open3d can be imported), "on"
+            (an error without open3d) or "off".
+        tsdf_voxel_size: the peer's voxel (metres; its other settings are
+            :class:`~prenom_warp.evaluation.tsdf_peer.TSDFConfig`'s defaults).
     """
 
     scenes: tuple = SUITE_SCENES
@@ -171,7 +221,13 @@ class BenchReconConfig:
     mesh_resolution: int = 128
     mesh_threshold: float = 2.0
     eval_samples: int = 200_000
-    icp_backend: str = "numpy"
+    icp_backend: Optional[str] = None
+    mapper: str = "online"
+    sensor: str = "ideal"
+    masks: str = "ideal"
+    poses: str = "exact"
+    tsdf: str = "auto"
+    tsdf_voxel_size: float = 0.003
 
     def __post_init__(self):
         for name in ("scenes", "tables"):
@@ -195,10 +251,34 @@ class BenchReconConfig:
             raise InputValueError(f"bench-recon seconds: expected None or a number > 0, got {self.seconds!r}")
         if isinstance(self.mesh_threshold, bool) or not isinstance(self.mesh_threshold, (int, float)) or not self.mesh_threshold > 0:
             raise InputValueError(f"bench-recon mesh_threshold: expected a number > 0, got {self.mesh_threshold!r}")
-        if self.icp_backend not in ("numpy", "open3d", "auto"):
-            raise InputValueError(f"bench-recon icp_backend: expected numpy, open3d or auto, got {self.icp_backend!r}")
+        if self.icp_backend not in (None, "numpy", "open3d", "torch", "auto"):
+            raise InputValueError(f"bench-recon icp_backend: expected null, numpy, open3d, torch or auto, got {self.icp_backend!r}")
+        if self.mapper not in MAPPER_MODES:
+            raise InputValueError(f"bench-recon mapper: expected one of {list(MAPPER_MODES)}, got {self.mapper!r}")
+        if self.tsdf not in _TSDF_MODES:
+            raise InputValueError(f"bench-recon tsdf: expected one of {list(_TSDF_MODES)}, got {self.tsdf!r}")
+        if (isinstance(self.tsdf_voxel_size, bool) or not isinstance(self.tsdf_voxel_size, (int, float))
+                or not 0 < self.tsdf_voxel_size < 1):
+            raise InputValueError(f"bench-recon tsdf_voxel_size: expected metres in (0, 1), got {self.tsdf_voxel_size!r}")
         if self.suite_dir is not None and not isinstance(self.suite_dir, str):
             object.__setattr__(self, "suite_dir", str(self.suite_dir))
+        self._check_noise()
+
+    def _check_noise(self) -> None:
+        from prenom_warp.data.sensors import MASK_PRESETS, POSE_PRESETS, SENSOR_PRESETS
+
+        for name, presets in (("sensor", SENSOR_PRESETS), ("masks", MASK_PRESETS), ("poses", POSE_PRESETS)):
+            if getattr(self, name) not in presets:
+                raise InputValueError(f"bench-recon {name}: unknown preset {getattr(self, name)!r}; expected one of {', '.join(sorted(presets))}")
+        if self.suite_dir is not None and self.noise != _NO_NOISE:
+            raise InputValueError(f"bench-recon: the noise presets {self.noise} apply to a generated suite; "
+                                  f"--suite {self.suite_dir} is used as written (generate it with python -m prenom_warp.data.scenes "
+                                  "--sensor/--masks/--poses instead)")
+
+    @property
+    def noise(self) -> dict:
+        """The suite's error presets: {"sensor", "masks", "poses"}."""
+        return {"sensor": self.sensor, "masks": self.masks, "poses": self.poses}
 
     @property
     def seeds(self) -> list[int]:
@@ -233,11 +313,12 @@ SMALL = BenchReconConfig(
 
 
 def _scene_config(config: BenchReconConfig):
-    from prenom_warp.data.scenes import SceneConfig
+    from prenom_warp.data.scenes import SceneConfig, noise_models
 
     return SceneConfig(
         n_frames=config.n_frames, width=config.width, height=config.height, focal=SceneConfig.focal * config.width / 640.0,
         cx=(config.width - 1) / 2.0, cy=(config.height - 1) / 2.0, shape_instances=config.shape_instances,
+        **noise_models(config.sensor, config.masks, config.poses),
     )
 
 
@@ -246,6 +327,8 @@ def prepare_suite(config: BenchReconConfig, out: pathlib.Path, device: str = "cp
 
     All six scenes are generated even for a subset: the suite's random
     stream draws them in order, so S2 is the same scene whichever are run.
+    The noise presets (``config.sensor``, ``masks``, ``poses``) draw from
+    streams of their own: the geometry is the same under every preset.
     """
     from prenom_warp.data.scenes import generate_benchmark_suite
 
@@ -326,22 +409,71 @@ def _eval_config(config: BenchReconConfig):
     return EvalConfig(n_samples=config.eval_samples, n_emd=None, seed=0)
 
 
-def _mapper_config(config: BenchReconConfig, method: str, seed: int, device: str, prior_paths: Sequence[str]):
-    from prenom_warp.mapping import CanonicalisationConfig, MapperConfig
-    from prenom_warp.core.trainer import TrainerConfig
+def map_command(config: BenchReconConfig, method: str, seed: int, device: str, prior_paths: Sequence[str] = ()) -> list[str]:
+    """The ``prenom map`` flags (after ``SCENE --out OUT``) whose config :func:`mapper_config` builds in online mode.
 
+    A per-object budget of both iterations and seconds has no single
+    ``prenom map`` flag (they are exclusive there): both are listed, and
+    ``prenom map`` takes them from ``--config`` (``iterations``, ``seconds``);
+    so do several prior folders (``prior_paths``; ``--priors`` takes one).
+    """
+    if method not in MAPPER_METHODS:
+        raise InputValueError(f"map_command: expected one of {list(MAPPER_METHODS)}, got {method!r}")
+    argv = ["--device", str(device)]
+    if config.iterations is not None:
+        argv += ["--iterations", str(config.iterations)]
+    if config.seconds is not None:
+        argv += ["--seconds", repr(float(config.seconds))]
+    argv += ["--rays", str(config.n_rays), "--mesh-resolution", str(config.mesh_resolution), "--seed", str(seed)]
+    if method == "prior_free":
+        argv.append("--no-priors")
+    elif len(prior_paths) == 1:
+        argv += ["--priors", str(prior_paths[0])]
+    return argv
+
+
+def mapper_config(config: BenchReconConfig, method: str, seed: int, device: str, prior_paths: Sequence[str] = ()):
+    """The MapperConfig of one Table I run of ``method`` ("prenom" or "prior_free") in ``config.mapper`` mode.
+
+    Online: ``MapperConfig()`` (the defaults ``prenom map`` starts from)
+    with only the keys that ``prenom map``'s flags of :func:`map_command` set
+    (``iterations``, ``seconds``, ``trainer.n_rays``, ``mesh_resolution``,
+    ``seed``, ``use_priors``, ``prior_paths``, ``device``), plus
+    ``mesh_threshold`` and ``canonicalisation.icp_backend`` where the bench
+    config sets them (``prenom map --config`` sets those). A test parses
+    :func:`map_command` with ``prenom map``'s own parser and compares.
+    Offline: module docstring.
+    """
+    from prenom_warp.mapping import MapperConfig
+
+    if method not in MAPPER_METHODS:
+        raise InputValueError(f"mapper_config: expected one of {list(MAPPER_METHODS)}, got {method!r}")
     with_priors = method == "prenom"
-    return MapperConfig(
-        canonicalisation=CanonicalisationConfig(icp_backend=config.icp_backend),
-        trainer=TrainerConfig(n_rays=config.n_rays, sampling="cdf" if with_priors else "uniform", seed=seed),
-        device=device, use_priors=with_priors, prior_paths=tuple(str(p) for p in prior_paths), offline=True,
+    base = MapperConfig()
+    paths = tuple(str(p) for p in prior_paths)
+    if config.mapper == "online":
+        changes = dict(
+            device=device, use_priors=with_priors, prior_paths=paths if with_priors else (),
+            iterations=config.iterations, seconds=config.seconds, mesh_resolution=config.mesh_resolution, seed=seed,
+            trainer=dataclasses.replace(base.trainer, n_rays=config.n_rays),
+        )
+        if float(config.mesh_threshold) != base.mesh_threshold:
+            changes["mesh_threshold"] = float(config.mesh_threshold)
+        if config.icp_backend is not None:
+            changes["canonicalisation"] = dataclasses.replace(base.canonicalisation, icp_backend=config.icp_backend)
+        return dataclasses.replace(base, **changes)
+    return dataclasses.replace(
+        base,
+        canonicalisation=dataclasses.replace(base.canonicalisation, icp_backend=config.icp_backend or "numpy"),
+        trainer=dataclasses.replace(base.trainer, n_rays=config.n_rays, sampling="cdf" if with_priors else "uniform", seed=seed),
+        device=device, use_priors=with_priors, prior_paths=paths, offline=True,
         iterations=config.iterations, seconds=config.seconds,
         mesh_resolution=config.mesh_resolution, mesh_threshold=float(config.mesh_threshold), seed=seed,
     )
 
 
 def _map_once(scene_dir: pathlib.Path, mapper_config, truths, eval_config, notes: set) -> dict:
-    """Map one scene offline and evaluate it; returns the run's record."""
+    """Map one scene (every frame through ``process_frame``, then ``finish``, as ``prenom map``) and evaluate it."""
     from prenom_warp.data.datasets import open_sequence
     from .evaluate import evaluate_objects
     from prenom_warp.mapping import Mapper, MapperWarning
@@ -368,31 +500,71 @@ def _map_once(scene_dir: pathlib.Path, mapper_config, truths, eval_config, notes
     }
 
 
+def _tsdf_once(scene_dir: pathlib.Path, config: BenchReconConfig, truths, eval_config) -> dict:
+    """The TSDF peer on one scene, evaluated as a mapper run; returns the run's record."""
+    from .evaluate import evaluate_objects
+    from .tsdf_peer import TSDFConfig, run_tsdf_peer
+
+    start = time.perf_counter()
+    peer = run_tsdf_peer(scene_dir, TSDFConfig(voxel_size=float(config.tsdf_voxel_size)))
+    seconds = time.perf_counter() - start
+    result = evaluate_objects(peer["records"], peer["meshes"], truths, eval_config)
+    return {
+        "seconds": seconds,
+        "n_mapped": len(peer["records"]),
+        "n_missed": len(result["missed"]),
+        "n_spurious": len(result["spurious"]),
+        "n_without_mesh": sum(1 for o in peer["objects"] if o.mesh is None),
+        "objects": [{k: row.get(k) for k in _ROW_KEYS} for row in result["objects"]],
+    }
+
+
+def table_i_methods(config: BenchReconConfig) -> list[str]:
+    """The Table I methods a run of ``config`` makes: the mapper's two, and ``tsdf`` unless off (or auto without open3d)."""
+    from .tsdf_peer import open3d_available
+
+    methods = list(MAPPER_METHODS)
+    if config.tsdf == "on" or (config.tsdf == "auto" and open3d_available()):
+        methods.append("tsdf")
+    return methods
+
+
 def run_table_i(
     config: BenchReconConfig, scenes: dict, device: str, prior_paths: Sequence[str] = (), progress: Optional[Callable] = None
 ) -> dict:
-    """Table I (module docstring): both methods on every scene and seed; returns its JSON document body."""
+    """Table I (module docstring): the mapper's methods on every scene and seed, the peer once per scene; its JSON body."""
     from .evaluate import load_ground_truth
 
     eval_config = _eval_config(config)
+    methods_run = table_i_methods(config)
     runs, notes = [], set()
+    if "tsdf" not in methods_run and config.tsdf == "auto":
+        notes.add("tsdf: open3d cannot be imported here; the TSDF peer is left out (tsdf: on makes that an error)")
     for name, folder in scenes.items():
         truths = load_ground_truth(folder, eval_config)
         for seed in config.seeds:
-            for method in TABLE_I_METHODS:
-                run = _map_once(folder, _mapper_config(config, method, seed, device, prior_paths), truths, eval_config, notes)
+            for method in MAPPER_METHODS:
+                run = _map_once(folder, mapper_config(config, method, seed, device, prior_paths), truths, eval_config, notes)
                 run.update(scene=name, seed=seed, method=method, n_ground_truth=len(truths))
                 runs.append(run)
                 if progress is not None:
                     progress(f"table I {name} seed {seed} {method}")
+        if "tsdf" in methods_run:
+            # No random draw: one run per scene, filed under the first seed.
+            run = _tsdf_once(folder, config, truths, eval_config)
+            run.update(scene=name, seed=config.seeds[0], method="tsdf", n_ground_truth=len(truths))
+            runs.append(run)
+            if progress is not None:
+                progress(f"table I {name} tsdf")
     methods = {}
-    for method in TABLE_I_METHODS:
+    for method in methods_run:
+        seeds = config.seeds if method in MAPPER_METHODS else config.seeds[:1]
         mine = [r for r in runs if r["method"] == method]
         rows = [dict(o, scene=r["scene"], seed=r["seed"]) for r in mine for o in r["objects"]]
         per_scene = {}
         for name in scenes:
             scene_runs = [r for r in mine if r["scene"] == name]
-            summary = _over_seeds([o for o in rows if o["scene"] == name], config.seeds)
+            summary = _over_seeds([o for o in rows if o["scene"] == name], seeds)
             summary.update(
                 n_ground_truth=scene_runs[0]["n_ground_truth"],
                 n_missed=sum(r["n_missed"] for r in scene_runs),
@@ -400,10 +572,20 @@ def run_table_i(
                 seconds=_mean_std([r["seconds"] for r in scene_runs]),
             )
             per_scene[name] = summary
-        average = _over_seeds(rows, config.seeds)
+        average = _over_seeds(rows, seeds)
         average.update(n_missed=sum(r["n_missed"] for r in mine), n_spurious=sum(r["n_spurious"] for r in mine))
-        methods[method] = {"label": TABLE_I_METHODS[method], "per_scene": per_scene, "average_per_object": average}
-    return {"methods": methods, "runs": runs, "notes": sorted(notes)}
+        methods[method] = {"label": TABLE_I_METHODS[method], "runs_per_scene": len(seeds), "per_scene": per_scene,
+                           "average_per_object": average}
+    commands = {m: "prenom map SCENE --out OUT " + " ".join(map_command(config, m, config.seed, device, prior_paths))
+                for m in MAPPER_METHODS} if config.mapper == "online" else None
+    configs = {m: mapper_config(config, m, config.seed, device, prior_paths).to_dict() for m in MAPPER_METHODS}
+    tsdf = None
+    if "tsdf" in methods_run:
+        from .tsdf_peer import TSDFConfig
+
+        tsdf = TSDFConfig(voxel_size=float(config.tsdf_voxel_size)).to_dict()
+    return {"methods": methods, "runs": runs, "notes": sorted(notes), "mapper": config.mapper,
+            "map_commands": commands, "mapper_configs": configs, "tsdf_config": tsdf}
 
 
 # --------------------------------------------------------------------------- Table IV
@@ -560,12 +742,22 @@ def _notes_section(notes: Sequence[str]) -> list[str]:
     return (["## Notes", ""] + [f"- {n}" for n in notes] + [""]) if notes else []
 
 
+def _noise_text(noise: Optional[dict]) -> str:
+    if noise is None:
+        return "Suite given (`--suite`): its sensor, segmenter and pose errors are whatever it was written with."
+    return f"Suite errors: sensor `{noise['sensor']}`, masks `{noise['masks']}`, poses `{noise['poses']}`."
+
+
 def table_i_markdown(doc: dict) -> str:
     """Markdown of a Table I document (:func:`run_bench_recon`)."""
     methods, scenes = doc["methods"], doc["scenes"]
-    lines = ["# Table I: PRENOM against its prior-free variant (synthetic suite)", "", _provenance_line(doc), "",
-             "Offline mapper, the same per-object budget for both methods; mean over the seeds of the per-seed means over "
-             "the matched objects with a surface. CD: Chamfer distance, CR: completion ratio.", "",
+    mode = doc.get("mapper", "offline")
+    mapper_text = ("Online mapper as `prenom map` runs it by default" if mode == "online" else "Offline mapper (`offline=True`)")
+    peer_text = (" The `tsdf` peer fuses the same frames, masks and poses once per scene (no seed)." if "tsdf" in methods else "")
+    lines = ["# Table I: PRENOM against its prior-free variant and TSDF fusion (synthetic suite)", "", _provenance_line(doc), "",
+             f"{mapper_text}, the same per-object budget for both mapper methods; mean over the seeds of the per-seed means "
+             f"over the matched objects with a surface.{peer_text} CD: Chamfer distance, CR: completion ratio. "
+             f"{_noise_text(doc.get('noise'))}", "",
              "## Paper layout (CD in cm, CR < 0.4 cm; mean over seeds)", ""]
     header = ["Method"] + [f"{s.upper()} ({scenes[s]['n_objects']} obj.) {m}" for s in scenes for m in ("CD", "CR")]
     header += ["Average/obj. CD", "Average/obj. CR", "Time (s)"]
@@ -580,14 +772,16 @@ def table_i_markdown(doc: dict) -> str:
         row += [_cell(average["chamfer_cm"], spread=False), _cell(average["completion_ratio_0.4cm"], spread=False),
                 f"{np.mean(seconds):.1f}"]
         body.append(row)
-    lines += _table(header, body) + ["", "Time: mean mapping time per scene (association, initialisation, training, meshing).", ""]
+    lines += _table(header, body) + ["", "Time: mean mapping time per scene (association, initialisation, training, meshing; "
+                                     "`tsdf`: reading the frames, fusion and meshing).", ""]
     metric_header = [label for _, label, _ in METRICS]
     lines += ["## Per scene (mean ± std over seeds)", ""]
     body = []
     for s in scenes:
         for method, entry in methods.items():
             st = entry["per_scene"][s]
-            body.append([s.upper(), method, f"{st['n_objects']} / {st['n_ground_truth'] * len(doc['seeds'])}", str(st["n_failed"]),
+            runs = entry.get("runs_per_scene", len(doc["seeds"]))
+            body.append([s.upper(), method, f"{st['n_objects']} / {st['n_ground_truth'] * runs}", str(st["n_failed"]),
                          str(st["n_missed"]), str(st["n_spurious"])] + [_cell(st[k], d) for k, _, d in METRICS] + [_cell(st["seconds"], 1)])
     lines += _table(["scene", "method", "matched / truth", "failed", "missed", "spurious"] + metric_header + ["time (s)"], body,
                     ["---", "---"] + ["---:"] * (len(metric_header) + 5)) + [""]
@@ -599,7 +793,22 @@ def table_i_markdown(doc: dict) -> str:
     if change is not None:
         lines += [f"Average CD of `prenom` relative to `prior_free`: {change:+.1f} % (the paper: 21 % lower than the best "
                   "prior-free method).", ""]
+    versus = doc.get("versus_tsdf")
+    if versus:
+        for method, ratios in versus.items():
+            parts = [f"{label} {ratios[key]:.2f}x" for key, label in (("chamfer_cm", "CD"), ("accuracy_cm", "accuracy"),
+                                                                      ("completion_cm", "completion")) if ratios[key] is not None]
+            if parts:
+                lines.append(f"- `{method}` against `tsdf` (average per object): " + ", ".join(parts))
+        lines += [""]
     lines += ["Methods:", ""] + [f"- `{m}`: {e['label']}" for m, e in methods.items()] + [""]
+    if doc.get("map_commands"):
+        lines += ["Each mapper run is the run of (seed: the run's):", ""]
+        lines += [f"- `{m}`: `{c}`" for m, c in doc["map_commands"].items()] + [""]
+    if doc.get("tsdf_config"):
+        t = doc["tsdf_config"]
+        lines += [f"TSDF peer: {1000 * t['voxel_size']:g} mm voxels, truncation {t['trunc_voxels']:g} voxels, depth up to "
+                  f"{t['max_depth']:g} m, voxels seen in fewer than {t['min_frames']} frames not meshed.", ""]
     return "\n".join(lines + _priors_section(doc["priors"]) + _notes_section(doc["notes"]))
 
 
@@ -610,7 +819,7 @@ def table_iv_markdown(doc: dict) -> str:
     lines = ["# Table IV: ablation with ground-truth object states (synthetic suite)", "", _provenance_line(doc), "",
              f"Per ground-truth object: up to {doc['config']['max_views']} views (evenly spaced over the frames where it is "
              "detected), its ground-truth box, the fixed budget; components switched on one by one. Mean over the seeds of "
-             "the per-seed means over the objects with a surface.", ""]
+             f"the per-seed means over the objects with a surface. {_noise_text(doc.get('noise'))}", ""]
     metric_header = [label for _, label, _ in METRICS]
     body = []
     for row in ABLATION_ROWS:
@@ -644,13 +853,16 @@ def _write(out: pathlib.Path, json_name: str, md_name: str, doc: dict, markdown:
 def _print_summary(docs: dict, out: pathlib.Path, stream=None) -> None:
     stream = stream or sys.stdout  # resolved at call time: sys.stdout may be redirected
     if "i" in docs:
-        print("\nTable I, average per object (mean over seeds):", file=stream)
+        print(f"\nTable I ({docs['i']['mapper']} mapper), average per object (mean over seeds):", file=stream)
         for method, entry in docs["i"]["methods"].items():
             a = entry["average_per_object"]
             print(f"  {method:<11} CD {_cell(a['chamfer_cm'])} cm  CR<0.4cm {_cell(a['completion_ratio_0.4cm'])}  "
                   f"({a['n_objects']} objects, {a['n_failed']} failed, {a['n_missed']} missed)", file=stream)
         if docs["i"].get("chamfer_change_pct") is not None:
             print(f"  prenom vs prior_free CD: {docs['i']['chamfer_change_pct']:+.1f} % (paper: -21 %)", file=stream)
+        for method, ratios in (docs["i"].get("versus_tsdf") or {}).items():
+            if ratios["chamfer_cm"] is not None:
+                print(f"  {method} vs tsdf CD: {ratios['chamfer_cm']:.2f}x", file=stream)
     if "iv" in docs:
         print("\nTable IV, ground-truth states (mean over seeds):", file=stream)
         for row in ABLATION_ROWS:
@@ -690,6 +902,12 @@ def run_bench_recon(
         raise InputTypeError(f"config: expected a BenchReconConfig, got {type(config).__name__}")
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
+    if "i" in config.tables and config.tsdf == "on":
+        from .tsdf_peer import open3d_available
+
+        if not open3d_available():  # before hours of mapping, not after them
+            raise PrenomError("bench-recon tsdf: on: the TSDF peer needs open3d, which cannot be imported here (pip install open3d, "
+                              "or tsdf: auto / off)")
     prior_paths = tuple(str(p) for p in prior_paths)
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -698,9 +916,10 @@ def run_bench_recon(
     suite_seconds = time.perf_counter() - start
     common = dict(suite_seconds=suite_seconds, config=config.to_dict(), budget=config.budget, seeds=config.seeds, device=device_description(torch.device(device)),
                   commit=git_commit(), command=list(sys.argv), prior_paths=list(prior_paths), versions=versions(),
-                  suite=str(next(iter(scenes.values())).parent))
+                  suite=str(next(iter(scenes.values())).parent), noise=config.noise if config.suite_dir is None else None)
     n_objects = {s: len(json.loads((f / "transforms.json").read_text())["objects"]) for s, f in scenes.items()}
-    total = sum(n_objects.values()) * len(config.seeds) * ("iv" in config.tables) + len(scenes) * len(config.seeds) * 2 * ("i" in config.tables)
+    per_scene_i = len(config.seeds) * len(MAPPER_METHODS) + ("tsdf" in table_i_methods(config))
+    total = sum(n_objects.values()) * len(config.seeds) * ("iv" in config.tables) + len(scenes) * per_scene_i * ("i" in config.tables)
     docs = {}
     with tqdm(total=total, desc="bench-recon", unit="run", file=sys.stderr, disable=not progress) as bar:
         def step(text):
@@ -732,14 +951,26 @@ def _now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
+def _ratio(a: Optional[float], b: Optional[float]) -> Optional[float]:
+    return None if a is None or not b else float(a / b)
+
+
 def _finish_table_i(doc: dict, scenes: dict, n_objects: dict, priors: dict, start: float) -> dict:
     methods = doc["methods"]
     with_prior = methods["prenom"]["average_per_object"]["chamfer_cm"]["mean"]
     without = methods["prior_free"]["average_per_object"]["chamfer_cm"]["mean"]
+    versus = None
+    if "tsdf" in methods:
+        peer = methods["tsdf"]["average_per_object"]
+        versus = {}
+        for method in MAPPER_METHODS:
+            mine = methods[method]["average_per_object"]
+            versus[method] = {key: _ratio(mine[key]["mean"], peer[key]["mean"]) for key in ("chamfer_cm", "accuracy_cm", "completion_cm")}
     doc.update(
         scenes={s: {"n_objects": n, "categories": _scene_categories(scenes[s])} for s, n in n_objects.items()},
         priors=priors,
         chamfer_change_pct=None if with_prior is None or not without else 100.0 * (with_prior - without) / without,
+        versus_tsdf=versus,
         wall_seconds=time.perf_counter() - start,
         created_utc=_now(),
     )

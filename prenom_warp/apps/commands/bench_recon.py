@@ -16,18 +16,26 @@ import pathlib
 from ._common import add_shared_arguments, build_config, given, resolve_device
 
 NAME = "bench-recon"
-HELP = "the paper's Table I (mapper with priors vs prior-free) and Table IV (ablation at ground-truth states) on the synthetic suite"
+HELP = ("the paper's Table I (mapper with priors vs prior-free vs TSDF fusion) and Table IV (ablation at ground-truth states) "
+        "on the synthetic suite")
 
 _NAMES = lambda text: [name.strip().lower() for name in text.split(",") if name.strip()]  # noqa: E731
 
 # Flag destination -> BenchReconConfig key (the budget flags are handled apart).
 _FLAGS = {
     "seed": "seed", "seeds": "n_seeds", "rays": "n_rays", "frames": "n_frames", "width": "width", "height": "height",
-    "eval_samples": "eval_samples", "mesh_resolution": "mesh_resolution",
+    "eval_samples": "eval_samples", "mesh_resolution": "mesh_resolution", "mapper": "mapper", "sensor": "sensor",
+    "masks": "masks", "poses": "poses", "tsdf": "tsdf", "tsdf_voxel": "tsdf_voxel_size",
     "scenes": lambda data, text: data.update(scenes=_NAMES(text)),
     "tables": lambda data, text: data.update(tables=_NAMES(text)),
     "suite": lambda data, path: data.update(suite_dir=str(path)),
 }
+
+
+def _presets(name: str) -> str:
+    from prenom_warp.data import sensors
+
+    return ", ".join(getattr(sensors, name))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,6 +45,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", default=None, help="comma-separated subset of s0..s5 (default: all six)")
     parser.add_argument("--tables", default=None, help="comma-separated subset of i,iv (default: both)")
     parser.add_argument("--suite", type=pathlib.Path, default=None, help="an existing suite folder (s0 ...) instead of generating one")
+    parser.add_argument("--mapper", choices=("online", "offline"), default=None,
+                        help="Table I's mapper: online, as `prenom map` runs it by default (default), or offline")
+    parser.add_argument("--tsdf", choices=("auto", "on", "off"), default=None,
+                        help="Table I's TSDF fusion peer (open3d): auto (when open3d imports; default), on, off")
+    parser.add_argument("--tsdf-voxel", type=float, default=None, metavar="METRES", help="the TSDF peer's voxel (default 0.003)")
+    noise = parser.add_argument_group("errors of the generated suite (prenom_warp.data.sensors presets; not with --suite)")
+    noise.add_argument("--sensor", default=None, help=f"depth sensor preset: {_presets('SENSOR_PRESETS')} (default ideal)")
+    noise.add_argument("--masks", default=None, help=f"segmenter error preset: {_presets('MASK_PRESETS')} (default ideal)")
+    noise.add_argument("--poses", default=None, help=f"camera pose error preset: {_presets('POSE_PRESETS')} (default exact)")
     budget = parser.add_argument_group("per-object training budget (an object stops at whichever is reached first)")
     budget.add_argument("--iterations", type=int, default=None, help="training iterations per object (default 500)")
     budget.add_argument("--seconds", type=float, default=None, help="training seconds per object (alone: no iteration limit)")
