@@ -147,7 +147,7 @@ class Mapper:
             self.skipped.append(dict(kind="frame", step=step, frame_index=frame.index, reason="no detections"))
         observations = []
         for detection in frame.detections:
-            observation = observe(step, frame, detection, self.config.association)
+            observation = observe(step, frame, detection, self.config.association, up=self.state_config.up)
             if observation is None:
                 self.skipped.append(_skipped_detection(frame, step, detection, self.config.association.min_points))
             else:
