@@ -39,7 +39,16 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from prenom_warp.data.datasets.fusion import PointFusion, backproject, point_bounds, transform_points, voxel_downsample
+from prenom_warp.data.datasets.fusion import (
+    PointFusion,
+    backproject,
+    depth_mode_inliers,
+    erode_at_depth_edges,
+    fit_support_plane,
+    point_bounds,
+    transform_points,
+    voxel_downsample,
+)
 from prenom_warp.base.errors import InputValueError
 from prenom_warp.base.frames import CameraIntrinsics, Detection, RGBDFrame
 
@@ -100,6 +109,36 @@ class AssociationConfig:
         merge_overlap: ``merge_overlapping`` joins tracks whose box
             intersection exceeds this fraction of the smaller box.
         trust_ids: associate by the dataset's instance id and label instead.
+        edge_jump_fraction, edge_erosion_px: mask pixels with a pixel within
+            ``edge_erosion_px`` nearer by more than ``edge_jump_fraction`` of
+            their depth (behind a depth edge) are dropped before
+            back-projection (``fusion.erode_at_depth_edges``): a mask a few
+            pixels too large reaches over the outline onto the background,
+            and sensors put flying pixels there. 0.05: above a
+            structured-light sensor's depth step (z^2 / (8 f b), 1.2 % of z
+            at 3 m) and below the jump from an object to what is behind it.
+        depth_window_mads, depth_window_min: a mask pixel is kept when its
+            depth lies within ``max(depth_window_min, depth_window_mads *
+            sigma)`` metres of the mask's median depth (sigma from the MAD;
+            ``fusion.depth_mode_inliers``): background seen through the
+            mask lies far behind the object.
+        support_ring_fraction: the support plane is fitted to the pixels
+            around the mask, out to this fraction of the detection box's
+            smaller side (at least 5 pixels): where a segmenter's mask leaks,
+            it leaks onto the support (the table under a mug).
+        support_distance, support_distance_quadratic: the plane's RANSAC
+            inlier distance, ``support_distance + support_distance_quadratic
+            * z**2`` metres at the detection's median depth z (depth noise
+            grows with z^2). Object points of the boundary band lower than
+            3 sigma of the plane points' distances (their MAD), clipped to
+            [support_distance, that distance], are support points.
+        support_max_tilt_deg: a support's normal is within this angle of the
+            up axis (when ``observe`` is given one).
+        support_band_px: only mask pixels within this many pixels of the
+            mask's boundary are cut as support points: a segmenter's mask
+            leaks onto the support at its boundary (dilation and bleeding
+            of a few pixels), while the pixels inside it are the object's,
+            even the parts of it flat on the support.
     """
 
     iou_threshold: float = 0.5
@@ -116,6 +155,15 @@ class AssociationConfig:
     min_history: int = 3
     merge_overlap: float = 0.5
     trust_ids: bool = False
+    edge_jump_fraction: float = 0.05
+    edge_erosion_px: int = 2
+    depth_window_mads: float = 4.0
+    depth_window_min: float = 0.1
+    support_ring_fraction: float = 0.3
+    support_distance: float = 0.004
+    support_distance_quadratic: float = 0.002
+    support_max_tilt_deg: float = 20.0
+    support_band_px: int = 6
 
     def __post_init__(self):
         for name in ("iou_threshold", "projected_iou_threshold", "min_cluster_fraction", "merge_overlap", "centroid_std_fraction"):
@@ -126,13 +174,23 @@ class AssociationConfig:
             value = getattr(self, name)
             if not 0.0 <= value < 1.0:
                 raise InputValueError(f"association.{name}: expected a significance level in [0, 1), got {value!r}")
-        for name in ("voxel_size", "cluster_tolerance", "centroid_std_floor"):
+        for name in ("voxel_size", "cluster_tolerance", "centroid_std_floor", "edge_jump_fraction", "depth_window_mads",
+                     "depth_window_min", "support_distance"):
             if not getattr(self, name) > 0:
                 raise InputValueError(f"association.{name}: expected a positive number of metres")
         for name in ("min_points", "n_test_points", "min_history"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise InputValueError(f"association.{name}: expected an integer >= 1, got {value!r}")
+        for name in ("edge_erosion_px", "support_band_px"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise InputValueError(f"association.{name}: expected an integer >= 0, got {value!r}")
+        for name in ("support_ring_fraction", "support_distance_quadratic"):
+            if not getattr(self, name) >= 0:
+                raise InputValueError(f"association.{name}: expected a number >= 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.support_max_tilt_deg <= 90.0:
+            raise InputValueError(f"association.support_max_tilt_deg: expected degrees in [0, 90], got {self.support_max_tilt_deg!r}")
 
 
 # --------------------------------------------------------------------------- observations
@@ -151,7 +209,12 @@ class Observation:
         detection: the frame's detection (its ``instance_id`` is valid in
             this frame's mask only).
         points: (n_points, 3) float64 world points, one per voxel, outlier
-            clusters removed. Tracks fuse them and do not keep them.
+            clusters and support points removed. Tracks fuse them and do not
+            keep them.
+        support: (5,) world support plane ``(nx, ny, nz, d, margin)`` under
+            the object (``points @ n + d`` is the height above it; points
+            lower than ``margin`` metres were removed as support), or None
+            where none was found.
     """
 
     step: int
@@ -160,6 +223,7 @@ class Observation:
     intrinsics: CameraIntrinsics
     detection: Detection
     points: np.ndarray
+    support: Optional[np.ndarray] = None
 
     @property
     def label(self) -> str:
@@ -230,17 +294,76 @@ def main_clusters(points: np.ndarray, tolerance: float, min_fraction: float) -> 
     return points[np.isin(labels, keep)]
 
 
-def observe(step: int, frame: RGBDFrame, detection: Detection, config: AssociationConfig) -> Optional[Observation]:
-    """The Observation of ``detection`` in ``frame``; None when its cloud has fewer than ``min_points`` points."""
+def observe(step: int, frame: RGBDFrame, detection: Detection, config: AssociationConfig, up=None) -> Optional[Observation]:
+    """The Observation of ``detection`` in ``frame``; None when its cloud has fewer than ``min_points`` points.
+
+    The mask is cleaned before its points join a track: pixels at depth
+    edges and far from the mask's depth mode are dropped, and the points on
+    the support plane fitted around the mask (normal within
+    ``support_max_tilt_deg`` of ``up``, world frame, when given).
+    """
     if frame.instance_mask is None:
         raise InputValueError(f"frame {frame.index}: association needs instance masks")
-    mask = frame.instance_mask == detection.instance_id
-    points = backproject(frame.depth, frame.intrinsics, frame.T_world_camera, mask)
+    depth = frame.depth
+    mask = erode_at_depth_edges(frame.instance_mask == detection.instance_id, depth, config.edge_jump_fraction,
+                                config.edge_erosion_px)
+    points = backproject(depth, frame.intrinsics, None, mask)
+    # Whether each point's pixel lies in the mask's boundary band (same row-major order as the points).
+    band = (mask & ~_erode(mask, config.support_band_px))[mask & (depth > 0)]
+    keep = depth_mode_inliers(points[:, 2], config.depth_window_mads, config.depth_window_min)
+    points, band = points[keep], band[keep]
+    support = None
+    if len(points) >= config.min_points:
+        points, support = _remove_support(points, band, mask, frame, detection, config, up)
+    points = transform_points(frame.T_world_camera, points)
     points = voxel_downsample(points, config.voxel_size)
     points = main_clusters(points, config.cluster_tolerance, config.min_cluster_fraction)
     if len(points) < config.min_points:
         return None
-    return Observation(step, frame.index, frame.T_world_camera, frame.intrinsics, detection, points)
+    return Observation(step, frame.index, frame.T_world_camera, frame.intrinsics, detection, points, support)
+
+
+def _erode(mask: np.ndarray, radius: int) -> np.ndarray:
+    import cv2
+
+    if radius <= 0:
+        return mask
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    return cv2.erode(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+
+
+def _remove_support(points: np.ndarray, band: np.ndarray, mask: np.ndarray, frame: RGBDFrame, detection: Detection,
+                    config: AssociationConfig, up):
+    """Camera-frame object ``points`` less those of the mask's boundary ``band`` ((n,) bool per point) on
+    the support plane around ``mask``; and the world support ``(nx, ny, nz, d, margin)`` (None when no
+    plane qualifies, the points then unchanged)."""
+    import cv2
+
+    x0, y0, x1, y1 = detection.box
+    radius = max(5, int(round(config.support_ring_fraction * min(x1 - x0, y1 - y0))))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    ring = (cv2.dilate(mask.astype(np.uint8), kernel) > 0) & (frame.instance_mask != detection.instance_id)
+    z = float(np.median(points[:, 2]))
+    margin = config.support_distance + config.support_distance_quadratic * z * z
+    surround = backproject(frame.depth, frame.intrinsics, None, ring)
+    # Only the neighbourhood of the object's depth: the ring also sees the wall behind.
+    surround = surround[np.abs(surround[:, 2] - z) <= max(config.depth_window_min, float(np.ptp(points[:, 2])))]
+    R, t = frame.T_world_camera[:3, :3], frame.T_world_camera[:3, 3]
+    up_camera = None if up is None else R.T @ np.asarray(up, dtype=np.float64)
+    plane = fit_support_plane(surround, points, margin, up_camera, config.support_max_tilt_deg)
+    if plane is None:
+        return points, None
+    # The cut follows the noise the plane's own points show (3 sigma, from their MAD), within
+    # [support_distance, the RANSAC distance]: clean depth cuts nothing of a laptop's base.
+    residual = surround @ plane[:3] + plane[3]
+    residual = residual[np.abs(residual) <= margin]
+    sigma = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
+    margin = float(np.clip(3.0 * sigma, config.support_distance, margin))
+    # Only the band: a mask leaks onto the support at its boundary, while its inside is the object's
+    # even where it lies within the margin of the plane (a laptop's base, a display's foot).
+    points = points[~band | (points @ plane[:3] + plane[3] > margin)]
+    normal = R @ plane[:3]
+    return points, np.array([*normal, plane[3] - normal @ t, margin])
 
 
 # --------------------------------------------------------------------------- boxes
@@ -502,6 +625,8 @@ class Track:
         box: optional (T_world_object, size) set by the mapper once the
             object state is estimated; projected IoU uses it, else the
             cloud's world-axis-aligned box.
+        supports: (k, 5) the support planes of its observations that found
+            one (``Observation.support``); :meth:`support` combines them.
     """
 
     def __init__(self, track_id: int, observation: Observation, voxel_size: float):
@@ -516,11 +641,13 @@ class Track:
         self.box: Optional[tuple[np.ndarray, np.ndarray]] = None
         self.last_step = -1
         self.last_box: tuple = observation.box
+        self._supports: list[np.ndarray] = []
         self.add(observation)
 
     @classmethod
     def restored(cls, track_id: int, label: str, instance_id: int, sightings: Sequence[Sighting], fusion: PointFusion,
-                 centroid_history: np.ndarray, box: Optional[tuple], last_step: int, last_box: tuple) -> "Track":
+                 centroid_history: np.ndarray, box: Optional[tuple], last_step: int, last_box: tuple,
+                 supports: Optional[np.ndarray] = None) -> "Track":
         """A track rebuilt from its parts (a checkpoint's, :mod:`.resume`), not from an observation:
         the attributes above, its fusion and centroid history ((h, 3), one row per observation)."""
         track = cls.__new__(cls)
@@ -532,6 +659,7 @@ class Track:
         track._centroids = list(centroid_history)
         track.box = box
         track.last_step, track.last_box = int(last_step), tuple(last_box)
+        track._supports = [np.asarray(p, dtype=np.float64) for p in (np.zeros((0, 5)) if supports is None else supports)]
         return track
 
     @property
@@ -545,8 +673,33 @@ class Track:
             Sighting(observation.step, observation.frame_index, d.instance_id, observation.box, observation.camera_centre.copy(), len(observation.points))
         )
         self._add_points(observation.points)
+        if observation.support is not None:
+            self._supports.append(np.asarray(observation.support, dtype=np.float64))
         if observation.step >= self.last_step:
             self.last_step, self.last_box = observation.step, observation.box
+
+    @property
+    def supports(self) -> np.ndarray:
+        """(k, 5) world support planes ``(nx, ny, nz, d, margin)`` of its observations that found one."""
+        return np.asarray(self._supports, dtype=np.float64).reshape(-1, 5)
+
+    def support(self, up, max_tilt_deg: float = 20.0) -> Optional[tuple[float, float]]:
+        """(height along ``up`` of the support under the cloud's centroid, margin), medians over the
+        observations' planes within ``max_tilt_deg`` of ``up``; None without any.
+
+        One height for the whole track: each frame's plane is fitted to a few
+        noisy pixels; the box's bottom goes down to their median.
+        """
+        planes = self.supports
+        up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+        cosine = planes[:, :3] @ up
+        planes, cosine = planes[cosine >= np.cos(np.radians(max_tilt_deg))], cosine[cosine >= np.cos(np.radians(max_tilt_deg))]
+        if not len(planes):
+            return None
+        centroid = self.points().mean(axis=0)
+        # The point of each plane straight below the centroid, along up: its height there.
+        heights = centroid @ up - (planes[:, :3] @ centroid + planes[:, 3]) / cosine
+        return float(np.median(heights)), float(np.median(planes[:, 4]))
 
     def _add_points(self, points: np.ndarray) -> None:
         self._fusion.add(points)
@@ -583,6 +736,7 @@ class Track:
     def absorb(self, other: "Track") -> None:
         """Take over another track's cloud and sightings (merge_overlapping)."""
         self.sightings = sorted(self.sightings + other.sightings, key=lambda s: s.step)
+        self._supports.extend(other._supports)
         self._add_points(other.points())
         if other.last_step > self.last_step:
             self.last_step, self.last_box = other.last_step, other.last_box

@@ -35,7 +35,7 @@ from prenom_warp.data.shapes import CATEGORIES
 from .canonicalisation import canonicalise
 from .config import MapperConfig, MapperWarning
 from .mapped_object import MappedObject
-from .object_state import StateConfig, coarse_state
+from .object_state import StateConfig, coarse_state, snap_to_support
 
 __all__ = ["ObjectInitialiser", "lookup_prior"]
 
@@ -98,6 +98,10 @@ class ObjectInitialiser:
                 )
         return self._priors[category]
 
+    def object_points(self, obj: MappedObject, state_config: StateConfig) -> tuple[np.ndarray, Optional[tuple[float, float]]]:
+        """The object's fused cloud and its support (height along up, margin; ``Track.support``) or None."""
+        return obj.track.points(), obj.track.support(state_config.up, self.config.association.support_max_tilt_deg)
+
     def initialise(self, obj: MappedObject, reason: str, step: int, state_config: StateConfig) -> None:
         """Coarse state, canonicalisation (with a prior), field and trainer of a ready object.
 
@@ -105,8 +109,8 @@ class ObjectInitialiser:
         """
         self.wait_for_warm_up()
         cfg = self.config
-        points = obj.track.points()
-        state, coarse = coarse_state(points, [k.lines for k in obj.keyframes], state_config)
+        points, support = self.object_points(obj, state_config)
+        state, coarse = coarse_state(points, [k.lines for k in obj.keyframes], state_config, support)
         prior = self.prior(obj.category)
         info = dict(
             ready=reason,
@@ -118,7 +122,7 @@ class ObjectInitialiser:
         if prior is not None:
             result = canonicalise(points, state, prior, cfg.canonicalisation, state_config, self.device,
                                   views=[k.view for k in obj.keyframes])
-            state = result.state
+            state = snap_to_support(result.state, support, state_config)  # the sweep refits the box to the cut cloud
             info["canonicalisation"] = dict(result.info(), viewpoint_range_deg=obj.track.viewpoint_range(state_config.up))
         obj.prior, obj.info = prior, info
         self.start_training(obj, state)
@@ -158,8 +162,8 @@ class ObjectInitialiser:
         The event, at frame ``step``, is appended to ``obj.info["yaw_rechecks"]``.
         """
         cfg = self.config
-        points = obj.track.points()
-        coarse, _ = coarse_state(points, [k.lines for k in obj.keyframes], state_config)
+        points, support = self.object_points(obj, state_config)
+        coarse, _ = coarse_state(points, [k.lines for k in obj.keyframes], state_config, support)
         result = canonicalise(points, coarse, obj.prior, cfg.canonicalisation, state_config, self.device,
                               views=[k.view for k in obj.keyframes])
         previous = obj.info["canonicalisation"]
@@ -177,7 +181,7 @@ class ObjectInitialiser:
         checks = list(obj.info.get("yaw_rechecks", [])) + [event]
         if restart:
             obj.info["canonicalisation"] = dict(result.info(), viewpoint_range_deg=viewpoint_range_deg)
-            self.start_training(obj, result.state)
+            self.start_training(obj, snap_to_support(result.state, support, state_config))
             obj.iterations, obj.train_seconds = 0, 0.0
         else:
             obj.info["canonicalisation"] = dict(previous, viewpoint_range_deg=viewpoint_range_deg)

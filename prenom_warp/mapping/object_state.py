@@ -54,6 +54,7 @@ __all__ = [
     "estimate_yaw",
     "box_from_points",
     "without_isolated",
+    "snap_to_support",
     "coarse_state",
 ]
 
@@ -88,6 +89,16 @@ class StateConfig:
             principal axis 1.6 degrees off the handle), hence 1.1.
         isolated_radius: metres; points with fewer than 3 neighbours within
             it are dropped before the extents (flying pixels).
+        noisy_extent_tail, noisy_support_margin: where the object's support
+            margin (3 sigma of its plane points' distances,
+            ``Track.support``) exceeds ``noisy_support_margin`` metres, the
+            depth is noisy and the extents leave ``noisy_extent_tail`` of the
+            points out at each end (at least ``extent_tail``). Chosen on
+            structured-light scenes (benchmarks/eval_association.py, seeds
+            1-4): 0.01 halves the extent error there; clean depth keeps 0.
+        support_snap: metres; a box whose bottom is within the support's
+            margin plus this of the support plane reaches down to the plane
+            (the object stands on it; its lowest points were cut as support).
     """
 
     up: tuple = (0.0, 0.0, 1.0)
@@ -101,6 +112,9 @@ class StateConfig:
     extent_tail: float = 0.0
     min_pca_ratio: float = 1.1
     isolated_radius: float = 0.015
+    support_snap: float = 0.01
+    noisy_extent_tail: float = 0.01
+    noisy_support_margin: float = 0.006
 
     def __post_init__(self):
         up = np.asarray(self.up, dtype=np.float64)
@@ -111,6 +125,10 @@ class StateConfig:
             raise InputValueError("state.yaw_step_deg must be in (0, 45] and line_threshold_deg in (0, 45)")
         if not 0.0 <= self.extent_tail < 0.5 or not 0.0 <= self.min_line_support <= 1.0:
             raise InputValueError("state.extent_tail must be in [0, 0.5) and min_line_support in [0, 1]")
+        if not 0.0 <= self.noisy_extent_tail < 0.5 or not self.noisy_support_margin >= 0:
+            raise InputValueError("state.noisy_extent_tail must be in [0, 0.5) and noisy_support_margin >= 0")
+        if not self.support_snap >= 0:
+            raise InputValueError(f"state.support_snap: expected metres >= 0, got {self.support_snap!r}")
 
 
 def gravity_rotation(up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -383,20 +401,46 @@ def estimate_yaw(
 
 
 def box_from_points(points: np.ndarray, yaw: float, config: StateConfig = StateConfig(), *,
-                    isolated_removed: bool = False) -> ObjectState:
+                    isolated_removed: bool = False, support: Optional[tuple[float, float]] = None) -> ObjectState:
     """The ground-parallel box with ``yaw`` around the cloud: extents after yaw, centred on them.
 
     ``isolated_removed``: ``points`` is already :func:`without_isolated`'s
     cloud (many yaws of one cloud: its isolated points do not depend on the
     yaw, so they are found once instead of once per box).
+    ``support``: (height along up, margin) of the plane the object stands on
+    (``Track.support``); the frames cut the points within ``margin`` of it at
+    the mask's boundary as support points (``association.observe``), so a
+    box whose bottom lies within ``margin + config.support_snap`` of the
+    plane reaches down to it (:func:`snap_to_support`).
     """
     if len(points) < 4:
         raise InputValueError(f"box_from_points: needs at least 4 points, got {len(points)}")
     T = np.eye(4)
     T[:3, :3] = yaw_rotation(yaw, gravity_rotation(config.up))
-    T, size = fit_box(points, T, tail=config.extent_tail, isolated_radius=None if isolated_removed else config.isolated_radius)
+    # Noisy depth (its support's margin, 3 sigma of the plane's points, shows it) leaves a fringe of
+    # stray points around the fused surface that min/max extents take in: percentiles then.
+    noisy = support is not None and support[1] > config.noisy_support_margin
+    tail = max(config.extent_tail, config.noisy_extent_tail) if noisy else config.extent_tail
+    T, size = fit_box(points, T, tail=tail, isolated_radius=None if isolated_removed else config.isolated_radius)
     # A flat cloud (a single visible face) has no thickness: keep the box non-degenerate.
-    return ObjectState(T, np.maximum(size, 1e-3))
+    return snap_to_support(ObjectState(T, np.maximum(size, 1e-3)), support, config)
+
+
+def snap_to_support(state: ObjectState, support: Optional[tuple[float, float]], config: StateConfig = StateConfig()) -> ObjectState:
+    """``state`` with its bottom moved down (or up) onto the support ``(height along up, margin)``
+    when it lies within ``margin + config.support_snap`` above it or ``support_snap`` below it;
+    else (or without a support) ``state`` unchanged. The box's z axis is up (ground-parallel states)."""
+    if support is None:
+        return state
+    height, margin = support
+    T, size = np.array(state.T_world_object, dtype=np.float64), np.array(state.size, dtype=np.float64)
+    up = T[:3, 2]
+    bottom, top = T[:3, 3] @ up - size[2] / 2.0, T[:3, 3] @ up + size[2] / 2.0
+    if not (height - config.support_snap <= bottom <= height + margin + config.support_snap and top > height):
+        return state
+    T[:3, 3] += ((height + top) / 2.0 - T[:3, 3] @ up) * up
+    size[2] = top - height
+    return ObjectState(T, size)
 
 
 def without_isolated(points: np.ndarray, config: StateConfig = StateConfig()) -> np.ndarray:
@@ -411,8 +455,12 @@ def coarse_state(
     points: np.ndarray,
     line_observations: Sequence[LineObservation],
     config: StateConfig = StateConfig(),
+    support: Optional[tuple[float, float]] = None,
 ) -> tuple[ObjectState, dict]:
     """The coarse 9-DoF state of an object from its fused cloud and its keyframes' segments.
+
+    ``support``: (height along up, margin) of the plane under the object
+    (``Track.support``): the box reaches down to it (:func:`snap_to_support`).
 
     Returns:
         (ObjectState, info) with info ``yaw_deg``, ``yaw_source``, ``line_score``,
@@ -420,4 +468,4 @@ def coarse_state(
     """
     yaw, source, score = estimate_yaw(points, line_observations, config)
     info = dict(yaw_deg=float(np.degrees(yaw)), yaw_source=source, line_score=score, n_lines=int(sum(len(o) for o in line_observations)))
-    return box_from_points(points, yaw, config), info
+    return box_from_points(points, yaw, config, support=support), info

@@ -28,6 +28,9 @@ __all__ = [
     "point_bounds",
     "robust_bounds",
     "fit_box",
+    "erode_at_depth_edges",
+    "depth_mode_inliers",
+    "fit_support_plane",
 ]
 
 
@@ -274,3 +277,99 @@ def fuse_frames(frames: Iterable[RGBDFrame], instance_id: int, voxel_size: float
             fusion.add(frame_points(frame, instance_id))
     return fusion.points()
 
+
+
+# --------------------------------------------------------------------------- sensor depth clean-up
+
+
+def erode_at_depth_edges(mask: np.ndarray, depth: np.ndarray, jump_fraction: float, radius: int) -> np.ndarray:
+    """``mask`` less its pixels that lie behind a depth edge: those with a pixel within ``radius``
+    pixels nearer by more than ``jump_fraction`` of their depth.
+
+    A segmenter's mask boundary is a few pixels off the object's outline, and
+    where the outline is a depth discontinuity the mask pixels beyond it are
+    background (the wall behind) or flying pixels between the two depths:
+    back-projected they stretch the object's cloud along the view ray. Only
+    the far side goes: the object's own silhouette pixels (the near side)
+    stay, so its extents do not shrink; edges between the object and its
+    support (continuous depth) are no edges. Relative to the depth because a
+    sensor's depth noise and step grow with it (z^2 for triangulation);
+    invalid pixels (depth 0) are never the nearer pixel.
+    """
+    if radius <= 0:
+        return mask
+    import cv2
+
+    if depth.shape != mask.shape:
+        raise InputValueError(f"erode_at_depth_edges: depth {depth.shape} and mask {mask.shape} differ")
+    finite = np.where(depth > 0, depth, np.inf).astype(np.float32)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    nearest = cv2.erode(finite, kernel, borderType=cv2.BORDER_REPLICATE)  # grey erosion: the window's minimum
+    return mask & ~(depth > nearest * (1.0 + jump_fraction))
+
+
+def depth_mode_inliers(z: np.ndarray, n_mads: float, min_window: float) -> np.ndarray:
+    """(n,) bool: depths within ``max(min_window, n_mads * 1.4826 * MAD)`` metres of their median.
+
+    The median of a detection's depths is the object's (it covers most of the
+    mask); pixels far behind or in front of it are background seen through
+    the mask or an occluder. 1.4826 * MAD is the standard deviation of a
+    normal distribution, so ``n_mads`` counts sigmas.
+    """
+    if len(z) == 0:
+        return np.zeros(0, dtype=bool)
+    median = np.median(z)
+    window = max(min_window, n_mads * 1.4826 * float(np.median(np.abs(z - median))))
+    return np.abs(z - median) <= window
+
+
+def fit_support_plane(
+    surround: np.ndarray,
+    object_points: np.ndarray,
+    threshold: float,
+    up: Optional[np.ndarray] = None,
+    max_tilt_deg: float = 20.0,
+    min_inlier_fraction: float = 0.3,
+    min_inliers: int = 20,
+) -> Optional[np.ndarray]:
+    """The plane an object stands on, from the points around it; None when there is none.
+
+    RANSAC (open3d's ``segment_plane``, ``threshold`` metres, seeded) on
+    ``surround`` (points next to the object: its support shows there). The
+    plane counts when it holds ``min_inlier_fraction`` of them (and
+    ``min_inliers``) and its normal towards the object is within
+    ``max_tilt_deg`` of ``up`` (same frame as the points); without ``up``,
+    the object's median point must lie more than ``threshold`` above it
+    (not the object's own face).
+
+    Args:
+        surround: (n, 3) metres.
+        object_points: (m, 3) metres, the object's points, same frame.
+
+    Returns:
+        (4,) float64 ``(nx, ny, nz, d)``, unit normal towards the object:
+        ``points @ n + d`` is the height above the plane.
+    """
+    if len(surround) < max(min_inliers, 3) or len(object_points) == 0:
+        return None
+    import open3d as o3d
+
+    o3d.utility.random.seed(0)  # RANSAC's samples: the same plane for the same points
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(surround, dtype=np.float64)))
+    model, inliers = cloud.segment_plane(float(threshold), 3, 100)
+    if len(inliers) < max(min_inliers, min_inlier_fraction * len(surround)):
+        return None
+    plane = np.asarray(model, dtype=np.float64)
+    norm = np.linalg.norm(plane[:3])
+    if not norm > 0:
+        return None
+    plane /= norm
+    if np.median(object_points @ plane[:3] + plane[3]) < 0:
+        plane = -plane
+    if up is not None:
+        # The normal towards the object points up: not the object's own top face (its points lie
+        # below that), nor a wall. A thin object (a book at 3 m) may lie within the threshold.
+        up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+        return plane if plane[:3] @ up >= np.cos(np.radians(max_tilt_deg)) else None
+    # Without an up axis, the object must stand clear of the plane (not its own face).
+    return plane if np.median(object_points @ plane[:3] + plane[3]) > threshold else None
