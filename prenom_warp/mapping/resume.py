@@ -101,6 +101,7 @@ def _track_state(track: Track, arrays: dict) -> dict:
         arrays[f"{key}.chunk{k}"] = chunk
     arrays[f"{key}.centroids"] = np.asarray(track.centroid_history, dtype=np.float64).reshape(-1, 3)
     arrays[f"{key}.camera_centres"] = np.asarray([s.camera_centre for s in track.sightings], dtype=np.float64).reshape(-1, 3)
+    arrays[f"{key}.supports"] = track.supports
     if track.box is not None:
         arrays[f"{key}.box_T"], arrays[f"{key}.box_size"] = np.asarray(track.box[0]), np.asarray(track.box[1])
     return dict(
@@ -233,8 +234,10 @@ def _restore_track(doc: dict, arrays: dict) -> Track:
     chunks = [_array(arrays, f"{key}.chunk{k}") for k in range(int(doc["n_chunks"]))]
     fusion = PointFusion.from_chunks(chunks, float(doc["voxel_size"]), int(doc["compact_every"]))
     box = (_array(arrays, f"{key}.box_T"), _array(arrays, f"{key}.box_size")) if doc["has_box"] else None
+    # Checkpoints written before tracks kept their support planes have none.
+    supports = _array(arrays, f"{key}.supports") if f"{key}.supports" in arrays else None
     return Track.restored(doc["id"], doc["label"], doc["instance_id"], sightings, fusion, _array(arrays, f"{key}.centroids"), box,
-                          doc["last_step"], doc["last_box"])
+                          doc["last_step"], doc["last_box"], supports)
 
 
 class _Frames:
