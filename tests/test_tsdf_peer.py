@@ -7,6 +7,7 @@ One small rendered scene (a ball and a book on a table, 16 frames of
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 
 import numpy as np
@@ -155,3 +156,24 @@ def test_bad_inputs(scene):
         fuse_objects([np.zeros((4, 4))])
     with pytest.raises(InputValueError, match="pose"):
         fuse_objects([dataclasses.replace(scene.frames[0], T_world_camera=None)])
+
+
+def test_eval_peer_tsdf_scores_the_peer_as_a_mapper_run(scene, tmp_path, capsys):
+    """`prenom eval RUN --gt SCENE --peer tsdf`: the peer's numbers are those of the same meshes evaluated as a run."""
+    from prenom_warp.apps.cli import main
+    from prenom_warp.data.scenes import write_cube_diorama
+    from prenom_warp.evaluation.tsdf_peer import run_tsdf_peer
+    from prenom_warp.mapping.output import write_output
+
+    scene_dir = write_cube_diorama(scene, tmp_path / "scene")
+    peer = run_tsdf_peer(scene_dir)
+    records = [dict(r, iterations=0, train_seconds=0.0, source_label=r["category"]) for r in peer["records"]]
+    write_output(tmp_path / "run", records, peer["meshes"], {"note": "the TSDF peer written as a mapper output folder"})
+    assert main(["eval", str(tmp_path / "run"), "--gt", str(scene_dir), "--samples", "5000", "--emd-points", "0", "--peer", "tsdf"]) == 0
+    run = json.loads((tmp_path / "run" / "eval.json").read_text())
+    fused = json.loads((tmp_path / "run" / "tsdf" / "eval.json").read_text())
+    assert fused["peer"] == "tsdf" and fused["scene"]["n_missed"] == 0 and fused["scene"]["n_objects"] == 2
+    for key in ("chamfer_cm", "accuracy_cm", "completion_cm"):
+        assert fused["scene"][key] == pytest.approx(run["scene"][key], rel=1e-6), key
+    assert all((tmp_path / "run" / "tsdf" / o["mesh"]).is_file() for o in fused["objects"])
+    assert "TSDF peer (16 frames" in capsys.readouterr().out

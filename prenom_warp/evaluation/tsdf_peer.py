@@ -199,7 +199,27 @@ def _mesh(o3d, grid, config: TSDFConfig):
     faces = mesh.triangle.indices.numpy().astype(np.int64)
     if len(faces) == 0:
         return None
+    vertices, faces = _canonical_order(vertices, faces)
     return trimesh.Trimesh(vertices, faces, process=False)
+
+
+def _canonical_order(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The same mesh with vertices sorted by (x, y, z) and faces by their vertices.
+
+    open3d's parallel hash map hands out blocks in an order that changes from
+    run to run; the evaluation's seeded surface sampler picks triangles by
+    index, so without a fixed order the same surface would score a little
+    differently each time.
+    """
+    order = np.lexsort((vertices[:, 2], vertices[:, 1], vertices[:, 0]))
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    faces = rank[faces]
+    # Rotate each face to start at its smallest index (keeps its orientation), then sort the faces.
+    first = np.argmin(faces, axis=1)
+    faces = np.take_along_axis(faces, (first[:, None] + np.arange(3)[None]) % 3, axis=1)
+    faces = faces[np.lexsort((faces[:, 2], faces[:, 1], faces[:, 0]))]
+    return vertices[order], faces
 
 
 def fuse_objects(frames: Iterable, config: TSDFConfig = TSDFConfig(), instance_ids: Optional[Iterable[int]] = None) -> list[TSDFObject]:
