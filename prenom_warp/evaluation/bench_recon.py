@@ -803,7 +803,7 @@ def table_i_markdown(doc: dict) -> str:
         lines += [""]
     lines += ["Methods:", ""] + [f"- `{m}`: {e['label']}" for m, e in methods.items()] + [""]
     if doc.get("map_commands"):
-        lines += ["Each mapper run is the run of (seed: the run's):", ""]
+        lines += ["Each mapper run maps as this command (`--seed`: the run's seed):", ""]
         lines += [f"- `{m}`: `{c}`" for m, c in doc["map_commands"].items()] + [""]
     if doc.get("tsdf_config"):
         t = doc["tsdf_config"]
