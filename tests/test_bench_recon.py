@@ -70,12 +70,12 @@ def _load(out, name):
     return json.loads((out / name).read_text())
 
 
-def _check_stats(stats, where):
-    """Every metric: finite means in range, no spread from one seed."""
+def _check_stats(stats, where, runs=SEEDS):
+    """Every metric: finite means in range, no spread from one run."""
     for key in ("chamfer_cm", "accuracy_cm", "completion_cm"):
         mean, std = stats[key]["mean"], stats[key]["std"]
         assert mean is not None and math.isfinite(mean) and 0.0 < mean < MAX_CD_CM, (where, key, mean)
-        assert std is None and stats[key]["n"] == SEEDS, (where, key, std)
+        assert (std is None) == (runs == 1) and stats[key]["n"] == runs, (where, key, std)
     for key in ("completion_ratio_0.4cm", "completion_ratio_1cm"):
         assert 0.0 <= stats[key]["mean"] <= 1.0, (where, key)
     # A completion ratio can only grow with the threshold.
@@ -109,7 +109,7 @@ def test_table_i_rows_columns_and_numbers(bench):
         assert list(entry["per_scene"]) == ["s0"] and entry["runs_per_scene"] == runs
         for where, stats in (("s0", entry["per_scene"]["s0"]), ("average", entry["average_per_object"])):
             assert stats["n_objects"] == 2 * runs and stats["n_failed"] == 0 and stats["n_missed"] == 0, (method, where)
-            _check_stats(stats, (method, where))
+            _check_stats(stats, (method, where), runs)
     # The prior is used only by prenom, and only for the category that has one.
     for run in doc["runs"]:
         used = {o["category"]: o["prior"] for o in run["objects"]}
