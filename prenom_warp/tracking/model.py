@@ -60,8 +60,8 @@ def _normals(points: torch.Tensor) -> torch.Tensor:
     return torch.where(flip, -n, n)
 
 
-def frame_points(depth: torch.Tensor, intrinsics: CameraIntrinsics, depth_max: float, stride: int = 1, edge_jump: float = 0.05):
-    """Camera-space points, normals and their pixels of a depth map (every ``stride``-th pixel).
+def frame_points(depth: torch.Tensor, intrinsics: CameraIntrinsics, depth_max: float, edge_jump: float = 0.05):
+    """Camera-space points, normals and their pixels of a depth map.
 
     Returns (n, 3) points, (n, 3) normals, (n,) rows, (n,) columns; pixels
     whose 4-neighbours are holes or lie more than ``edge_jump`` metres away
@@ -80,9 +80,22 @@ def frame_points(depth: torch.Tensor, intrinsics: CameraIntrinsics, depth_max: f
     ok[[0, -1], :] = False
     ok[:, [0, -1]] = False
     ok &= normal.norm(dim=-1) > 0.5
-    ok &= (v % stride == 0) & (u % stride == 0)
     rows, cols = torch.nonzero(ok, as_tuple=True)
     return vertex[rows, cols], normal[rows, cols], rows, cols
+
+
+# Voxel coordinates packed into one int64 (21 bits each, offset to be non-negative): a 1-D unique
+# is a sort, several times faster than torch.unique over rows. 2^20 voxels of 1 cm: +-10 km.
+_KEY_BITS = 21
+_KEY_OFFSET = 1 << (_KEY_BITS - 1)
+
+
+def _voxel_keys(ijk: torch.Tensor) -> torch.Tensor:
+    """(n,) int64 keys of (n, 3) integer voxel coordinates."""
+    if len(ijk) and (ijk.abs().max() >= _KEY_OFFSET):
+        raise InputValueError("PointModel: a point lies beyond 2^20 voxels of the origin (wrong depth scale?)")
+    shifted = ijk + _KEY_OFFSET
+    return (shifted[:, 0] << (2 * _KEY_BITS)) | (shifted[:, 1] << _KEY_BITS) | shifted[:, 2]
 
 
 class PointModel:
@@ -102,7 +115,7 @@ class PointModel:
         self.device = torch.device(device)
         self._sum = torch.zeros(0, 6, dtype=torch.float64, device=self.device)  # point and normal sums per voxel
         self._count = torch.zeros(0, dtype=torch.float64, device=self.device)
-        self._keys = torch.zeros(0, 3, dtype=torch.int64, device=self.device)
+        self._keys = torch.zeros(0, dtype=torch.int64, device=self.device)
 
     def __len__(self) -> int:
         return len(self._keys)
@@ -121,15 +134,20 @@ class PointModel:
     def fuse(self, depth, intrinsics: CameraIntrinsics, T_world_camera: np.ndarray) -> None:
         """Add one keyframe's depth ((H, W) metres, numpy or torch) seen from ``T_world_camera``."""
         depth = torch.as_tensor(depth, dtype=torch.float32, device=self.device)
-        points, normals, _, _ = frame_points(depth, intrinsics, self.depth_max, self.pixel_stride)
+        stride = self.pixel_stride
+        # Every stride-th pixel, normals from the strided image's neighbours: the same points, a stride^2 of the work.
+        k = intrinsics
+        strided = CameraIntrinsics(k.fx / stride, k.fy / stride, k.cx / stride, k.cy / stride,
+                                   (k.width + stride - 1) // stride, (k.height + stride - 1) // stride)
+        points, normals, _, _ = frame_points(depth[::stride, ::stride], strided, self.depth_max)
         T = torch.as_tensor(T_world_camera, dtype=torch.float64, device=self.device)
         world = points.to(torch.float64) @ T[:3, :3].T + T[:3, 3]
         world_n = normals.to(torch.float64) @ T[:3, :3].T
-        keys = torch.floor(world / self.voxel).to(torch.int64)
+        keys = _voxel_keys(torch.floor(world / self.voxel).to(torch.int64))
         all_keys = torch.cat([self._keys, keys])
         all_sum = torch.cat([self._sum, torch.cat([world, world_n], dim=1)])
         all_count = torch.cat([self._count, torch.ones(len(keys), dtype=torch.float64, device=self.device)])
-        self._keys, inverse = torch.unique(all_keys, dim=0, return_inverse=True)
+        self._keys, inverse = torch.unique(all_keys, return_inverse=True)
         self._sum = torch.zeros(len(self._keys), 6, dtype=torch.float64, device=self.device).index_add_(0, inverse, all_sum)
         self._count = torch.zeros(len(self._keys), dtype=torch.float64, device=self.device).index_add_(0, inverse, all_count)
 

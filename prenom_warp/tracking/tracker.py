@@ -78,7 +78,9 @@ class TrackingConfig:
         keyframe_fitness: a frame whose fitness falls below this becomes a keyframe.
         min_valid_fraction: below this fraction of pixels with valid depth
             a frame is lost (nothing to align).
-        min_fitness: below this inlier fraction an alignment is lost.
+        min_fitness: below this inlier fraction an alignment is lost (right
+            alignments of the orbit's neighbouring frames: 0.8-0.93; a view
+            of the far side of the orbit, aligned from rest: 0.0-0.5).
         max_frame_translation, max_frame_rotation_deg: the largest jump from
             the last tracked pose that is not a divergence.
         model_icp: align new keyframes to the fused model.
@@ -95,7 +97,7 @@ class TrackingConfig:
     keyframe_rotation_deg: float = 10.0
     keyframe_fitness: float = 0.7
     min_valid_fraction: float = 0.05
-    min_fitness: float = 0.3
+    min_fitness: float = 0.6
     max_frame_translation: float = 0.5
     max_frame_rotation_deg: float = 30.0
     model_icp: bool = True
