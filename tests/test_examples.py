@@ -43,7 +43,7 @@ def load_example(name: str):
 
 
 def test_every_example_is_tested():
-    tested = {"shapes_gallery", "replay_cube_diorama", "replay_scannet", "synthetic_diorama"}
+    tested = {"shapes_gallery", "replay_cube_diorama", "replay_scannet", "synthetic_diorama", "map_recording"}
     assert {p.stem for p in EXAMPLES.glob("*.py") if not p.stem.startswith("_")} == tested
 
 
@@ -98,3 +98,12 @@ def test_synthetic_diorama_scores_every_object(tmp_path):
         assert math.isfinite(row["accuracy_cm"]) and 0 < row["accuracy_cm"] < 10.0, row
         assert 0.0 <= row["completion_ratio_1cm"] <= 1.0
     assert (tmp_path / "scene" / "transforms.json").exists() and len(read_objects(tmp_path / "map")) == 4
+
+
+def test_map_recording_tracks_and_maps_a_generated_recording_without_poses(tmp_path):
+    result = load_example("map_recording").main(["--small", "--device", "cpu", "--out", str(tmp_path)])
+    assert sorted(r["category"] for r in result["records"]) == ["book", "laptop", "mug"]
+    tracking = result["tracking"]
+    # 12 neighbouring frames of a dense orbit: every one tracked, within a centimetre (docs/mapping.md, "Camera tracking").
+    assert tracking["tracked"] == tracking["frames"] == 12 and tracking["lost"] == []
+    assert tracking["errors"]["ate"]["rmse_m"] < 0.01
