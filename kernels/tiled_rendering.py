@@ -30,7 +30,7 @@ from typing import Any
 
 import warp as wp
 
-from .training_batch import Loss, loss_cotangents, loss_scale, signum, write_ray_losses
+from .training_batch import FAR_AWAY, Loss, free_space_cutoff, in_front, loss_cotangents, loss_scale, signum, write_ray_losses
 from .volume_rendering import Composite, Cotangents, RenderGrads, RenderSamples, ray_cotangents, write_composite
 
 __all__ = [
@@ -74,21 +74,23 @@ def suffix_from_prefix(inclusive: float, total: float) -> float:
 
 
 @wp.func
-def abs_value(x: float) -> float:
-    return wp.abs(x)
+def abs_in_front(x: float, t: float, cutoff: float) -> float:
+    """|sigma| of a sample in the density term (t < cutoff), else 0."""
+    return wp.abs(x) * in_front(t, cutoff)
 
 
 @wp.func
-def signum_times(x: float, scale: float) -> float:
-    return scale * signum(x)
+def signum_times_in_front(x: float, t: float, scale: float, cutoff: float) -> float:
+    return scale * signum(x) * in_front(t, cutoff)
 
 
 @wp.func
 def composite_chunk(r: int, start: int, optical_depth: float, samples: RenderSamples, store_transmittance: wp.int32,
-                    out: Composite):  # fmt: skip
+                    cutoff: float, out: Composite):  # fmt: skip
     """Samples [start, start + TILE) of ray r, entered at optical depth S:
     writes their weights (and T_{i+1} when asked) and returns their sums of
-    w c, w t, w, |sigma| and sigma delta (what S grows by)."""
+    w c, w t, w, |sigma| over the samples at t < cutoff (the density term's,
+    kernels/training_batch.py free_space_cutoff) and sigma delta (what S grows by)."""
     sg = wp.tile_load(samples.sigma, shape=(1, TILE), offset=(r, start))
     thickness = wp.tile_map(wp.mul, sg, wp.tile_load(samples.delta, shape=(1, TILE), offset=(r, start)))
     before = wp.tile_map(wp.add, wp.tile_scan_exclusive(thickness), optical_depth)
@@ -105,7 +107,7 @@ def composite_chunk(r: int, start: int, optical_depth: float, samples: RenderSam
         wp.tile_extract(wp.tile_sum(wp.tile_map(scaled_colour, w, cs)), 0),
         wp.tile_extract(wp.tile_sum(wp.tile_map(wp.mul, w, ts)), 0),
         wp.tile_extract(wp.tile_sum(w), 0),
-        wp.tile_extract(wp.tile_sum(wp.tile_map(abs_value, sg)), 0),
+        wp.tile_extract(wp.tile_sum(wp.tile_map(abs_in_front, sg, ts, cutoff)), 0),
         wp.tile_extract(wp.tile_sum(thickness), 0),
     )
 
@@ -157,7 +159,7 @@ def render_rays_forward_tiled(samples: RenderSamples, store_transmittance: wp.in
     acc_opacity = float(0.0)
     for start in range(0, samples.sigma.shape[1], TILE):
         sum_wc, sum_wt, sum_w, _sum_abs_sigma, sum_thickness = composite_chunk(
-            r, start, optical_depth, samples, store_transmittance, out
+            r, start, optical_depth, samples, store_transmittance, FAR_AWAY, out
         )
         acc_colour += sum_wc
         acc_depth += sum_wt
@@ -199,8 +201,10 @@ def render_loss_forward_tiled(samples: RenderSamples, loss: Loss, out: Composite
     acc_depth = float(0.0)
     acc_opacity = float(0.0)
     sigma_sum = float(0.0)
+    cutoff = free_space_cutoff(r, loss)
     for start in range(0, samples.sigma.shape[1], TILE):
-        sum_wc, sum_wt, sum_w, sum_abs_sigma, sum_thickness = composite_chunk(r, start, optical_depth, samples, 1, out)
+        sum_wc, sum_wt, sum_w, sum_abs_sigma, sum_thickness = composite_chunk(r, start, optical_depth, samples, 1,
+                                                                              cutoff, out)  # fmt: skip
         acc_colour += sum_wc
         acc_depth += sum_wt
         acc_opacity += sum_w
@@ -225,12 +229,14 @@ def render_loss_backward_tiled(samples: RenderSamples, loss: Loss, saved: Compos
     scale = loss_scale(loss.hit[r], loss.n_hit[0])
     background = samples.background[r]
     g_colour, g_depth, g_s = loss_cotangents(r, scale, loss, saved.colour[r], saved.depth[r], background)
+    cutoff = free_space_cutoff(r, loss)
     base = -wp.dot(g_colour, background)
     no_weight_cotangent = wp.tile_zeros(shape=(1, TILE), dtype=float)
     later = float(0.0)
     n = samples.sigma.shape[1]
     for chunk in range((n + TILE - 1) // TILE - 1, -1, -1):
         start = chunk * TILE
-        density = wp.tile_map(signum_times, wp.tile_load(samples.sigma, shape=(1, TILE), offset=(r, start)), g_s)
+        density = wp.tile_map(signum_times_in_front, wp.tile_load(samples.sigma, shape=(1, TILE), offset=(r, start)),
+                              wp.tile_load(samples.t, shape=(1, TILE), offset=(r, start)), g_s, cutoff)  # fmt: skip
         later += gradient_chunk(r, start, later, no_weight_cotangent, density, samples, saved, g_colour, g_depth, base,
                                 grads)  # fmt: skip

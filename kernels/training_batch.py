@@ -50,6 +50,10 @@ wp.set_module_options({"fuse_fp": False, "enable_backward": False})
 # Draws per ray from draw_seed: view, pixel, background r, g, b.
 DRAWS_PER_RAY = wp.constant(5)
 
+# A distance beyond every ray's samples (metres): the cutoff of a background
+# ray, and the margin that gives object rays no free-space samples.
+FAR_AWAY = wp.constant(1.0e30)
+
 
 # Argument bundles, shared with the tiled twins (kernels/tiled_training_rays.py,
 # kernels/tiled_rendering.py); ops/training_batch.py documents each array.
@@ -94,8 +98,10 @@ class Loss:
     ``n_hit`` (1,), the terms' weights, the forward's per-ray terms
     ``ray_losses`` (4, n_rays) = [total, colour, depth, density] and the
     backward's cotangent ``grad_losses`` (4,) of their sums (each a
-    placeholder in the other pass). A new loss term adds its target and
-    weight here and a row to the two term arrays."""
+    placeholder in the other pass). ``free_space_margin`` (metres) sets which
+    samples of an object ray the density term sees (free_space_cutoff);
+    FAR_AWAY turns the line-of-sight part off. A new loss term adds its
+    target and weight here and a row to the two term arrays."""
 
     target_rgb: wp.array(dtype=wp.vec3)
     target_depth: wp.array(dtype=float)
@@ -104,6 +110,7 @@ class Loss:
     n_hit: wp.array(dtype=float)
     lambda_depth: float
     lambda_density: float
+    free_space_margin: float
     ray_losses: wp.array2d(dtype=float)
     grad_losses: wp.array(dtype=float)
 
@@ -192,10 +199,36 @@ def colour_target(is_object: float, target_rgb: wp.vec3, background: wp.vec3) ->
 
 
 @wp.func
+def free_space_cutoff(r: int, loss: Loss) -> float:
+    """The samples of ray r at t < cutoff are in the density term (L1 of their
+    sigma): every sample of a background ray (the paper's L_sigma); on an
+    object ray with a measured depth D, those in front of D - margin, where
+    the camera saw through empty space (a line-of-sight term: without it,
+    density in a cavity seen by few rays, such as a mug's inside, is only
+    weakly pulled down by the colour and depth of those rays); none on an
+    object ray without depth."""
+    if loss.is_object[r] <= 0.0:
+        return FAR_AWAY
+    depth = loss.target_depth[r]
+    if depth <= 0.0:
+        return -FAR_AWAY
+    return depth - loss.free_space_margin
+
+
+@wp.func
+def in_front(t: float, cutoff: float) -> float:
+    """1 for a sample in the density term (t < cutoff), else 0."""
+    if t < cutoff:
+        return 1.0
+    return 0.0
+
+
+@wp.func
 def write_ray_losses(r: int, c: wp.vec3, ray_depth: float, sigma_sum: float, background: wp.vec3, loss: Loss):
     """loss.ray_losses[:, r] = [total, colour, depth, density] of ray r with
-    colour c, depth ray_depth, sum_i |sigma_i| sigma_sum and background colour
-    ``background``, each divided by n_hit (term-major, (4, n_rays): each
+    colour c, depth ray_depth, sigma_sum the sum of |sigma_i| over the samples
+    in front of free_space_cutoff, and background colour ``background``,
+    each divided by n_hit (term-major, (4, n_rays): each
     term's sum over rays is a contiguous row's)."""
     scale = loss_scale(loss.hit[r], loss.n_hit[0])
     colour_term = float(0.0)
@@ -207,7 +240,7 @@ def write_ray_losses(r: int, c: wp.vec3, ray_depth: float, sigma_sum: float, bac
         colour_term = wp.dot(err, err) / 3.0 * scale
         if is_object > 0.0 and loss.target_depth[r] > 0.0:
             depth_term = wp.abs(ray_depth - loss.target_depth[r]) * scale
-        density_term = (1.0 - is_object) * sigma_sum * scale
+        density_term = sigma_sum * scale
     loss.ray_losses[0, r] = colour_term + loss.lambda_depth * depth_term + loss.lambda_density * density_term
     loss.ray_losses[1, r] = colour_term
     loss.ray_losses[2, r] = depth_term
@@ -230,6 +263,7 @@ def render_loss_forward(samples: RenderSamples, loss: Loss, out: Composite):
     acc_depth = float(0.0)
     acc_opacity = float(0.0)
     sigma_sum = float(0.0)
+    cutoff = free_space_cutoff(r, loss)
     for i in range(sigma.shape[1]):
         s = sigma[r, i]
         thickness = s * delta[r, i]
@@ -238,7 +272,7 @@ def render_loss_forward(samples: RenderSamples, loss: Loss, out: Composite):
         acc_colour += w * samples.rgb[r, i]
         acc_depth += w * samples.t[r, i]
         acc_opacity += w
-        sigma_sum += wp.abs(s)
+        sigma_sum += wp.abs(s) * in_front(samples.t[r, i], cutoff)
         optical_depth += thickness
         transmittance = wp.exp(-optical_depth)
         out.transmittance_after[r, i] = transmittance
@@ -261,12 +295,13 @@ def signum(x: float) -> float:
 def loss_cotangents(r: int, scale: float, loss: Loss, colour: wp.vec3, depth: float, background: wp.vec3):
     """(dL/dC, dL/dD, g_s) of ray r with rendered colour and depth, whose loss
     terms are divided by ``scale``'s inverse (see render_loss_backward): g_s
-    weighs the density term's sign(sigma_i)."""
+    weighs the density term's sign(sigma_i) on the samples in front of
+    free_space_cutoff."""
     g = loss.grad_losses
     is_object = loss.is_object[r]
     g_c = (g[0] + g[1]) * scale
     g_d = (g[0] * loss.lambda_depth + g[2]) * scale
-    g_s = (g[0] * loss.lambda_density + g[3]) * scale * (1.0 - is_object)
+    g_s = (g[0] * loss.lambda_density + g[3]) * scale
     g_colour = (2.0 / 3.0) * g_c * (colour - colour_target(is_object, loss.target_rgb[r], background))
     g_depth = float(0.0)
     if is_object > 0.0 and loss.target_depth[r] > 0.0:
@@ -284,7 +319,8 @@ def render_loss_backward(samples: RenderSamples, loss: Loss, saved: Composite, g
     g_s = g0 lambda_sigma + g3. The colour and depth terms reach sigma and rgb
     through the rendering backward (kernels/volume_rendering.py) with
     dL/dC = g_c 2 (C - target) / 3 and dL/dD = g_d sign(D - D*); the density
-    term adds g_s sign(sigma_i) directly. The background gets no gradient (it
+    term adds g_s sign(sigma_i) directly on the samples in front of
+    free_space_cutoff. The background gets no gradient (it
     is a random draw, not a parameter).
     """
     r = wp.tid()
@@ -298,12 +334,12 @@ def render_loss_backward(samples: RenderSamples, loss: Loss, saved: Composite, g
     background = samples.background[r]
     g_colour, g_depth, g_s = loss_cotangents(r, scale, loss, saved.colour[r], saved.depth[r], background)
     g_colour_dot_background = wp.dot(g_colour, background)
+    cutoff = free_space_cutoff(r, loss)
     suffix = float(0.0)  # sum_{k>i} w_k v_k
     for i in range(n - 1, -1, -1):
         v = sample_cotangent(g_colour, g_depth, 0.0, 0.0, g_colour_dot_background, samples.rgb[r, i], samples.t[r, i])
         w = saved.weights[r, i]
-        grads.sigma[r, i] = samples.delta[r, i] * (saved.transmittance_after[r, i] * v - suffix) + g_s * signum(
-            samples.sigma[r, i]
-        )
+        density = g_s * signum(samples.sigma[r, i]) * in_front(samples.t[r, i], cutoff)
+        grads.sigma[r, i] = samples.delta[r, i] * (saved.transmittance_after[r, i] * v - suffix) + density
         grads.rgb[r, i] = w * g_colour
         suffix += w * v

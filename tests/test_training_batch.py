@@ -280,28 +280,52 @@ def _loss_inputs(device, n_rays=64, n_samples=10, seed=0):
     return rays, sigma.requires_grad_(), rgb.requires_grad_()
 
 
-def _losses(module, rays, sigma, rgb, lambdas=(0.7, 0.05), kernels=None):
+def _losses(module, rays, sigma, rgb, lambdas=(0.7, 0.05), kernels=None, margin=None):
     """The op on the kernel family ``kernels`` (None: the device's), or the twin."""
     args = (rays.t, rays.delta, sigma, rgb, rays.background, rays.rgb, rays.depth, rays.is_object, rays.hit,
-            rays.n_hit, *lambdas)  # fmt: skip
+            rays.n_hit, *lambdas, margin)  # fmt: skip
     if module is op:
         return op.render_loss_using(kernels, *args)
     return module.render_loss(*args)
 
 
-def test_render_loss_matches_twin(device, render_kernels):
+# Free-space margins (metres): None is the paper's loss; the pool's depths lie
+# inside the unit box's rays, so 0.02 leaves samples in front of them.
+MARGINS = [None, 0.02]
+
+
+@pytest.mark.parametrize("margin", MARGINS)
+def test_render_loss_matches_twin(device, render_kernels, margin):
     rays, sigma, rgb = _loss_inputs(device)
-    got, want = _losses(op, rays, sigma, rgb, kernels=render_kernels), _losses(twin, rays, sigma, rgb)
+    got = _losses(op, rays, sigma, rgb, kernels=render_kernels, margin=margin)
+    want = _losses(twin, rays, sigma, rgb, margin=margin)
     torch.testing.assert_close(got, want, **LOSS_TOL)
     assert float(got[1]) > 0 and float(got[3]) > 0
     torch.testing.assert_close(got[0], got[1] + 0.7 * got[2] + 0.05 * got[3], **LOSS_TOL)
 
 
-def test_render_loss_gradients_match_twin_with_random_cotangents(device, render_kernels):
+def test_free_space_margin_adds_the_object_rays_samples_in_front_of_their_depth(device, render_kernels):
+    rays, sigma, rgb = _loss_inputs(device)
+    paper = _losses(op, rays, sigma, rgb, kernels=render_kernels)
+    with_margin = _losses(op, rays, sigma, rgb, kernels=render_kernels, margin=0.02)
+    # The added density: |sigma| of object-ray samples at t < depth - 0.02, over n_hit.
+    front = (rays.is_object[:, None] > 0) & (rays.depth[:, None] > 0) & (rays.t < rays.depth[:, None] - 0.02)
+    front &= rays.hit[:, None]
+    assert bool(front.any()), "the test rays need samples in front of their depth"
+    added = float((sigma.detach().abs() * front).sum() / rays.n_hit.clamp_min(1.0))
+    assert float(with_margin[3] - paper[3]) == pytest.approx(added, rel=1e-4)
+    torch.testing.assert_close(with_margin[1:3], paper[1:3], **LOSS_TOL)  # colour and depth unchanged
+    # A margin beyond every depth puts no object-ray sample in the term.
+    torch.testing.assert_close(_losses(op, rays, sigma, rgb, kernels=render_kernels, margin=1e6), paper, **LOSS_TOL)
+
+
+@pytest.mark.parametrize("margin", MARGINS)
+def test_render_loss_gradients_match_twin_with_random_cotangents(device, render_kernels, margin):
     rays, sigma, rgb = _loss_inputs(device, seed=1)
     cotangent = torch.randn(4, generator=torch.Generator().manual_seed(5)).to(device)
-    got = torch.autograd.grad(_losses(op, rays, sigma, rgb, kernels=render_kernels), (sigma, rgb), cotangent)
-    want = torch.autograd.grad(_losses(twin, rays, sigma, rgb), (sigma, rgb), cotangent)
+    got = torch.autograd.grad(_losses(op, rays, sigma, rgb, kernels=render_kernels, margin=margin), (sigma, rgb),
+                              cotangent)  # fmt: skip
+    want = torch.autograd.grad(_losses(twin, rays, sigma, rgb, margin=margin), (sigma, rgb), cotangent)
     for a, b, name in zip(got, want, ("sigma", "rgb")):
         torch.testing.assert_close(a, b, **GRAD_TOL, msg=name)
     # Missed rays get exactly no gradient.
@@ -310,10 +334,11 @@ def test_render_loss_gradients_match_twin_with_random_cotangents(device, render_
         assert float(got[0][missed].abs().max()) == 0.0
 
 
-def test_render_loss_gradient_of_total_matches_finite_differences(device, render_kernels):
+@pytest.mark.parametrize("margin", MARGINS)
+def test_render_loss_gradient_of_total_matches_finite_differences(device, render_kernels, margin):
     """Central differences of the twin in float64 against the kernel's analytic gradient."""
     rays, sigma, rgb = _loss_inputs(device, n_rays=6, n_samples=5, seed=2)
-    analytic = torch.autograd.grad(_losses(op, rays, sigma, rgb, kernels=render_kernels)[0], sigma)[0]
+    analytic = torch.autograd.grad(_losses(op, rays, sigma, rgb, kernels=render_kernels, margin=margin)[0], sigma)[0]
     rays64 = rays._replace(**{k: getattr(rays, k).double() for k in ("t", "delta", "rgb", "depth", "is_object",
                                                                        "background", "n_hit")})  # fmt: skip
     s64 = sigma.detach().double()
@@ -325,7 +350,7 @@ def test_render_loss_gradient_of_total_matches_finite_differences(device, render
         plus, minus = s64.clone(), s64.clone()
         plus[idx] += h
         minus[idx] -= h
-        f = lambda s: float(_losses(twin, rays64, s, rgb.detach().double())[0])  # noqa: E731
+        f = lambda s: float(_losses(twin, rays64, s, rgb.detach().double(), margin=margin)[0])  # noqa: E731
         numeric[idx] = (f(plus) - f(minus)) / (2 * h)
     keep = s64 >= 2 * h
     # float32 analytic vs float64 numeric: relative 1e-3 covers float32 rounding of the suffix sums.
@@ -352,3 +377,5 @@ def test_bad_inputs_are_refused(device):
                        rays.is_object, rays.hit, rays.n_hit, 1.0, 0.1)  # fmt: skip
     with pytest.raises(InputValueError, match="lambda_depth"):
         _losses(op, rays, sigma, rgb, lambdas=(-1.0, 0.0))
+    with pytest.raises(InputValueError, match="free_space_margin"):
+        _losses(op, rays, sigma, rgb, margin=-0.01)

@@ -172,6 +172,12 @@ class TrainerConfig:
         adam_betas, adam_eps: Adam's (authors' code: (0.9, 0.99), 1e-15).
         learning_rate, lambda_depth, lambda_density: None takes the value of
             the field's NeRFArchitecture (the searched hyper-parameters).
+        free_space_margin: the line-of-sight term: on an object ray with a
+            measured depth D (metres), the samples at camera depth t < D -
+            free_space_margin join the density term (L1 of sigma, weight
+            lambda_density) as every sample of a background ray does: the
+            camera saw empty space there. None: the paper's loss (density on
+            background rays only).
         cuda_graph: on CUDA, capture the step in a CUDA graph after a few
             eager warm-up steps and replay it (removes the launch overhead
             that dominates small batches); False (e.g. to profile the eager
@@ -193,6 +199,7 @@ class TrainerConfig:
     learning_rate: Optional[float] = None
     lambda_depth: Optional[float] = None
     lambda_density: Optional[float] = None
+    free_space_margin: Optional[float] = None
     cuda_graph: bool = True
 
     def __post_init__(self):
@@ -215,7 +222,7 @@ class TrainerConfig:
         mix = self.cdf_uniform_mix
         if isinstance(mix, bool) or not isinstance(mix, (int, float)) or not 0.0 <= float(mix) < 1.0:
             raise InputValueError(f"cdf_uniform_mix: expected a fraction in [0, 1), got {mix!r}")
-        for name in ("learning_rate", "lambda_depth", "lambda_density"):
+        for name in ("learning_rate", "lambda_depth", "lambda_density", "free_space_margin"):
             value = getattr(self, name)
             if value is not None and (not np.isfinite(value) or value < 0 or (name == "learning_rate" and value == 0)):
                 raise InputValueError(f"{name}: expected None or a finite number >= 0 (> 0 for the rate), got {value!r}")
@@ -480,7 +487,7 @@ class ObjectTrainer:
         n, s = cfg.n_rays, cfg.n_samples
         losses = ops.render_loss(
             rays.t, rays.delta, sigma.view(n, s), rgb.view(n, s, 3), rays.background, rays.rgb, rays.depth,
-            rays.is_object, rays.hit, rays.n_hit, self.lambda_depth, self.lambda_density,
+            rays.is_object, rays.hit, rays.n_hit, self.lambda_depth, self.lambda_density, cfg.free_space_margin,
         )  # fmt: skip
         self.optimizer.zero_grad(set_to_none=True)
         losses[0].backward()
@@ -508,7 +515,9 @@ class ObjectTrainer:
         weights. Colour: squared error averaged over r, g, b (authors' L2).
         Depth: L1 in metres on object rays with valid depth. Density: L1 of
         every sample's sigma on background rays, summed along the ray as in
-        the paper. Rays that miss the box drop out of every term.
+        the paper, and with ``free_space_margin`` of the samples in front of
+        an object ray's measured depth. Rays that miss the box drop out of
+        every term.
         """
         if self.capture.usable(self.device, self.config, self.field.use_reference):
             values = self.capture.step(self)

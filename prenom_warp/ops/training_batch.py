@@ -284,6 +284,7 @@ def render_loss(
     n_hit: torch.Tensor,
     lambda_depth: float,
     lambda_density: float,
+    free_space_margin: Optional[float] = None,
 ) -> torch.Tensor:
     """Render the rays and return the training loss and its terms.
 
@@ -291,9 +292,11 @@ def render_loss(
     (:func:`~prenom_warp.ops.volume_rendering.render_rays`) and n = max(n_hit, 1):
     colour = mean_rgb (C - target)^2 / n, target the pixel's colour on object
     rays and ``background`` on background rays; depth = |D - target_depth| / n
-    on object rays with target_depth > 0; density = sum_i |sigma_i| / n on
-    background rays. loss = colour + lambda_depth depth + lambda_density
-    density, each summed over rays.
+    on object rays with target_depth > 0; density = sum_i |sigma_i| / n over
+    every sample of a background ray and, with ``free_space_margin`` m, over
+    the samples of an object ray with target_depth D > 0 at t < D - m (a
+    line-of-sight term: the camera saw through them). loss = colour +
+    lambda_depth depth + lambda_density density, each summed over rays.
 
     Args:
         t, delta, sigma: (n_rays, n_samples) float32; rgb: (n_rays, n_samples, 3)
@@ -301,13 +304,16 @@ def render_loss(
             target_depth, is_object: (n_rays,) float32; hit: (n_rays,) bool;
             n_hit: (1,) float32 (TrainingRays' fields).
         lambda_depth, lambda_density: finite weights >= 0.
+        free_space_margin: metres >= 0 (t and target_depth are camera-z
+            metres), or None: object rays add nothing to the density term
+            (the paper's loss).
 
     Returns:
         (4,) float32 [loss, colour, depth, density] (LOSS_NAMES),
         differentiable with respect to sigma and rgb.
     """
     return render_loss_using(None, t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit,
-                             lambda_depth, lambda_density)  # fmt: skip
+                             lambda_depth, lambda_density, free_space_margin)  # fmt: skip
 
 
 def render_loss_using(
@@ -324,6 +330,7 @@ def render_loss_using(
     n_hit: torch.Tensor,
     lambda_depth: float,
     lambda_density: float,
+    free_space_margin: Optional[float] = None,
 ) -> torch.Tensor:
     """:func:`render_loss` on the kernel family ``kernels``: "loop", "tiled",
     or None for the device's default. For comparing the families (tests,
@@ -332,11 +339,20 @@ def render_loss_using(
     _check_loss_inputs(t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit)
     lambda_depth = check_float("lambda_depth", lambda_depth, minimum=0.0)
     lambda_density = check_float("lambda_density", lambda_density, minimum=0.0)
+    margin = free_space_margin_value(free_space_margin)
     tiled = use_tiled(kernels, t.device)
     return _RenderLoss.apply(
-        t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit, lambda_depth, lambda_density,
-        tiled,
+        t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit,
+        (lambda_depth, lambda_density, margin), tiled,
     )  # fmt: skip
+
+
+def free_space_margin_value(free_space_margin: Optional[float]) -> float:
+    """The kernels' margin: ``free_space_margin`` checked (metres >= 0), or
+    FAR_AWAY for None (no object-ray sample is in front of D - FAR_AWAY)."""
+    if free_space_margin is None:
+        return float(_kernels().FAR_AWAY)
+    return check_float("free_space_margin", free_space_margin, minimum=0.0)
 
 
 def _loss(target_rgb, target_depth, is_object, hit, n_hit, lambdas, ray_losses, grad_losses):
@@ -346,7 +362,7 @@ def _loss(target_rgb, target_depth, is_object, hit, n_hit, lambdas, ray_losses, 
     c = warp_ctype
     return bundle(_kernels().Loss, target_rgb=c(target_rgb, wp.vec3), target_depth=c(target_depth),
                   is_object=c(is_object), hit=c(hit), n_hit=c(n_hit), lambda_depth=lambdas[0],
-                  lambda_density=lambdas[1], ray_losses=None if ray_losses is None else c(ray_losses),
+                  lambda_density=lambdas[1], free_space_margin=lambdas[2], ray_losses=None if ray_losses is None else c(ray_losses),
                   grad_losses=None if grad_losses is None else c(grad_losses))  # fmt: skip
 
 
@@ -355,7 +371,7 @@ class _RenderLoss(torch.autograd.Function):
     pass per ray from the saved weights and T_{i+1} (as render_rays)."""
 
     @staticmethod
-    def forward(ctx, t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit, l_d, l_s,
+    def forward(ctx, t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit, weights_margin,
                 tiled):  # fmt: skip
         k = _kernels()
         n_rays, n_samples = sigma.shape
@@ -370,13 +386,13 @@ class _RenderLoss(torch.autograd.Function):
         outputs = (colour, depth, opacity, weights, transmittance_after)
         args = [
             render_samples(t, delta, sigma, rgb, background),
-            _loss(*targets, (l_d, l_s), ray_losses, None),  # grad_losses: the backward's
+            _loss(*targets, weights_margin, ray_losses, None),  # grad_losses: the backward's
             composite(*outputs),
         ]
         ctx.tiled = tiled
         launch_compositing(k.render_loss_forward, n_rays, args, device, tiled=tiled)
         ctx.save_for_backward(t, delta, sigma, rgb, background, *targets, *outputs)
-        ctx.lambdas = (l_d, l_s)
+        ctx.lambdas = weights_margin  # (lambda_depth, lambda_density, free_space_margin)
         # One reduction of the per-ray terms (a fixed order: reproducible), over
         # contiguous rows, which torch sums faster than the columns of an
         # (n_rays, 4) tensor (benchmarks/profile_train_step.py).
@@ -401,4 +417,4 @@ class _RenderLoss(torch.autograd.Function):
                    background=None),  # the background is no parameter
         ]  # fmt: skip
         launch_compositing(k.render_loss_backward, sigma.shape[0], args, sigma.device, tiled=ctx.tiled)
-        return None, None, grad_sigma, grad_rgb, None, None, None, None, None, None, None, None, None
+        return None, None, grad_sigma, grad_rgb, None, None, None, None, None, None, None, None

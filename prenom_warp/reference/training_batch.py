@@ -107,6 +107,7 @@ def render_loss(
     n_hit: torch.Tensor,
     lambda_depth: float,
     lambda_density: float,
+    free_space_margin: Optional[float] = None,
 ) -> torch.Tensor:
     """Twin of :func:`prenom_warp.ops.training_batch.render_loss`: (4,)
     [loss, colour, depth, density], autograd by torch."""
@@ -117,6 +118,16 @@ def render_loss(
     colour_loss = (((colour - target) ** 2).sum(dim=1) / 3.0 * scale).sum()
     has_depth = (is_object > 0) & (target_depth > 0)
     depth_loss = torch.where(has_depth, (depth - target_depth).abs() * scale, torch.zeros_like(scale)).sum()
-    density_loss = (sigma.abs().sum(dim=1) * (1.0 - is_object) * scale).sum()
+    # The samples in the density term: all of a background ray's; an object
+    # ray's in front of its measured depth less the margin (none without one).
+    everything = torch.full_like(target_depth, float("inf"))
+    nothing = torch.full_like(target_depth, -float("inf"))
+    if free_space_margin is None:
+        object_cutoff = nothing
+    else:
+        object_cutoff = torch.where(target_depth > 0, target_depth - float(free_space_margin), nothing)
+    cutoff = torch.where(is_object > 0, object_cutoff, everything)
+    in_front = (t < cutoff[:, None]).to(sigma.dtype)
+    density_loss = ((sigma.abs() * in_front).sum(dim=1) * scale).sum()
     loss = colour_loss + lambda_depth * depth_loss + lambda_density * density_loss
     return torch.stack([loss, colour_loss, depth_loss, density_loss])
