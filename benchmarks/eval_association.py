@@ -23,7 +23,8 @@ time) and scored per object against the scene's ground-truth boxes:
   extents compared sorted (a yaw error of a quarter turn swaps them), of
   objects found once.
 
-    python benchmarks/eval_association.py --seeds 11 12 13 --sensor structured_light --masks segmenter
+    python benchmarks/eval_association.py --seeds 11 12 13 14 --sensor structured_light --masks segmenter
+    python benchmarks/eval_association.py --seeds --scene-dir ../shared/datasets/cube_diorama/room --stride 4
 
 Writes ``<out>/eval_association.json`` (per scene, per object, and the totals).
 """
@@ -66,11 +67,12 @@ def scene_folder(root: pathlib.Path, seed: int, args) -> pathlib.Path:
     return folder
 
 
-def ground_truth(folder: pathlib.Path) -> tuple[list[dict], float]:
-    meta = json.loads((folder / "transforms.json").read_text())
-    truths = [dict(name=o["name"], category=o["category"], T=np.asarray(o["T_world_object"]), size=np.asarray(o["size"]))
-              for o in meta["objects"]]
-    return truths, float(meta["generator"]["support_height"])
+def ground_truth(folder: pathlib.Path) -> list[dict]:
+    """The scene's ground-truth boxes, as its reader gives them (the real room's come from its fused depth)."""
+    from prenom_warp.data.datasets import open_sequence
+
+    return [dict(name=a.name, category=a.category, T=np.asarray(a.T_world_object), size=np.asarray(a.size))
+            for a in open_sequence(folder).annotations]
 
 
 def inside_fraction(points: np.ndarray, T: np.ndarray, size: np.ndarray, margin: float) -> float:
@@ -137,10 +139,11 @@ def map_scene(folder: pathlib.Path, args):
     from prenom_warp.data.datasets import open_sequence
     from prenom_warp.mapping import Mapper, MapperConfig
 
+    # prenom map's defaults but the training budget (it does not move the boxes) and the mesh resolution.
     config = MapperConfig(iterations=args.iterations, frame_iterations=args.frame_iterations, mesh_resolution=args.mesh_resolution,
                           trainer=dataclasses.replace(MapperConfig().trainer, n_rays=args.rays), device=args.device)
     mapper = Mapper(config)
-    sequence = open_sequence(folder)
+    sequence = open_sequence(folder, stride=args.stride)
     for frame in sequence:
         mapper.process_frame(frame)
     return mapper.finish(), mapper
@@ -148,7 +151,7 @@ def map_scene(folder: pathlib.Path, args):
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[11, 12, 13])
+    parser.add_argument("--seeds", type=int, nargs="*", default=[11, 12, 13, 14])
     parser.add_argument("--objects", type=int, default=5)
     parser.add_argument("--frames", type=int, default=36)
     parser.add_argument("--width", type=int, default=320)
@@ -161,6 +164,7 @@ def main(argv=None) -> int:
     parser.add_argument("--rays", type=int, default=1024)
     parser.add_argument("--mesh-resolution", type=int, default=32)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--stride", type=int, default=1, help="use every n-th frame")
     parser.add_argument("--scenes", type=pathlib.Path, default=pathlib.Path("build/eval_association/scenes"))
     parser.add_argument("--scene-dir", type=pathlib.Path, nargs="*", default=[], help="also score these Cube Diorama folders")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("build/eval_association"))
@@ -171,7 +175,7 @@ def main(argv=None) -> int:
     for folder in folders:
         start = time.perf_counter()
         objects, mapper = map_scene(folder, args)
-        truths, _ = ground_truth(folder)
+        truths = ground_truth(folder)
         result = score_scene(objects, truths)
         result.update(scene=str(folder), seconds=time.perf_counter() - start, timings=mapper.timings)
         scenes.append(result)

@@ -14,9 +14,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from prenom_warp.base.frames import CameraIntrinsics
 from prenom_warp.core.rays import ObjectState
-from prenom_warp.data.datasets.fusion import erode_at_depth_edges, fit_support_plane
+from prenom_warp.data.datasets.fusion import depth_mode_inliers, erode_at_depth_edges, fit_support_plane
 from prenom_warp.data.scenes import SceneConfig, generate_scene
 from prenom_warp.data.sensors import MaskNoise, SensorNoise
 from prenom_warp.mapping.association import AssociationConfig, Associator, observe
@@ -81,6 +80,16 @@ def test_mask_over_a_depth_edge_keeps_the_silhouette_only():
     assert erode_at_depth_edges(mask, depth, 0.05, 0).sum() == mask.sum()
 
 
+def test_depth_mode_drops_the_background_seen_through_the_mask():
+    rng = np.random.default_rng(2)
+    mug = rng.normal(1.5, 0.03, 900)  # the object's depths
+    wall = rng.uniform(2.6, 2.8, 100)  # the wall seen through the handle
+    keep = depth_mode_inliers(np.concatenate([mug, wall]), 4.0, 0.1)
+    assert keep[:900].mean() > 0.99 and not keep[900:].any()
+    chair = rng.uniform(1.0, 2.0, 500)  # a deep object keeps its whole depth range (the window follows its spread)
+    assert depth_mode_inliers(chair, 4.0, 0.1).all()
+
+
 def test_support_plane_needs_an_upward_normal():
     rng = np.random.default_rng(0)
     table = np.c_[rng.uniform(-0.3, 0.3, (400, 2)), rng.normal(0.0, 0.002, 400)]
@@ -142,3 +151,17 @@ def test_config_rejects_bad_values():
             dataclasses.replace(AssociationConfig(), **bad)
     with pytest.raises(InputValueError):
         StateConfig(noisy_extent_tail=0.6)
+
+
+def test_gaps_and_wrong_labels_leave_one_track_per_object():
+    # Detections missing in 30 % of the frames and wrong labels in 10 % (15x and 5x the segmenter preset's).
+    scene = _scene(7, mask_noise=MaskNoise(missing_probability=0.3, wrong_label_probability=0.1), n_frames=16,
+                   categories=("mug", "book", "laptop"))
+    boxes = _boxes(scene, AssociationConfig())
+    owners = []
+    for track, _ in boxes:
+        inside = [1.0 - _outside_fraction(track.points(), obj) for obj in scene.objects]
+        owner = scene.objects[int(np.argmax(inside))]
+        assert max(inside) > 0.9 and track.label == owner.category, (track.label, owner.category, max(inside))
+        owners.append(owner.name)
+    assert sorted(owners) == sorted(o.name for o in scene.objects)  # each object once: no split, no spurious track
