@@ -157,6 +157,12 @@ def main(argv=None) -> int:
         if not args.renders_only:
             runs[category] = chamfer_after_training(reference, compressed, args)
             rows += chamfer_table(category, runs[category], args.budgets)
+        _write(renders, rows, runs, sizes, args)  # after every category: a long CPU run keeps what it measured
+    print(_write(renders, rows, runs, sizes, args))
+    return 0
+
+
+def _write(renders: dict, rows: list, runs: dict, sizes: dict, args) -> str:
     env = environment(torch.device("cpu"))
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(str(args.out / "prior_compression.json"),
@@ -164,8 +170,7 @@ def main(argv=None) -> int:
                 "first_iteration": renders, "chamfer": rows, "runs": runs})
     text = _markdown(renders, rows, sizes, env, args)
     (args.out / "prior_compression.md").write_text(text)
-    print(text)
-    return 0
+    return text
 
 
 if __name__ == "__main__":
