@@ -274,6 +274,10 @@ def lofo_run_config(category: str, args) -> PriorRunConfig:
     return config
 
 
+class NoPriorMesh(RuntimeError):
+    """Meta-learning ended with a density that never crosses the mesh threshold (too few steps)."""
+
+
 def meta_learn(config: PriorRunConfig, source, device, families: dict, log=print):
     """A prior meta-learned (Reptile, as ``train_prior``) on the training split of ``source``."""
     start = time.perf_counter()
@@ -299,8 +303,8 @@ def meta_learn(config: PriorRunConfig, source, device, families: dict, log=print
                            grid_resolution=config.grid_resolution, threshold=config.mesh_threshold,
                            table_dtype=config.table_dtype)
     except InputValueError as exc:
-        raise SystemExit(f"{config.category}: the meta-learned prior has no usable mesh ({exc});"
-                         " meta-learn longer (--meta-steps, --inner-steps)") from exc
+        raise NoPriorMesh(f"{config.category}: the meta-learned prior has no usable mesh ({exc});"
+                          " meta-learn longer (--meta-steps, --inner-steps)") from exc
 
 
 def _lofo_prior(config: PriorRunConfig, source, families: dict, path: pathlib.Path, device, args):
@@ -546,8 +550,8 @@ def merge(folders: list, out: str) -> int:
     return 0
 
 
-QUICK = {"preset": "cpu", "n_test_tasks": 2, "seen_tasks": 1, "n_per_family": 6, "meta_steps": 6, "inner_steps": 60,
-         "n_train_tasks": 6, "mesh_resolution": 48, "n_samples": 10_000}  # --quick: a CPU smoke-size run
+# --quick: a CPU smoke-size run; meta-learning at the cpu preset's size (10 meta steps of 100 inner steps on 6 tasks).
+QUICK = {"preset": "cpu", "n_test_tasks": 2, "seen_tasks": 1, "n_per_family": 6, "mesh_resolution": 48, "n_samples": 10_000}
 
 
 def _defaults(args) -> None:
@@ -646,7 +650,12 @@ def main(argv=None) -> int:
     for category in args.categories:
         if args.mode == "lofo":
             print(f"{category}: leave one family out ({', '.join(FAMILIES[category])})", flush=True)
-            rows, learned = evaluate_lofo(category, device, args)
+            try:
+                rows, learned = evaluate_lofo(category, device, args)
+            except NoPriorMesh as exc:  # reported with the missing priors; the other categories go on
+                print(exc, flush=True)
+                missing.append(category)
+                continue
             results += rows
             priors += learned
             continue

@@ -327,31 +327,41 @@ def test_every_family_is_a_watertight_solid_in_the_canonical_frame(category):
         assert 0.6 < np.linalg.norm(mesh.extents) / np.linalg.norm(mean) < 1.8, where
 
 
-def _unit_surface_points(mesh, n=4000) -> np.ndarray:
-    scaled = mesh.copy()
-    scaled.apply_scale(1.0 / np.linalg.norm(scaled.extents))
-    return trimesh.sample.sample_surface(scaled, n, seed=0)[0]
+def _surface_distance(a, b, n: int = 3000) -> float:
+    """Symmetric mean distance between two meshes scaled to unit box diagonal: points sampled on
+    each, their exact distance to the other's triangles (open3d's raycasting scene)."""
+    import open3d as o3d
+
+    meshes = [m.copy() for m in (a, b)]
+    for m in meshes:
+        m.apply_scale(1.0 / np.linalg.norm(m.extents))
+    total = 0.0
+    for src, dst in ((meshes[0], meshes[1]), (meshes[1], meshes[0])):
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(np.asarray(dst.vertices, np.float32)), o3d.core.Tensor(np.asarray(dst.faces, np.uint32)))
+        points = trimesh.sample.sample_surface(src, n, seed=0)[0].astype(np.float32)
+        total += 0.5 * float(scene.compute_distance(o3d.core.Tensor(points)).numpy().mean())
+    return total
 
 
 @pytest.mark.parametrize("category", CATEGORY_NAMES)
 def test_families_differ_in_structure(category):
     """Every two families differ in shape, not only in colour: at unit box diagonal their surfaces are
-    apart (symmetric mean surface distance), and a structural statistic (box proportions, fill of the
-    box and of the convex hull, Euler number) tells most pairs apart."""
-    from scipy.spatial import cKDTree
-
+    apart, and a structural statistic (box proportions, fill of the box and of the convex hull,
+    Euler number) tells most pairs apart."""
     meshes = _family_meshes(category)
-    points = {f: _unit_surface_points(m) for f, m in meshes.items()}
     stats = {f: np.concatenate([m.extents / np.linalg.norm(m.extents),
                                 [m.volume / np.prod(m.extents), m.volume / m.convex_hull.volume]]) for f, m in meshes.items()}
     euler = {f: m.euler_number for f, m in meshes.items()}
     told_apart = 0
     pairs = [(a, b) for i, a in enumerate(meshes) for b in list(meshes)[i + 1:]]
     for a, b in pairs:
-        distance = 0.5 * (cKDTree(points[b]).query(points[a])[0].mean() + cKDTree(points[a]).query(points[b])[0].mean())
-        # 0.4% of the diagonal: the closest pair on seeds 0-2 (a ball's seams against its panels) is 0.6-0.8%;
-        # two seeds of one sphere family are 0.0% apart, 0.2% is the sampling noise of 4000 points.
-        assert distance > 0.004, (category, a, b, distance)
+        # 0.1% of the diagonal: the closest pair on seeds (0..2, 36), a classic ball against a
+        # basketball (the same sphere but for its grooves), is 0.17-0.22% apart; the other categories'
+        # closest pairs are 0.7% (laptop classic/gaming, keyboard lowprofile/tilted) and more; one mesh
+        # against itself is 0.
+        distance = _surface_distance(meshes[a], meshes[b])
+        assert distance > 0.001, (category, a, b, distance)
         told_apart += euler[a] != euler[b] or np.abs(stats[a] - stats[b]).max() > 0.03
     assert told_apart >= 0.5 * len(pairs), (category, told_apart, len(pairs))
 

@@ -1029,20 +1029,20 @@ def plant_broadleaf_parts(rng):
 
 def plant_succulent_parts(rng):
     """Succulent: a low square or round planter, a rosette of thick pointed leaves in rings."""
-    hp = _u(rng, 0.05, 0.08)
+    hp = _u(rng, 0.07, 0.1)
     if rng.random() < 0.5:
-        parts, soil_z, r_in = _box_pot(rng, _u(rng, 0.09, 0.13), hp)
+        parts, soil_z, r_in = _box_pot(rng, _u(rng, 0.13, 0.17), hp)
     else:
-        r = _u(rng, 0.045, 0.065)
+        r = _u(rng, 0.065, 0.085)
         parts, soil_z, r_in = _round_pot(rng, r * 0.9, r, hp)
     green = _pick(rng, [(110, 160, 120), (90, 140, 100), (140, 170, 110), (120, 120, 150)])
     center = np.array([0.0, 0.0, soil_z + 0.01])
-    parts.append(solid(*_sphere(center, 0.015), green))
+    parts.append(solid(*_sphere(center, 0.02), green))
     rings = int(rng.integers(2, 4))
     for ring in range(rings):
         n = int(rng.integers(6, 10))
         tilt = np.radians(85 - 22 * ring) * _u(rng, 0.9, 1.05)  # outer rings lie flatter
-        length = _u(rng, 0.035, 0.06) * (1.0 - 0.2 * ring)
+        length = _u(rng, 0.05, 0.08) * (1.0 - 0.2 * ring)
         for k in range(n):
             a = 2 * np.pi * (k + 0.5 * ring) / n
             d = np.array([np.sin(tilt) * np.cos(a), np.sin(tilt) * np.sin(a), np.cos(tilt)])
