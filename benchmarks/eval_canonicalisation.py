@@ -47,14 +47,17 @@ from _timing import environment, write_json  # noqa: E402
 from eval_priors import _run_config  # noqa: E402
 
 from prenom_warp.data.datasets.fusion import backproject  # noqa: E402
-from prenom_warp.mapping.canonicalisation import SWEEP_SCORES, CanonicalisationConfig, canonicalise  # noqa: E402
+from prenom_warp.mapping.canonicalisation import SCORE_PLACEMENTS, SWEEP_SCORES, CanonicalisationConfig, canonicalise  # noqa: E402
 from prenom_warp.mapping.object_state import StateConfig, box_from_points, estimate_yaw, yaw_rotation  # noqa: E402
 from prenom_warp.priors import find_prior  # noqa: E402
 from prenom_warp.priors.training import make_source  # noqa: E402
 from prenom_warp.data.render import RaycastRenderer, RenderObject, intrinsics_from_fov, look_at  # noqa: E402
-from prenom_warp.data.shapes import CATEGORY_NAMES  # noqa: E402
+from prenom_warp.data.shapes import CATEGORY_NAMES, ProceduralShapes  # noqa: E402
 
 WRONG_DEG = 30.0  # beyond the ICP step's acceptance range (CanonicalisationConfig.max_yaw_deg)
+WITHIN_DEG = (10.0, 20.0)  # the fractions of results this close to the true yaw
+FLIP_DEG = 150.0  # a half turn: more than this off (front for back)
+QUARTER_DEG = (60.0, 120.0)  # a quarter turn: between these
 # Depth (metres) given to the views' pixels that miss the shape: free space up to the room behind,
 # beyond any shape here (CanonicalisationConfig.free_space_cap clips what it can add).
 FAR_DEPTH_M = 10.0
@@ -92,16 +95,30 @@ def observe(mesh, yaw: float, arc_deg: float, rng: np.random.Generator, n_views:
     return np.concatenate(clouds, axis=0), views
 
 
-def evaluate_category(category: str, prior, args) -> dict:
+def shapes(category: str, prior, split: str, first: int, n: int):
+    """(source, instance ids) of ``split``: "test" or "train" of the split the prior was trained on
+    (``first`` onwards), or "fresh": procedural shapes of the prior's generator seed that its
+    training never drew (ids from its ``n_instances + first`` on)."""
     config = _run_config(prior, category, "paper")  # the shape source and split the prior was trained on
+    if split == "fresh":
+        if config.shapes:
+            raise SystemExit(f"{category}: --split fresh needs a procedural prior; this one was trained on {config.shapes}")
+        start = config.n_instances + first
+        source = ProceduralShapes(category, n_instances=start + n, seed=config.split_seed)
+        return source, source.instance_ids[start:start + n]
     source = make_source(config)
-    instances = source.split("test", seed=config.split_seed)[: args.instances]
+    return source, source.split(split, seed=config.split_seed)[first:first + n]
+
+
+def evaluate_category(category: str, prior, args) -> dict:
+    source, instances = shapes(category, prior, args.split, args.first, args.instances)
     rows = []
-    for k, instance in enumerate(instances):
+    for k, instance in enumerate(instances, start=args.first):
         mesh = source.mesh(instance)
         mesh.apply_scale(source.spec.mean_diagonal / float(np.linalg.norm(mesh.extents)))
-        for arc in args.arcs:
-            rng = np.random.default_rng([args.seed, k, int(arc)])
+        for seed, arc in ((seed, arc) for seed in args.seeds for arc in args.arcs):
+            # k: the instance's place in the split (not in this run's slice), so --first gives the same draws
+            rng = np.random.default_rng([seed, k, int(arc)])
             yaw = rng.uniform(-np.pi, np.pi)
             points, views = observe(mesh, yaw, arc, rng, args.views, args.width, args.height, args.device)
             if len(points) > args.max_points:  # the mapper's clouds are voxel-thinned; a random subset keeps the density
@@ -109,50 +126,74 @@ def evaluate_category(category: str, prior, args) -> dict:
             coarse_yaw = estimate_yaw(points, [], StateConfig())[0] if args.coarse == "estimate" else 0.0
             coarse = box_from_points(points, coarse_yaw, StateConfig())
             for method in _methods(args):
-                score, n_hypotheses, box, ratio, free = method
+                score, n_hypotheses, box, ratio, free, placement, margin = method
                 cfg = CanonicalisationConfig(sweep_score=score, n_hypotheses=n_hypotheses, icp=not args.no_icp,
-                                             icp_backend=args.icp_backend, box_hypotheses=box, long_side_ratio=ratio)
+                                             icp_backend=args.icp_backend, box_hypotheses=box, long_side_ratio=ratio,
+                                             score_placement=placement, ambiguity_margin=margin,
+                                             free_space_weight=args.free_space_weight,
+                                             flip_hypothesis=args.flip_hypothesis == "on")
                 t0 = time.perf_counter()
                 result = canonicalise(points, coarse, prior, cfg, device=args.sweep_device, views=views if free else None)
                 rows.append({
-                    "instance": instance, "arc_deg": float(arc), "method": _label(*method), "score": score,
+                    "instance": instance, "seed": int(seed), "arc_deg": float(arc), "method": _label(*method), "score": score,
                     "n_hypotheses": n_hypotheses, "box_hypotheses": box, "long_side_ratio": ratio, "free_space": free,
+                    "score_placement": placement, "ambiguity_margin": margin,
                     "seconds": time.perf_counter() - t0, "n_points": int(len(points)),
                     "coarse_yaw_deg": float(np.degrees(coarse_yaw)),
                     "true_yaw_deg": float(np.degrees(yaw)),
                     "sweep_error_deg": _wrap_deg(result.sweep_yaw_deg - np.degrees(yaw)),
                     "error_deg": _wrap_deg(result.yaw_deg - np.degrees(yaw)),
-                    "icp": result.icp,
+                    "icp": result.icp, "fallback": result.fallback, "margin": result.margin,
+                    "runner_up_error_deg": None if result.runner_up_yaw_deg is None else _wrap_deg(result.runner_up_yaw_deg - np.degrees(yaw)),
+                    "hypotheses": [dict(source=h["source"], error_deg=_wrap_deg(h["yaw_deg"] - np.degrees(yaw)), score_m=h["score_m"],
+                                        mesh_distance_m=h["mesh_distance_m"], free_space_m=h["free_space_m"])
+                                   for h in result.hypotheses],
                 })
         print(f"  {category} {instance}: " + ", ".join(
-            f"{r['method']}@{r['arc_deg']:.0f} {r['error_deg']:+.0f}" for r in rows if r["instance"] == instance), flush=True)
+            f"{r['method']}@{r['arc_deg']:.0f}/{r['seed']} {r['error_deg']:+.0f}{' (coarse)' if r['fallback'] else ''}"
+            for r in rows if r["instance"] == instance), flush=True)
     table = []
     for arc in args.arcs:
         for method in map(lambda m: _label(*m), _methods(args)):
-            errors = np.abs([r["error_deg"] for r in rows if r["arc_deg"] == float(arc) and r["method"] == method])
-            seconds = [r["seconds"] for r in rows if r["arc_deg"] == float(arc) and r["method"] == method]
-            table.append({"category": category, "arc_deg": float(arc), "method": method, "n": int(len(errors)),
-                          "median_error_deg": float(np.median(errors)), "wrong": int((errors > WRONG_DEG).sum()),
-                          "median_seconds": float(np.median(seconds))})
+            picked = [r for r in rows if r["arc_deg"] == float(arc) and r["method"] == method]
+            table.append({"category": category, "arc_deg": float(arc), "method": method, **summary(picked)})
     return {"category": category, "table": table, "rows": rows, "prior_provenance": prior.provenance}
 
 
+def summary(rows: list) -> dict:
+    """Counts over ``rows`` (errors with no symmetry: a half turn is wrong); a fallback counts by the coarse yaw's error."""
+    errors = np.abs([r["error_deg"] for r in rows])
+    committed = np.array([not r.get("fallback") for r in rows], dtype=bool)
+    return {
+        "n": int(len(errors)), "median_error_deg": float(np.median(errors)), "wrong": int((errors > WRONG_DEG).sum()),
+        **{f"within_{d:.0f}": int((errors <= d).sum()) for d in WITHIN_DEG},
+        "flips": int(((errors > FLIP_DEG) & committed).sum()),
+        "quarter_turns": int(((errors > QUARTER_DEG[0]) & (errors < QUARTER_DEG[1]) & committed).sum()),
+        "fallbacks": int((~committed).sum()),
+        "median_seconds": float(np.median([r["seconds"] for r in rows])),
+    }
+
+
 def _methods(args) -> list:
-    """(sweep_score, n_hypotheses, box_hypotheses, long_side_ratio, free_space) evaluated; all but the score need n > 1."""
+    """(sweep_score, n_hypotheses, box_hypotheses, long_side_ratio, free_space, score_placement, ambiguity_margin)
+    evaluated; all but the score need n > 1."""
     methods = []
     for n in args.hypotheses:
         for score in args.scores:
             if n == 1:
-                methods.append((score, 1, False, 0.0, False))
+                methods.append((score, 1, False, 0.0, False, "box", 0.0))
                 continue
             for box in args.box_hypotheses:
                 for ratio in args.long_side_ratios:
                     for free in args.free_space:
-                        methods.append((score, n, box == "on", float(ratio), free == "on"))
+                        for placement in args.placements:
+                            for margin in args.ambiguity_margins:
+                                methods.append((score, n, box == "on", float(ratio), free == "on", placement, float(margin)))
     return methods
 
 
-def _label(score: str, n_hypotheses: int, box: bool = False, ratio: float = 0.0, free: bool = False) -> str:
+def _label(score: str, n_hypotheses: int, box: bool = False, ratio: float = 0.0, free: bool = False,
+           placement: str = "box", margin: float = 0.0) -> str:
     if n_hypotheses == 1:
         return score
     label = f"{score}, {n_hypotheses} hypotheses"
@@ -162,20 +203,29 @@ def _label(score: str, n_hypotheses: int, box: bool = False, ratio: float = 0.0,
         label += f", long side {ratio:g}"
     if free:
         label += ", free space"
+    if placement != "box":
+        label += f", {placement}"
+    if margin:
+        label += f", margin {margin:g}"
     return label
 
 
 def _markdown(results: list, env: dict, args) -> str:
     methods = [_label(*m) for m in _methods(args)]
     counts = ", ".join(f"{r['category']} {len({row['instance'] for row in r['rows']})}" for r in results)
+    split = {"test": "held-out shapes (the prior's test split)", "train": "the prior's training shapes",
+             "fresh": "fresh shapes (its generator's, never drawn for its training)"}[args.split]
     lines = [
         "# Canonical-yaw accuracy of the prior sweep",
         "",
-        f"Device: {env['device_name']}; commit {env['commit']}; held-out shapes per category (up to {args.instances}):"
-        f" {counts};"
+        f"Device: {env['device_name']}; commit {env['commit']}; {split} per category (from {args.first}, up to {args.instances}):"
+        f" {counts}; seeds {' '.join(map(str, args.seeds))};"
         f" {args.views} views {args.width}x{args.height} over each arc; ICP {'off' if args.no_icp else 'on (' + args.icp_backend + ')'};"
         f" coarse box yaw {'estimated from the cloud (PCA or footprint)' if args.coarse == 'estimate' else '0'}.",
-        f"Error: |estimated - true yaw| after canonicalisation; wrong: more than {WRONG_DEG:.0f} degrees off.",
+        f"Error: |estimated - true yaw| after canonicalisation, no symmetry (a half turn is wrong); wrong: more than {WRONG_DEG:.0f}"
+        f" degrees off; within 10 / 20: at most 10 / 20 degrees off; flips: more than {FLIP_DEG:.0f} degrees off and"
+        f" quarter: {QUARTER_DEG[0]:.0f}-{QUARTER_DEG[1]:.0f} degrees off, both among committed results; coarse: fell back to"
+        " the coarse state (ambiguous; counted in the other columns by the coarse yaw's error).",
         "",
         "| category | arc (deg) | " + " | ".join(f"{m}: median error (deg) | {m}: wrong" for m in methods) + " |",
         "| --- | ---: | " + " | ".join("---: | ---:" for _ in methods) + " |",
@@ -187,6 +237,14 @@ def _markdown(results: list, env: dict, args) -> str:
                 (r,) = [t for t in result["table"] if t["arc_deg"] == float(arc) and t["method"] == method]
                 cells.append(f"{r['median_error_deg']:.1f} | {r['wrong']}/{r['n']}")
             lines.append(f"| {result['category']} | {arc:.0f} | " + " | ".join(cells) + " |")
+    lines += ["", "| category | method | n | within 10 | within 20 | wrong | flips | quarter | coarse |",
+              "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for result in results + [None]:
+        for method in methods:
+            rows = [row for res in (results if result is None else [result]) for row in res["rows"] if row["method"] == method]
+            t = summary(rows)
+            lines.append(f"| {'all' if result is None else result['category']} | {method} | {t['n']} | {t['within_10'] / t['n']:.2f}"
+                         f" | {t['within_20'] / t['n']:.2f} | {t['wrong']} | {t['flips']} | {t['quarter_turns']} | {t['fallbacks']} |")
     lines += ["", "| arc (deg) | " + " | ".join(f"{m}: wrong (all categories) | {m}: median time (s)" for m in methods) + " |",
               "| ---: | " + " | ".join("---: | ---:" for _ in methods) + " |"]
     for arc in args.arcs:
@@ -216,6 +274,19 @@ def main(argv=None) -> int:
     parser.add_argument("--free-space", nargs="+", choices=("on", "off"), default=["on"],
                         help="give canonicalise the views: hypotheses are charged for where the views saw past the prior mesh"
                              " (canonicalisation.free_space_weight; the mapper passes its keyframes)")
+    parser.add_argument("--placements", nargs="+", choices=SCORE_PLACEMENTS, default=[CanonicalisationConfig().score_placement],
+                        help="canonicalisation.score_placement values: where a hypothesis's prior mesh is scored (aligned:"
+                             " at its ICP's yaw and translation; box: at the box refit to the cloud)")
+    parser.add_argument("--ambiguity-margins", type=float, nargs="+", default=[CanonicalisationConfig().ambiguity_margin],
+                        help="canonicalisation.ambiguity_margin values (0: never fall back to the coarse state)")
+    parser.add_argument("--free-space-weight", type=float, default=CanonicalisationConfig().free_space_weight,
+                        help="canonicalisation.free_space_weight (with --free-space on)")
+    parser.add_argument("--flip-hypothesis", choices=("on", "off"), default="on",
+                        help="canonicalisation.flip_hypothesis: the sweep maximum's half turn joins the hypotheses")
+    parser.add_argument("--split", choices=("test", "train", "fresh"), default="test",
+                        help="shapes: the prior's test split (held out), its training split, or fresh procedural shapes"
+                             " its training never drew (to choose settings on, then report on the test split)")
+    parser.add_argument("--first", type=int, default=0, help="the first shape of the split taken")
     parser.add_argument("--coarse", choices=("estimate", "zero"), default="estimate",
                         help="coarse box yaw: the mapper's estimate from the cloud (PCA or footprint; no image lines here), "
                              "or 0 (an ablation)")
@@ -227,7 +298,8 @@ def main(argv=None) -> int:
     parser.add_argument("--icp-backend", choices=("auto", "torch", "open3d", "numpy"), default="auto",
                         help="canonicalisation's ICP (auto: torch on a CUDA sweep device, else open3d if importable)")
     parser.add_argument("--device", default="cpu", help="Warp device of the renders (cpu, cuda)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0],
+                        help="seeds of the yaws and views (each shape is observed once per seed and arc)")
     parser.add_argument("--out", default="build/eval_canonicalisation")
     args = parser.parse_args(argv)
     args.sweep_device = "cpu" if args.device == "cpu" else "cuda"

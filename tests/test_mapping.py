@@ -541,7 +541,7 @@ def test_box_hypotheses_find_the_yaw_of_a_box_like_prior_up_to_a_half_turn():
         sweep_only = canon.canonicalise(points, coarse, prior, canon.CanonicalisationConfig(box_hypotheses=False, long_side_ratio=0))
         with_box = canon.canonicalise(points, coarse, prior, canon.CanonicalisationConfig())
         assert abs(half(with_box.yaw_deg)) < 4.0, (yaw, with_box.hypotheses)
-        assert {h["source"] for h in with_box.hypotheses} == {"sweep", "box"}
+        assert {"sweep", "box"} <= {h["source"] for h in with_box.hypotheses} <= {"sweep", "box", "flip"}  # flip: the half turn
         assert sum(h["long_side"] == "conflict" for h in with_box.hypotheses) >= 2
         if yaw == 70.0:  # the sweep alone keeps its constant score's first yaw (0), then ICP: far off
             assert abs(half(sweep_only.yaw_deg)) > 20.0
@@ -1104,7 +1104,7 @@ def test_free_space_charges_the_hypotheses_whose_prior_mesh_stands_where_the_vie
     kept = [h for h in result.hypotheses if h["long_side"] == "ok"]
     assert [h["score_m"] for h in kept] == sorted(h["score_m"] for h in kept)
     for h in kept:
-        assert h["score_m"] == pytest.approx(h["mesh_distance_m"] + h["free_space_m"])
+        assert h["score_m"] == pytest.approx(h["mesh_distance_m"] + config.free_space_weight * h["free_space_m"])
         wrong = abs((h["yaw_deg"] - 30.0 + 180.0) % 360.0 - 180.0) > 30.0
         # 1 mm: silhouette round-off; the turned handles stand 1.5-2.5 cm into seen space (ad hoc run).
         assert (h["free_space_m"] > 0.01) if wrong else (h["free_space_m"] < 0.001), h

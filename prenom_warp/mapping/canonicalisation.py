@@ -89,6 +89,7 @@ __all__ = [
 ]
 
 SWEEP_SCORES = ("clipped", "raw")
+SCORE_PLACEMENTS = ("aligned", "box")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,6 +178,33 @@ class CanonicalisationConfig:
             given.
         free_space_window: odd pixel width of the depth neighbourhood whose
             minimum a point is compared with (1: its pixel alone).
+        score_placement: where a hypothesis's prior mesh is placed to be
+            scored (mesh distance and free space). "aligned" (the default):
+            where its accepted ICP put it, yaw and translation, the box's
+            size kept (the box before the ICP refit when the ICP was
+            rejected or off); "box": at the box refit to the cloud. The
+            prior mesh is a category's mean shape, and an instance's parts
+            sit elsewhere in its box (a display's panel anywhere from 0.2 to
+            0.7 of the box's depth): at the box, the offset costs the right
+            yaw as much as a half turn does, while the ICP's translation
+            moves the prior's main part onto the cloud's and leaves the
+            parts that break the symmetry (a display's neck, its tilt) to
+            decide. On 90 rendered clouds of 30 display shapes the prior
+            never saw, the aligned mesh distance ranked the true yaw above
+            its half turn in all 90, the box-placed score in 80
+            (``benchmarks/eval_canonicalisation.py``; docs/mapping.md).
+        flip_hypothesis: the half turn of the sweep's maximum joins the
+            hypotheses (unless one lies within ``max_yaw_deg`` of it), so
+            that the ambiguity check below always sees the other side.
+        ambiguity_margin: the chosen hypothesis must score at least this
+            fraction better than every kept hypothesis more than
+            ``max_yaw_deg`` from it (what the ICP step could not join to
+            it): ``(runner_up - best) / best >= ambiguity_margin``, scores as
+            above. Otherwise the observations do not tell the two apart
+            under the prior, and the result is the coarse state, unchanged
+            (``fallback: "coarse"``): the yaw from the image lines or the
+            cloud's footprint, the box fitted to the cloud at it; no side is
+            committed to. 0 turns the check off.
     """
 
     n_yaws: int = 180
@@ -196,11 +224,14 @@ class CanonicalisationConfig:
     recheck_until_deg: float = 180.0
     box_hypotheses: bool = True
     long_side_ratio: float = 1.15
-    free_space_weight: float = 1.0
+    free_space_weight: float = 0.25
     free_space_margin: float = 0.01
     free_space_cap: float = 0.05
     free_space_views: int = 16
     free_space_window: int = 5
+    score_placement: str = "aligned"
+    flip_hypothesis: bool = True
+    ambiguity_margin: float = 0.02
 
     def __post_init__(self):
         if isinstance(self.n_yaws, bool) or not isinstance(self.n_yaws, int) or self.n_yaws < 1:
@@ -236,6 +267,13 @@ class CanonicalisationConfig:
         window = self.free_space_window
         if isinstance(window, bool) or not isinstance(window, int) or window < 1 or window % 2 == 0:
             raise InputValueError(f"canonicalisation.free_space_window: expected an odd integer >= 1, got {window!r}")
+        if self.score_placement not in SCORE_PLACEMENTS:
+            raise InputValueError(f"canonicalisation.score_placement: expected one of {SCORE_PLACEMENTS}, got {self.score_placement!r}")
+        if not isinstance(self.flip_hypothesis, bool):
+            raise InputValueError(f"canonicalisation.flip_hypothesis: expected true or false, got {self.flip_hypothesis!r}")
+        margin = self.ambiguity_margin
+        if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not (np.isfinite(margin) and margin >= 0):
+            raise InputValueError(f"canonicalisation.ambiguity_margin: expected a fraction >= 0, got {margin!r}")
         for name in ("recheck_every_deg", "recheck_until_deg"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 360.0:
@@ -263,6 +301,18 @@ class CanonicalisationResult:
             ``free_space_m`` (None without views): None for a dropped
             conflict; ``score_m``: what chose), the chosen one first, the
             dropped ones last; empty when only one was tried.
+        margin: ``(runner_up - best) / best`` of the hypothesis scores, the
+            runner-up the best-scoring kept hypothesis more than
+            ``max_yaw_deg`` from the best (None: no such hypothesis, or one
+            hypothesis alone).
+        runner_up_yaw_deg: that runner-up's yaw (None without one).
+        fallback: None, or "coarse" when the margin was below
+            ``config.ambiguity_margin``: ``state`` is then the coarse state
+            given to :func:`canonicalise`, ``yaw_deg`` its yaw.
+        aligned_state: where the accepted ICP placed the prior mesh (the
+            box's size, the ICP's yaw and translation), the placement that
+            ``score_placement: "aligned"`` scores; None when no ICP was
+            accepted. Not in :meth:`info`.
     """
 
     state: ObjectState
@@ -276,6 +326,10 @@ class CanonicalisationResult:
     icp_fitness: float = 0.0
     sweep_density_clip: Optional[float] = None
     hypotheses: list = dataclasses.field(default_factory=list)
+    margin: Optional[float] = None
+    runner_up_yaw_deg: Optional[float] = None
+    fallback: Optional[str] = None
+    aligned_state: Optional[ObjectState] = None
 
     def info(self) -> dict:
         """JSON-safe summary (no arrays)."""
@@ -289,6 +343,9 @@ class CanonicalisationResult:
             icp_fitness=self.icp_fitness,
             sweep_density_clip=self.sweep_density_clip,
             hypotheses=[dict(h) for h in self.hypotheses],
+            margin=self.margin,
+            runner_up_yaw_deg=self.runner_up_yaw_deg,
+            fallback=self.fallback,
         )
 
 
@@ -325,8 +382,10 @@ def refine_with_icp(
 
     Returns:
         (state, info) with info ``icp`` ("accepted" / "rejected"),
-        ``icp_yaw_deg``, ``icp_translation`` (metres, of the box centre) and
-        ``icp_fitness``.
+        ``icp_yaw_deg``, ``icp_translation`` (metres, of the box centre),
+        ``icp_fitness`` and ``aligned_state``: the input box moved by the
+        ICP's correction, yaw and translation (the state returned keeps the
+        yaw only, its box refit to the cloud).
     """
     return refine_with_icp_batch(points, [state], mesh_vertices, mesh_faces, config, state_config, device)[0]
 
@@ -359,7 +418,8 @@ def refine_with_icp_batch(
         T_new = np.linalg.inv(T) @ state.T_world_object
         translation = float(np.linalg.norm(T_new[:3, 3] - state.T_world_object[:3, 3]))
         yaw_change = wrap_angle(state_yaw(ObjectState(T_new, state.size), R_wg) - state_yaw(state, R_wg))
-        info = dict(icp_yaw_deg=float(np.degrees(yaw_change)), icp_translation=translation, icp_fitness=fitness)
+        info = dict(icp_yaw_deg=float(np.degrees(yaw_change)), icp_translation=translation, icp_fitness=fitness,
+                    aligned_state=ObjectState(T_new, np.array(state.size, dtype=np.float64)))
         if translation > config.max_translation * diagonal or abs(np.degrees(yaw_change)) > config.max_yaw_deg:
             refined.append((state, dict(info, icp="rejected")))
         else:
@@ -420,9 +480,20 @@ def canonicalise(
             result.icp_yaw_deg, result.icp_translation, result.icp_fitness = info["icp_yaw_deg"], info["icp_translation"], info["icp_fitness"]
             if result.icp == "accepted":
                 result.yaw_deg = float(np.degrees(state_yaw(result.state, R_wg)))
+                result.aligned_state = info["aligned_state"]
+        accepted = [c for c in candidates if c.icp == "accepted"]
+        if config.score_placement == "aligned" and len(candidates) > 1 and accepted:
+            # Aligned again from the refit box: the first ICP started from a sweep peak up to half the
+            # hypothesis separation off and from the box at that yaw, and stops short of the alignment
+            # the scores compare (its translation within a box refit at a yaw 10-30 degrees away).
+            again = refine_with_icp_batch(points, [c.state for c in accepted], vertices, prior.mesh_faces, config, state_config,
+                                          device, box_points)
+            for result, (_, info) in zip(accepted, again):
+                if info["icp"] == "accepted":
+                    result.aligned_state = info["aligned_state"]
     if len(candidates) == 1:
         return candidates[0]
-    return _choose(candidates, sources, points, prior, config, device, views)
+    return _choose(candidates, sources, points, prior, config, device, views, state, state_config, R_wg)
 
 
 def _yaw_hypotheses(points, state: ObjectState, prior, config: CanonicalisationConfig, R_wg: np.ndarray, device,
@@ -444,14 +515,21 @@ def _yaw_hypotheses(points, state: ObjectState, prior, config: CanonicalisationC
                 if all(abs(wrap_angle(yaw - other)) > np.pi / config.n_yaws for other in yaws):
                     yaws.append(yaw)
                     sources.append("box")
+        flip = wrap_angle(yaws[0] + np.pi)
+        # A hypothesis within what the ICP step corrects stands for the half turn already.
+        if config.flip_hypothesis and all(abs(wrap_angle(flip - other)) > np.radians(config.max_yaw_deg) for other in yaws):
+            yaws.append(flip)
+            sources.append("flip")
     return yaws, sources, scores, clip
 
 
 def _choose(candidates: list, sources: list, points: np.ndarray, prior, config: CanonicalisationConfig, device,
-            views) -> CanonicalisationResult:
+            views, coarse: ObjectState, state_config: StateConfig, R_wg: np.ndarray) -> CanonicalisationResult:
     """The candidate whose cloud lies closest to the prior mesh placed at it (plus its free-space
-    violation with ``views``), among those the long-side check keeps (steps 5 and 6); its
-    ``hypotheses`` record every candidate, the chosen first, the dropped last."""
+    violation with ``views``), among those the long-side check keeps (steps 5-7); its
+    ``hypotheses`` record every candidate, the chosen first, the dropped last. Where the runner-up
+    more than ``max_yaw_deg`` away scores within ``ambiguity_margin`` of it, the coarse state
+    instead (step 7)."""
     vertices, faces = prior.mesh_vertices, prior.mesh_faces
     category_axis = category_long_axis(getattr(prior, "category", None), config.long_side_ratio)
     conflicts = [category_axis is not None and long_axis(c.state.size, config.long_side_ratio) not in (None, category_axis)
@@ -459,27 +537,59 @@ def _choose(candidates: list, sources: list, points: np.ndarray, prior, config: 
     if all(conflicts):  # the check drops hypotheses, never all of them
         conflicts = [False] * len(candidates)
     kept = [i for i, conflict in enumerate(conflicts) if not conflict]
+    placed = {i: _scored_state(candidates[i], config) for i in kept}
     distances, free_space = {}, {}
     used_views = []
     if views is not None and config.free_space_weight > 0:
         used_views = eroded_views(evenly_spread(list(views), config.free_space_views), config.free_space_window, device)
     for i in kept:
-        distances[i] = mesh_distance(points, candidates[i].state, vertices, faces, config.n_reference_points, config.seed)
+        distances[i] = mesh_distance(points, placed[i], vertices, faces, config.n_reference_points, config.seed)
     if used_views:  # every kept hypothesis's placed mesh against the views in one pass per view
-        references = [reference_points(vertices, faces, candidates[i].state, config.n_reference_points, config.seed) for i in kept]
+        references = [reference_points(vertices, faces, placed[i], config.n_reference_points, config.seed) for i in kept]
         violations = free_space_violations(references, used_views, config.free_space_margin, config.free_space_cap, device,
                                            config.free_space_window)
         free_space = dict(zip(kept, violations))
     scores = {i: distances[i] + config.free_space_weight * free_space.get(i, 0.0) for i in kept}
     order = sorted(kept, key=lambda i: scores[i])  # stable: ties keep the sweep's order
     best = candidates[order[0]]
-    best.hypotheses = [
+    hypotheses = [
         dict(source=sources[i], sweep_yaw_deg=candidates[i].sweep_yaw_deg, yaw_deg=candidates[i].yaw_deg, icp=candidates[i].icp,
              box_size_m=[float(v) for v in candidates[i].state.size], long_side="conflict" if conflicts[i] else "ok",
              mesh_distance_m=distances.get(i), free_space_m=free_space.get(i), score_m=scores.get(i))
         for i in order + [i for i in range(len(candidates)) if conflicts[i]]
     ]
+    # The runner-up: the best of the kept hypotheses the ICP step could not have joined to the best.
+    others = [i for i in order[1:] if abs(wrap_angle(np.radians(candidates[i].yaw_deg - best.yaw_deg))) > np.radians(config.max_yaw_deg)]
+    margin = runner_up = None
+    if others:
+        runner_up = candidates[others[0]].yaw_deg
+        margin = float((scores[others[0]] - scores[order[0]]) / max(scores[order[0]], 1e-12))
+    if margin is not None and margin < config.ambiguity_margin:
+        state = _coarse_fallback(points, coarse, category_axis, config, state_config, R_wg)
+        yaw = float(np.degrees(state_yaw(state, R_wg)))
+        return CanonicalisationResult(state, best.yaw_search, best.sweep_yaw_deg, yaw, best.scores,
+                                      sweep_density_clip=best.sweep_density_clip, hypotheses=hypotheses, margin=margin,
+                                      runner_up_yaw_deg=runner_up, fallback="coarse")
+    best.hypotheses, best.margin, best.runner_up_yaw_deg = hypotheses, margin, runner_up
     return best
+
+
+def _coarse_fallback(points: np.ndarray, coarse: ObjectState, category_axis: Optional[int], config: CanonicalisationConfig,
+                     state_config: StateConfig, R_wg: np.ndarray) -> ObjectState:
+    """The coarse state, its box's axes turned by the fewest quarter turns that put its long side where the
+    category's is (the long-side check, an observation of the box's aspect; the coarse yaw is only known
+    modulo a quarter turn); the coarse state itself where the category or the box has no long side."""
+    if category_axis is None or long_axis(coarse.size, config.long_side_ratio) in (None, category_axis):
+        return coarse
+    # A quarter turn swaps the box's horizontal axes; the box is refit to the cloud there (same extents).
+    return box_from_points(points, state_yaw(coarse, R_wg) + np.pi / 2.0, state_config)
+
+
+def _scored_state(candidate: CanonicalisationResult, config: CanonicalisationConfig) -> ObjectState:
+    """Where a hypothesis's prior mesh is placed to be scored (``config.score_placement``)."""
+    if config.score_placement == "aligned" and candidate.aligned_state is not None:
+        return candidate.aligned_state
+    return candidate.state
 
 
 def box_turns(yaw: float) -> list:
