@@ -5,11 +5,11 @@ caster (one row per category, seen from the front-left, the user's side,
 so the canonical frame shows: screens face the viewer, mug handles point
 right-back along +x) and one frame of a synthetic table-top scene as RGB,
 depth and instance mask side by side (boxes and categories drawn on the
-mask). The families sheet has one row per category and one instance of
-each of its families (``FAMILIES``) per column, the family named under it.
+mask). With ``--families``, also a sheet with one row per category and one
+instance of each of its families (``FAMILIES``) per column, the family named under it.
 Images are composed with numpy and OpenCV.
 
-    python examples/shapes_gallery.py [--device cuda] [--small] [--out build/shapes_gallery]
+    python examples/shapes_gallery.py [--device cuda] [--small] [--families] [--out build/shapes_gallery]
 """
 
 from __future__ import annotations
@@ -75,8 +75,10 @@ def _colorize_mask(mask: np.ndarray, detections) -> np.ndarray:
 class Example:
     """Render the contact sheet and the sample frame; ``small`` for a quick CPU run."""
 
-    def __init__(self, device: str = "cpu", small: bool = False, out_dir=_ROOT / "build" / "shapes_gallery"):
+    def __init__(self, device: str = "cpu", small: bool = False, out_dir=_ROOT / "build" / "shapes_gallery",
+                 families: bool = False):
         self.device = device
+        self.families = families  # also the families sheet (families.png)
         self.small = small
         self.out_dir = pathlib.Path(out_dir)
         self.n_instances = 2 if small else 6
@@ -144,8 +146,10 @@ class Example:
 
         self.out_dir.mkdir(parents=True, exist_ok=True)
         written = []
-        for name, make in (("contact_sheet.png", self.contact_sheet), ("families.png", self.families_sheet),
-                           ("synthetic_frame.png", self.sample_frame)):
+        sheets = [("contact_sheet.png", self.contact_sheet), ("synthetic_frame.png", self.sample_frame)]
+        if self.families:
+            sheets.append(("families.png", self.families_sheet))
+        for name, make in sheets:
             start = time.perf_counter()
             path = self.out_dir / name
             cv2.imwrite(str(path), make())
@@ -159,5 +163,6 @@ if __name__ == "__main__":
     parser.add_argument("--device", default="cpu", help="Warp device: cpu, cuda, cuda:1, ...")
     parser.add_argument("--small", action="store_true", help="a quick low-resolution run")
     parser.add_argument("--out", default=str(_ROOT / "build" / "shapes_gallery"))
+    parser.add_argument("--families", action="store_true", help="also the families sheet: one instance of every shape family")
     args = parser.parse_args()
-    Example(args.device, args.small, args.out).run()
+    Example(args.device, args.small, args.out, families=args.families).run()
