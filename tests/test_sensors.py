@@ -62,6 +62,9 @@ def _only(noise: SensorNoise, **fields) -> SensorNoise:
 # --------------------------------------------------------------------------- depth
 
 
+NOISY_SENSOR_PRESETS = ("structured_light", "stereo", "scannet_like")
+
+
 def test_ideal_is_bit_identical_to_no_noise():
     box = trimesh.creation.box((0.3, 0.3, 0.3))
     renderer = RaycastRenderer([RenderObject(box, None, 7, "box")], threads=1)
@@ -277,6 +280,21 @@ def test_task_files_store_the_new_fields():
     old = {k: v for k, v in dataclasses.asdict(SensorNoise.scannet_like()).items()
            if k in ("depth_sigma", "depth_sigma_quadratic", "missing_fraction", "edge_missing_px", "edge_jump", "mask_erosion_px")}
     assert SensorNoise(**old) == SensorNoise.scannet_like()  # a task file written before the new fields
+
+
+@pytest.mark.parametrize("preset", NOISY_SENSOR_PRESETS)
+def test_reconstruction_tasks_render_with_every_sensor_preset(preset):
+    """make_task applies a task's sensor noise with its camera (the grazing-angle holes need it)."""
+    from prenom_warp.data.shapes import ProceduralShapes
+    from prenom_warp.data.tasks import TaskConfig, make_task
+
+    source = ProceduralShapes("book", n_instances=4, seed=0)
+    config = TaskConfig(width=48, height=36, n_train_views=(3, 3), n_test_views=(1, 1))
+    clean = make_task(source, source.split("train", seed=0)[0], seed=3, config=config)
+    noisy = make_task(source, source.split("train", seed=0)[0], seed=3,
+                      config=dataclasses.replace(config, noise=SensorNoise.preset(preset)))  # fmt: skip
+    changed = [not np.array_equal(a.depth, b.depth) for a, b in zip(clean.train_views, noisy.train_views)]
+    assert any(changed)
 
 
 # --------------------------------------------------------------------------- masks

@@ -237,7 +237,7 @@ def make_task(
         result = renderer.render(config.intrinsics, poses, face_index=False)
     with stage("noise"):
         if config.noise is not None:
-            add_sensor_noise(result, config.noise, noise_seed)
+            add_sensor_noise(result, config.noise, noise_seed, intrinsics=config.intrinsics)
     with stage("frames"):
         frames = renderer.frames(result, config.intrinsics, poses)
     return ReconstructionTask(
