@@ -138,10 +138,11 @@ PRIOR_GROUPS = (("display", "laptop", "chair"), ("mug", "ball", "keyboard"), ("m
 
 def _eval_priors(ctx: Context) -> list:
     if ctx.quick:
-        return [ctx.script("eval_priors.py", "--device", ctx.device, "--preset", "cpu", "--categories", "mug",
+        # --mode shipped: this benchmark scores the shipped priors (eval_priors' default, lofo, meta-learns its own).
+        return [ctx.script("eval_priors.py", "--mode", "shipped", "--device", ctx.device, "--preset", "cpu", "--categories", "mug",
                            "--n-test-tasks", 1, "--budgets", 5, 10, "--out", ctx.folder("eval_priors"))]  # fmt: skip
     parts = [ctx.folder("eval_priors") / f"part{k}" for k in range(len(PRIOR_GROUPS))]
-    side_by_side = [ctx.script("eval_priors.py", "--device", ctx.device, "--n-test-tasks", 3, "--mesh-prior-fill",
+    side_by_side = [ctx.script("eval_priors.py", "--mode", "shipped", "--device", ctx.device, "--n-test-tasks", 3, "--mesh-prior-fill",
                                "--categories", *group, "--out", part) for group, part in zip(PRIOR_GROUPS, parts)]  # fmt: skip
     return [side_by_side, ctx.script("eval_priors.py", "--merge", *parts, "--out", ctx.folder("eval_priors"))]
 
