@@ -17,7 +17,9 @@ A short warm-up run on the first frames comes first (CUDA context, kernels).
 Backends: ``open3d`` (CPU, when installed) and ``torch`` (the device given).
 
     python benchmarks/bench_tracking.py --device cuda --out build/bench/tracking.json
-    python benchmarks/bench_tracking.py --device cpu --sequences orbit --scale 0.25 --orbit-frames 300
+    python benchmarks/bench_tracking.py --device cpu --sequences orbit --scale 0.25 --orbit-frames 300 --threads 1
+    python benchmarks/bench_tracking.py --device cpu --sequences suite,orbit --save-frames build/tracking-frames --no-track
+    python benchmarks/bench_tracking.py --device cuda --frames build/tracking-frames   # where Warp or trimesh is missing
 """
 
 from __future__ import annotations
@@ -35,7 +37,6 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import environment, write_json  # noqa: E402
 
-from prenom_warp.data.scenes import SceneConfig, generate_scene  # noqa: E402
 from prenom_warp.tracking import Tracker, TrackingConfig  # noqa: E402
 from prenom_warp.tracking.odometry import resolve_backend  # noqa: E402
 
@@ -44,15 +45,46 @@ ROOM = ROOT.parent / "shared" / "datasets" / "cube_diorama" / "room"
 SEQUENCES = ("room", "suite", "orbit")
 
 
-def _scene_config(n_frames: int, scale: float) -> SceneConfig:
+def _scene_config(n_frames: int, scale: float):
+    from prenom_warp.data.scenes import SceneConfig
+
     base = SceneConfig()
     width, height = int(round(base.width * scale)), int(round(base.height * scale))
     return SceneConfig(n_frames=n_frames, width=width, height=height, focal=base.focal * scale,
                        cx=(width - 1) / 2.0, cy=(height - 1) / 2.0)
 
 
+def save_frames(path: pathlib.Path, frames: list) -> None:
+    """Frames as 8-bit colour, depth in 0.1 mm steps and poses in one compressed .npz (numpy only to read back)."""
+    k = frames[0].intrinsics
+    np.savez_compressed(
+        path,
+        rgb=np.stack([np.round(f.rgb * 255).astype(np.uint8) for f in frames]),
+        depth=np.stack([np.round(f.depth * 1e4).clip(0, 65535).astype(np.uint16) for f in frames]),
+        poses=np.stack([f.T_world_camera for f in frames]),
+        intrinsics=np.array([k.fx, k.fy, k.cx, k.cy, k.width, k.height], dtype=np.float64),
+    )
+
+
+def read_frames(path: pathlib.Path) -> list:
+    """The frames :func:`save_frames` wrote."""
+    from prenom_warp.base.frames import CameraIntrinsics, RGBDFrame
+
+    data = np.load(path)
+    fx, fy, cx, cy, w, h = data["intrinsics"].tolist()
+    k = CameraIntrinsics(fx, fy, cx, cy, int(w), int(h))
+    return [RGBDFrame((rgb / 255.0).astype(np.float32), (depth / 1e4).astype(np.float32), pose, k, index=i)
+            for i, (rgb, depth, pose) in enumerate(zip(data["rgb"], data["depth"], data["poses"]))]
+
+
 def load_frames(name: str, args) -> list:
     """The decoded frames of one sequence (their poses the ground truth), or [] when it is absent."""
+    if args.frames is not None:
+        path = args.frames / f"{name}.npz"
+        if not path.exists():
+            print(f"{name}: {path} absent, skipped", file=sys.stderr)
+            return []
+        return read_frames(path)[: args.max_frames or None]
     if name == "room":
         from prenom_warp.data.datasets import open_sequence
 
@@ -61,6 +93,8 @@ def load_frames(name: str, args) -> list:
             return []
         sequence = open_sequence(args.room, "cube_diorama")
         return [sequence[i] for i in range(min(len(sequence), args.max_frames or len(sequence)))]
+    from prenom_warp.data.scenes import generate_scene
+
     n_frames = 100 if name == "suite" else args.orbit_frames
     seed = args.suite_seed if name == "suite" else args.orbit_seed
     scene = generate_scene(seed, _scene_config(n_frames, args.scale), device=args.render_device)
@@ -120,17 +154,33 @@ def main(argv=None) -> dict:
     parser.add_argument("--suite-seed", type=int, default=2)
     parser.add_argument("--max-frames", type=int, default=None, help="track only the first frames of each sequence")
     parser.add_argument("--render-device", default=None, help="Warp device rendering the generated scenes (default: --device)")
+    parser.add_argument("--save-frames", type=pathlib.Path, default=None, metavar="DIR",
+                        help="also write each sequence's frames to DIR/NAME.npz (8-bit colour, 0.1 mm depth)")
+    parser.add_argument("--frames", type=pathlib.Path, default=None, metavar="DIR",
+                        help="read the sequences from DIR/NAME.npz (--save-frames) instead of rendering or decoding them: "
+                             "for a machine without the renderer's dependencies")
+    parser.add_argument("--no-track", dest="track_none", action="store_true", help="only write --save-frames, track nothing")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's own)")
     parser.add_argument("--out", default=str(ROOT / "build" / "bench" / "tracking.json"))
     args = parser.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     args.render_device = args.render_device or args.device
     config = TrackingConfig()
     results = dict(environment=environment(torch.device(args.device)), config=dataclasses.asdict(config),
-                   scale=args.scale, sequences={})
+                   scale=args.scale, torch_threads=torch.get_num_threads(), argv=sys.argv[1:] if argv is None else list(argv),
+                   sequences={})
     for name in args.sequences.split(","):
         if name not in SEQUENCES:
             parser.error(f"--sequences: unknown {name!r} (expected {', '.join(SEQUENCES)})")
         frames = load_frames(name, args)
         if not frames:
+            continue
+        if args.save_frames is not None:
+            args.save_frames.mkdir(parents=True, exist_ok=True)
+            save_frames(args.save_frames / f"{name}.npz", frames)
+            print(f"{name}: wrote {args.save_frames / (name + '.npz')}", flush=True)
+        if args.track_none:
             continue
         k = frames[0].intrinsics
         runs = {}

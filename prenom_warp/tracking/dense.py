@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from prenom_warp.base.errors import InputValueError
 from prenom_warp.base.frames import CameraIntrinsics
 
-__all__ = ["OdometryConfig", "OdometryResult", "RGBDPyramid", "dense_odometry", "intensity", "se3_exp"]
+__all__ = ["OdometryConfig", "OdometryResult", "RGBDPyramid", "dense_odometry", "intensity", "se3_exp", "solve_step"]
 
 # ITU-R BT.601 luma, open3d's RGB-to-intensity conversion.
 _LUMA = (0.299, 0.587, 0.114)
@@ -49,6 +49,9 @@ _MIN_INLIERS = 30
 # The largest Gauss-Newton step (metres, radians): a step beyond it is shortened (a trust region
 # against a near-singular system; frame-to-frame motion is centimetres).
 _MAX_STEP = 0.1
+_DAMPING = 1e-6
+# A level stops once a step moves less than this (metres, radians): the next would not change the result.
+_CONVERGED = 1e-6
 
 
 @dataclass(frozen=True)
@@ -107,14 +110,25 @@ def intensity(rgb: torch.Tensor) -> torch.Tensor:
     return rgb @ weights
 
 
-def se3_exp(xi: torch.Tensor) -> torch.Tensor:
-    """(4, 4) exp of the twist xi = (translation, rotation) (6,), float64."""
-    twist = torch.zeros(4, 4, dtype=xi.dtype, device=xi.device)
-    v, w = xi[:3], xi[3:]
-    twist[0, 1], twist[0, 2], twist[1, 2] = -w[2], w[1], -w[0]
-    twist[1, 0], twist[2, 0], twist[2, 1] = w[2], -w[1], w[0]
+def se3_exp(xi) -> np.ndarray:
+    """(4, 4) float64 exp of the twist xi = (translation, rotation) (6,) (scipy's matrix exponential)."""
+    from scipy.linalg import expm
+
+    v, w = np.asarray(xi, dtype=np.float64)[:3], np.asarray(xi, dtype=np.float64)[3:]
+    twist = np.zeros((4, 4))
+    twist[:3, :3] = [[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]]
     twist[:3, 3] = v
-    return torch.linalg.matrix_exp(twist)
+    return expm(twist)
+
+
+def solve_step(system: np.ndarray) -> np.ndarray:
+    """The Gauss-Newton step (6,) of an augmented system ``[[H, b], [b^T, r^T r]]`` (7, 7), float64;
+    a step beyond the trust region (``_MAX_STEP``) is shortened."""
+    H, b = system[:6, :6], system[:6, 6]
+    # The damping keeps a degenerate level (no texture, one plane) solvable.
+    step = -np.linalg.solve(H + _DAMPING * (1.0 + np.trace(H) / 6) * np.eye(6), b)
+    largest = np.abs(step).max()
+    return step * (_MAX_STEP / largest) if largest > _MAX_STEP else step
 
 
 def _level_intrinsics(k: CameraIntrinsics, level: int) -> tuple[float, float, float, float]:
@@ -228,8 +242,8 @@ class RGBDPyramid:
         return self._sources[level]
 
 
-def _normal_equations(pyramid_target: torch.Tensor, points, gray_src, T, k, config: OdometryConfig):
-    """H (6, 6), b (6,), inlier count, sum of squared depth residuals at the estimate ``T`` (float32 4x4)."""
+def _normal_equations(pyramid_target: torch.Tensor, points, gray_src, T, k, config: OdometryConfig) -> torch.Tensor:
+    """The normal equations at the estimate ``T`` (float32 4x4): see the return statement."""
     fx, fy, cx, cy = k
     h, w = pyramid_target.shape[-2:]
     p = points @ T[:3, :3].T + T[:3, 3]
@@ -253,12 +267,13 @@ def _normal_equations(pyramid_target: torch.Tensor, points, gray_src, T, k, conf
             a = a - torch.tensor([0.0, 0.0, 1.0], dtype=a.dtype, device=a.device)
         return torch.cat([a, torch.cross(p, a, dim=1)], dim=1)
 
-    j_i = jacobian(gx_i, gy_i, False) * weight[:, None]
-    j_d = jacobian(gx_d, gy_d, True) * weight[:, None]
-    li, ld = 1.0 - config.lambda_depth, config.lambda_depth
-    H = li * j_i.T @ j_i + ld * j_d.T @ j_d
-    b = li * j_i.T @ (r_i * weight) + ld * j_d.T @ (r_d * weight)
-    return H, b, weight.sum(), (r_d * r_d * weight).sum()
+    si, sd = (1.0 - config.lambda_depth) ** 0.5, config.lambda_depth**0.5
+    rows_i = torch.cat([jacobian(gx_i, gy_i, False), r_i[:, None]], dim=1) * (si * weight)[:, None]
+    rows_d = torch.cat([jacobian(gx_d, gy_d, True), r_d[:, None]], dim=1) * (sd * weight)[:, None]
+    rows = torch.cat([rows_i, rows_d])
+    # One (51,) tensor: the augmented system [[H, b], [b^T, r^T r]] (7, 7), the inlier count and the
+    # inliers' squared depth residuals; a single device-to-host copy per step.
+    return torch.cat([(rows.T @ rows).flatten(), weight.sum()[None], (r_d * r_d * weight).sum()[None]])
 
 
 def dense_odometry(
@@ -278,25 +293,29 @@ def dense_odometry(
     if len(source.levels) != len(config.iterations) or len(target.levels) != len(config.iterations):
         raise InputValueError("dense_odometry: the pyramids must have one level per entry of config.iterations")
     device = source.levels[0][0].device
-    T = torch.as_tensor(np.eye(4) if init is None else np.asarray(init, dtype=np.float64), dtype=torch.float64, device=device)
-    step = torch.zeros(6, dtype=torch.float64, device=device)
-    damping = 1e-6 * torch.eye(6, dtype=torch.float64, device=device)  # keeps a degenerate level (no texture) solvable
+    T = np.eye(4) if init is None else np.array(init, dtype=np.float64)
+    step_norm = 0.0
+    # The 6x6 solve and the exponential run on the host in float64: one small copy per step, and
+    # no chain of tiny kernels (a GPU's matrix_exp and solve cost more than the residuals).
     for level in reversed(range(len(config.iterations))):
         k = _level_intrinsics(source.intrinsics, level)
         points, gray = source.source(level)
         tgt = target.target(level)
         for _ in range(config.iterations[len(config.iterations) - 1 - level]):
-            H, b, n_inliers, _ = _normal_equations(tgt, points, gray, T.to(torch.float32), k, config)
-            H, b = H.to(torch.float64), b.to(torch.float64)
-            step = -torch.linalg.solve(H + damping * (1.0 + H.diagonal().mean()), b)
-            # Without synchronising the device: no step from too few inliers, a shortened step beyond the trust region.
-            scale = torch.clamp(_MAX_STEP / step.abs().max().clamp(min=1e-12), max=1.0) * (n_inliers >= _MIN_INLIERS)
-            step = step * scale
+            system = _normal_equations(tgt, points, gray, torch.as_tensor(T, dtype=torch.float32, device=device), k, config)
+            system = system.double().cpu().numpy()
+            if system[49] < _MIN_INLIERS or not np.all(np.isfinite(system)):
+                break
+            step = solve_step(system[:49].reshape(7, 7))
             T = se3_exp(step) @ T
+            step_norm = float(np.abs(step).max())
+            if step_norm < _CONVERGED:
+                break
     points, gray = source.source(0)
-    _, _, n_inliers, sq = _normal_equations(target.target(0), points, gray, T.to(torch.float32), _level_intrinsics(source.intrinsics, 0), config)
-    T_np = T.cpu().numpy()
-    n_inliers, sq, step_norm = float(n_inliers), float(sq), float(step.norm())
+    final = _normal_equations(target.target(0), points, gray, torch.as_tensor(T, dtype=torch.float32, device=device),
+                              _level_intrinsics(source.intrinsics, 0), config).double().cpu().numpy()
+    n_inliers, sq = float(final[49]), float(final[50])
+    T_np = T
     n_points = max(len(points), 1)
     finite = bool(np.all(np.isfinite(T_np)))
     return OdometryResult(

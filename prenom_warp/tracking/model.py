@@ -30,7 +30,7 @@ import torch
 
 from prenom_warp.base.errors import InputValueError
 from prenom_warp.base.frames import CameraIntrinsics
-from .dense import se3_exp
+from .dense import se3_exp, solve_step
 
 __all__ = ["PointModel", "ModelAlignment", "frame_points", "align_to_model", "align_to_model_open3d"]
 
@@ -96,6 +96,10 @@ def _voxel_keys(ijk: torch.Tensor) -> torch.Tensor:
         raise InputValueError("PointModel: a point lies beyond 2^20 voxels of the origin (wrong depth scale?)")
     shifted = ijk + _KEY_OFFSET
     return (shifted[:, 0] << (2 * _KEY_BITS)) | (shifted[:, 1] << _KEY_BITS) | shifted[:, 2]
+
+
+# A match's model and frame normals must be within 30 degrees.
+_NORMAL_COSINE = 0.866
 
 
 class PointModel:
@@ -169,38 +173,44 @@ def align_to_model(
     depth = torch.as_tensor(depth, dtype=torch.float32, device=model.device)
     h, w = depth.shape
     vertex = torch.zeros(h, w, 3, dtype=torch.float32, device=model.device)
-    points, _, rows, cols = frame_points(depth, k, depth_max)
+    normal_map = torch.zeros(h, w, 3, dtype=torch.float32, device=model.device)
+    points, normals, rows, cols = frame_points(depth, k, depth_max)
     vertex[rows, cols] = points
+    normal_map[rows, cols] = normals
     m, n_m = model.points, model.normals
-    T = torch.as_tensor(init, dtype=torch.float64, device=model.device)
-    result = None
+    if len(m) == 0:
+        return None
+    T = np.array(init, dtype=np.float64)
     for it in range(iterations + 1):
-        Tf = T.to(torch.float32)
+        Tf = torch.as_tensor(T, dtype=torch.float32, device=model.device)
         cam = (m - Tf[:3, 3]) @ Tf[:3, :3]  # R^T (m - t)
         z = cam[:, 2].clamp(min=1e-6)
         u = torch.round(k.fx * cam[:, 0] / z + k.cx).long()
         v = torch.round(k.fy * cam[:, 1] / z + k.cy).long()
         in_view = (cam[:, 2] > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        idx = torch.nonzero(in_view, as_tuple=True)[0]
-        if len(idx) == 0:
-            return None
-        vc = vertex[v[idx], u[idx]]
+        # Masks over all model points rather than an index of those in view: no device sync.
+        u, v = u.clamp(0, w - 1), v.clamp(0, h - 1)
+        vc = vertex[v, u]
         world = vc @ Tf[:3, :3].T + Tf[:3, 3]
-        diff = world - m[idx]
-        normal = n_m[idx]
-        r = (diff * normal).sum(1)
-        inlier = (vc[:, 2] > 0) & (diff.norm(dim=1) < max_distance)
+        diff = world - m
+        r = (diff * n_m).sum(1)
+        # A model point on a surface the frame does not see (the back of a thin book, the table's
+        # underside) projects onto the visible surface a few centimetres off: the normals must agree.
+        frame_normal = normal_map[v, u] @ Tf[:3, :3].T
+        agree = (frame_normal * n_m).sum(1) > _NORMAL_COSINE
+        inlier = in_view & (vc[:, 2] > 0) & (diff.norm(dim=1) < max_distance) & agree
         weight = inlier.to(torch.float32)
-        n_inliers = int(inlier.sum())
-        result = ModelAlignment(T.cpu().numpy(), n_inliers / len(idx), float(torch.sqrt((r * r * weight).sum() / max(n_inliers, 1))), n_inliers)
+        rows = torch.cat([n_m, torch.cross(world, n_m, dim=1), r[:, None]], dim=1) * weight[:, None]
+        system = torch.cat([(rows.T @ rows).flatten(), weight.sum()[None], in_view.sum()[None].to(torch.float32)])
+        system = system.double().cpu().numpy()
+        n_inliers, n_view = int(system[49]), int(system[50])
+        if n_view == 0:
+            return None
         if it == iterations or n_inliers < 6:
             break
-        J = torch.cat([normal, torch.cross(world, normal, dim=1)], dim=1) * weight[:, None]
-        H = (J.T @ J).to(torch.float64)
-        b = (J.T @ (r * weight)).to(torch.float64)
-        step = -torch.linalg.solve(H + 1e-9 * torch.eye(6, dtype=torch.float64, device=H.device) * (1 + H.diagonal().mean()), b)
-        T = se3_exp(step) @ T
-    return result
+        T = se3_exp(solve_step(system[:49].reshape(7, 7))) @ T
+    rmse = float(np.sqrt(max(system[48], 0.0) / max(n_inliers, 1)))  # r^T r of the inliers
+    return ModelAlignment(T, n_inliers / n_view, rmse, n_inliers)
 
 
 def align_to_model_open3d(
