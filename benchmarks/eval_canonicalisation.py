@@ -17,13 +17,26 @@ from the cloud, ``zero`` at yaw 0, an ablation; ``--free-space on`` gives
 canonicalise the views, so that each hypothesis is also charged for how far
 the views saw past the prior mesh placed at it, as the mapper does; the
 views' pixels that miss the shape are taken as seeing far: a scene would
-show the room behind). The error is the
-difference between the estimated and the true yaw, in (-180, 180]; a
-result counts as wrong when it is more than 30 degrees off (beyond what the
-ICP step may correct).
+show the room behind); ``--placements`` scores each hypothesis's prior mesh
+where its ICP aligned it ("aligned", the default) or at its refit box
+("box"); ``--ambiguity-margins`` sets when a close call falls back to the
+coarse state (0: never); ``--free-space-weight`` and ``--flip-hypothesis``
+the other settings of the choice. The error is the
+difference between the estimated and the true yaw, in (-180, 180], with no
+symmetry (a half turn is wrong); a result counts as wrong when it is more
+than 30 degrees off (beyond what the ICP step may correct), and the summary
+counts results within 10 and 20 degrees, half turns (more than 150 off),
+quarter turns and fall-backs per category.
+
+Shapes: ``--split test`` (the default) takes the prior's held-out test
+shapes, ``train`` its training shapes, ``fresh`` shapes of its generator
+that its training never drew (to choose settings on without touching the
+test shapes); ``--first`` and ``--instances`` slice them, ``--seeds`` draws
+the yaws and views again.
 
     python benchmarks/eval_canonicalisation.py                                  # shipped priors, 12 shapes
     python benchmarks/eval_canonicalisation.py --categories mug --arcs 360 --instances 4
+    python benchmarks/eval_canonicalisation.py --split fresh --instances 8 --arcs 360 90 --scores clipped --hypotheses 4
 
 Writes <out>/eval_canonicalisation.json and .md. The renders run on the CPU
 by default (``--device cuda`` for the GPU); the sweep runs on the same device.

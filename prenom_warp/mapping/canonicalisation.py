@@ -23,10 +23,16 @@ settings. For an object whose category has a prior it runs:
    degrees); the box is then refit to the cloud under the corrected yaw,
    which tightens it.
 3. **Hypotheses** (ours): with ``n_hypotheses > 1`` (default 4), steps 1-2
-   run from each of the sweep's best separated maxima, and the result whose
-   cloud lies closest to the prior mesh placed at it wins: where a small
-   part decides the yaw (a display's front, a mug's handle) the sweep's
-   runner-up is often the right one.
+   run from each of the sweep's best separated maxima and from the half turn
+   of its maximum (``flip_hypothesis``), and the result whose cloud lies
+   closest to the prior mesh placed at it wins: where a small part decides
+   the yaw (a display's front, a mug's handle) the sweep's runner-up is often
+   the right one. The mesh is placed where the hypothesis's ICP aligned it,
+   yaw and translation (``score_placement``; the ICP run a second time from
+   the refit box): the prior is a mean shape, and an instance's parts sit
+   elsewhere in its box than the mean's (a display's panel anywhere from 0.2
+   to 0.7 of its depth), so at the box the offset alone can make the half
+   turn fit better.
 4. **Box hypotheses** (ours): the coarse state's own yaw (from the image
    lines, else the cloud's footprint) and its three quarter turns join the
    hypotheses. A box-like prior (a book) scores nearly every yaw alike, so
@@ -44,6 +50,13 @@ settings. For an object whose category has a prior it runs:
    cloud must not be charged for sides not yet seen), so it cannot tell a
    display from the same display turned back to front, whose stand then
    stands where the cameras saw the room behind.
+7. **Ambiguity** (ours; ``ambiguity_margin``): when the best-scoring kept
+   hypothesis more than ``max_yaw_deg`` from the chosen one (what ICP could
+   not join to it; mostly its half turn) scores within ``ambiguity_margin``
+   of it, the observations do not tell them apart under the prior, and no
+   side is committed to: the result is the coarse state (``fallback:
+   "coarse"``), its axes turned by a quarter turn where that puts the box's
+   long side where the category's is (step 5).
 
 The steps' public names (``canonical_yaw``, ``sweep_peaks``,
 ``reference_points``, ``mesh_distance``, ``state_yaw``,
@@ -159,7 +172,11 @@ class CanonicalisationConfig:
             has a long horizontal side when its x / y ratio (or y / x) is at
             least this, and a hypothesis's refit box is "clearly longer along
             the other axis" at this ratio too. 0 turns the check off.
-        free_space_weight: with views given to :func:`canonicalise`, each
+        free_space_weight: (0.25: a mean shape's thick display panel stands
+            in seen space at either side of a thin one; weighted 1, the
+            aligned scores turned the demo's second display back to front in
+            3 of 4 ad hoc renders, docs/mapping.md.) With views given to
+            :func:`canonicalise`, each
             hypothesis is scored by its cloud-to-mesh distance plus this times
             its free-space violation (:func:`.free_space.free_space_violation`, metres):
             how far the views saw past the prior mesh placed at it. The
@@ -189,10 +206,12 @@ class CanonicalisationConfig:
             yaw as much as a half turn does, while the ICP's translation
             moves the prior's main part onto the cloud's and leaves the
             parts that break the symmetry (a display's neck, its tilt) to
-            decide. On 90 rendered clouds of 30 display shapes the prior
-            never saw, the aligned mesh distance ranked the true yaw above
-            its half turn in all 90, the box-placed score in 80
-            (``benchmarks/eval_canonicalisation.py``; docs/mapping.md).
+            decide. The ICP runs a second time from the refit box for this
+            (the first starts from a sweep peak up to 15 degrees off). On the
+            10 held-out displays, 2 view arcs (seed 1), 7 of 20 ended turned
+            back to front with the box placement (and free space weighted 1),
+            none with the aligned one (``benchmarks/eval_canonicalisation.py``;
+            docs/mapping.md).
         flip_hypothesis: the half turn of the sweep's maximum joins the
             hypotheses (unless one lies within ``max_yaw_deg`` of it), so
             that the ambiguity check below always sees the other side.
@@ -204,7 +223,11 @@ class CanonicalisationConfig:
             under the prior, and the result is the coarse state, unchanged
             (``fallback: "coarse"``): the yaw from the image lines or the
             cloud's footprint, the box fitted to the cloud at it; no side is
-            committed to. 0 turns the check off.
+            committed to. 0 turns the check off. 0.02 was chosen on fresh
+            procedural shapes (8 each of display, mug, mouse and book, seed
+            0, arcs of 360 and 90 degrees: no result more than 30 degrees off,
+            2 of 64 fallbacks, both books) and reported on the held-out test
+            shapes (docs/mapping.md).
     """
 
     n_yaws: int = 180
