@@ -223,11 +223,14 @@ class CanonicalisationConfig:
             under the prior, and the result is the coarse state, unchanged
             (``fallback: "coarse"``): the yaw from the image lines or the
             cloud's footprint, the box fitted to the cloud at it; no side is
-            committed to. 0 turns the check off. 0.02 was chosen on fresh
-            procedural shapes (8 each of display, mug, mouse and book, seed
-            0, arcs of 360 and 90 degrees: no result more than 30 degrees off,
-            2 of 64 fallbacks, both books) and reported on the held-out test
-            shapes (docs/mapping.md).
+            committed to. 0 turns the check off. 0.02 (and the free-space
+            weight 0.25) were chosen on fresh procedural shapes (8 each of
+            display, mug, mouse and book, seed 0, arcs of 360 and 90 degrees;
+            each hypothesis's recorded mesh distance and free space
+            recombined at each weight and margin, the alignment of the first
+            ICP alone: no result more than 30 degrees off, 2 of 64 fallbacks,
+            both books; results/cpu/eval_canonicalisation_aligned/choose) and
+            reported on the held-out test shapes (docs/mapping.md).
     """
 
     n_yaws: int = 180
