@@ -32,7 +32,7 @@ Checks: the mean CD reduction over categories against the 20% claim (issue
 iterations, >= 15% at 500, never worse than -5%.
 
     python benchmarks/eval_priors.py --device cuda                          # LOFO, paper size, 5 test tasks
-    python benchmarks/eval_priors.py --quick --categories mug ball           # LOFO at a small CPU size
+    python benchmarks/eval_priors.py --quick --categories mug display        # LOFO at a small CPU size
     python benchmarks/eval_priors.py --mode shipped --device cuda            # the shipped priors
     python benchmarks/eval_priors.py --shapes DIR --categories mug           # a user mesh folder
 
