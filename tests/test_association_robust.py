@@ -102,11 +102,14 @@ def test_support_plane_needs_an_upward_normal():
 
 def test_box_reaches_down_to_its_support():
     rng = np.random.default_rng(1)
-    # A 10 cm cube on a table at 0.75 m whose lowest 1.5 cm was cut as support points.
+    # A 10 cm cube on a table at 0.75 m whose lowest 1.5 cm was cut as support points (noisy depth's margin).
     points = np.c_[rng.uniform(-0.05, 0.05, (2000, 2)), rng.uniform(0.765, 0.85, 2000)]
-    state = box_from_points(points, 0.0, StateConfig(), support=(0.75, 0.012))
+    state = box_from_points(points, 0.0, StateConfig(), support=(0.75, 0.015))
     assert state.T_world_object[2, 3] - state.size[2] / 2 == pytest.approx(0.75, abs=1e-9)
     assert state.size[2] == pytest.approx(0.1, abs=0.002)
+    # Clean depth (a 2 mm cut) of an object whose lowest visible point stands 1.5 cm clear: its measured bottom stays.
+    clear = box_from_points(points, 0.0, StateConfig(), support=(0.75, 0.002))
+    assert clear.T_world_object[2, 3] - clear.size[2] / 2 == pytest.approx(points[:, 2].min(), abs=1e-9)
     floating = ObjectState(np.eye(4), np.array([0.1, 0.1, 0.1]))  # bottom at -5 cm: far above a support at -0.3 m
     assert snap_to_support(floating, (-0.3, 0.01)) is floating
 

@@ -160,7 +160,7 @@ class AssociationConfig:
     depth_window_mads: float = 4.0
     depth_window_min: float = 0.1
     support_ring_fraction: float = 0.3
-    support_distance: float = 0.004
+    support_distance: float = 0.002
     support_distance_quadratic: float = 0.002
     support_max_tilt_deg: float = 20.0
     support_band_px: int = 6
@@ -354,7 +354,7 @@ def _remove_support(points: np.ndarray, band: np.ndarray, mask: np.ndarray, fram
     if plane is None:
         return points, None
     # The cut follows the noise the plane's own points show (3 sigma, from their MAD), within
-    # [support_distance, the RANSAC distance]: clean depth cuts nothing of a laptop's base.
+    # [support_distance, the RANSAC distance]: clean depth cuts 2 mm of an object's base.
     residual = surround @ plane[:3] + plane[3]
     residual = residual[np.abs(residual) <= margin]
     sigma = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))

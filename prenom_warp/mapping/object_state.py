@@ -97,8 +97,9 @@ class StateConfig:
             structured-light scenes (benchmarks/eval_association.py, seeds
             1-4): 0.01 halves the extent error there; clean depth keeps 0.
         support_snap: metres; a box whose bottom is within the support's
-            margin plus this of the support plane reaches down to the plane
-            (the object stands on it; its lowest points were cut as support).
+            margin above the support plane (its lowest points were cut as
+            support) or within this below it (depth noise) reaches down to,
+            or up to, the plane.
     """
 
     up: tuple = (0.0, 0.0, 1.0)
@@ -410,8 +411,8 @@ def box_from_points(points: np.ndarray, yaw: float, config: StateConfig = StateC
     ``support``: (height along up, margin) of the plane the object stands on
     (``Track.support``); the frames cut the points within ``margin`` of it at
     the mask's boundary as support points (``association.observe``), so a
-    box whose bottom lies within ``margin + config.support_snap`` of the
-    plane reaches down to it (:func:`snap_to_support`).
+    box whose bottom lies within ``margin`` above the plane reaches down to
+    it (:func:`snap_to_support`).
     """
     if len(points) < 4:
         raise InputValueError(f"box_from_points: needs at least 4 points, got {len(points)}")
@@ -428,7 +429,7 @@ def box_from_points(points: np.ndarray, yaw: float, config: StateConfig = StateC
 
 def snap_to_support(state: ObjectState, support: Optional[tuple[float, float]], config: StateConfig = StateConfig()) -> ObjectState:
     """``state`` with its bottom moved down (or up) onto the support ``(height along up, margin)``
-    when it lies within ``margin + config.support_snap`` above it or ``support_snap`` below it;
+    when it lies within ``margin`` (the height the support cut reached) above it or ``support_snap`` below it;
     else (or without a support) ``state`` unchanged. The box's z axis is up (ground-parallel states)."""
     if support is None:
         return state
@@ -436,7 +437,9 @@ def snap_to_support(state: ObjectState, support: Optional[tuple[float, float]], 
     T, size = np.array(state.T_world_object, dtype=np.float64), np.array(state.size, dtype=np.float64)
     up = T[:3, 2]
     bottom, top = T[:3, 3] @ up - size[2] / 2.0, T[:3, 3] @ up + size[2] / 2.0
-    if not (height - config.support_snap <= bottom <= height + margin + config.support_snap and top > height):
+    # Above: only as far as the cut reached (1 mm: the kept points lie just above it), so an object whose
+    # lowest visible point stands a few mm clear of its support keeps its measured bottom.
+    if not (height - config.support_snap <= bottom <= height + margin + 1e-3 and top > height):
         return state
     T[:3, 3] += ((height + top) / 2.0 - T[:3, 3] @ up) * up
     size[2] = top - height
