@@ -98,9 +98,10 @@ class Loss:
     ``n_hit`` (1,), the terms' weights, the forward's per-ray terms
     ``ray_losses`` (4, n_rays) = [total, colour, depth, density] and the
     backward's cotangent ``grad_losses`` (4,) of their sums (each a
-    placeholder in the other pass). ``free_space_margin`` (metres) sets which
-    samples of an object ray the density term sees (free_space_cutoff);
-    FAR_AWAY turns the line-of-sight part off. A new loss term adds its
+    placeholder in the other pass). ``free_space_margin`` (metres) and
+    ``free_space_margin_per_m2`` (metres per square metre of depth) set which
+    samples of an object ray the density term sees (free_space_cutoff); a
+    margin of FAR_AWAY turns the line-of-sight part off. A new loss term adds its
     target and weight here and a row to the two term arrays."""
 
     target_rgb: wp.array(dtype=wp.vec3)
@@ -111,6 +112,7 @@ class Loss:
     lambda_depth: float
     lambda_density: float
     free_space_margin: float
+    free_space_margin_per_m2: float
     ray_losses: wp.array2d(dtype=float)
     grad_losses: wp.array(dtype=float)
 
@@ -202,8 +204,9 @@ def colour_target(is_object: float, target_rgb: wp.vec3, background: wp.vec3) ->
 def free_space_cutoff(r: int, loss: Loss) -> float:
     """The samples of ray r at t < cutoff are in the density term (L1 of their
     sigma): every sample of a background ray (the paper's L_sigma); on an
-    object ray with a measured depth D, those in front of D - margin, where
-    the camera saw through empty space (a line-of-sight term: without it,
+    object ray with a measured depth D, those in front of D - margin(D),
+    margin(D) = free_space_margin + free_space_margin_per_m2 D^2 (depth
+    noise grows with D^2), where the camera saw through empty space (a line-of-sight term: without it,
     density in a cavity seen by few rays, such as a mug's inside, is only
     weakly pulled down by the colour and depth of those rays); none on an
     object ray without depth."""
@@ -212,7 +215,7 @@ def free_space_cutoff(r: int, loss: Loss) -> float:
     depth = loss.target_depth[r]
     if depth <= 0.0:
         return -FAR_AWAY
-    return depth - loss.free_space_margin
+    return depth - (loss.free_space_margin + loss.free_space_margin_per_m2 * depth * depth)
 
 
 @wp.func

@@ -281,9 +281,11 @@ def _loss_inputs(device, n_rays=64, n_samples=10, seed=0):
 
 
 def _losses(module, rays, sigma, rgb, lambdas=(0.7, 0.05), kernels=None, margin=None):
+    """``margin``: None, a free_space_margin, or (free_space_margin, free_space_margin_per_m2)."""
+    margin = margin if isinstance(margin, tuple) else (margin, 0.0)
     """The op on the kernel family ``kernels`` (None: the device's), or the twin."""
     args = (rays.t, rays.delta, sigma, rgb, rays.background, rays.rgb, rays.depth, rays.is_object, rays.hit,
-            rays.n_hit, *lambdas, margin)  # fmt: skip
+            rays.n_hit, *lambdas, *margin)  # fmt: skip
     if module is op:
         return op.render_loss_using(kernels, *args)
     return module.render_loss(*args)
@@ -291,7 +293,7 @@ def _losses(module, rays, sigma, rgb, lambdas=(0.7, 0.05), kernels=None, margin=
 
 # Free-space margins (metres): None is the paper's loss; the pool's depths lie
 # inside the unit box's rays, so 0.02 leaves samples in front of them.
-MARGINS = [None, 0.02]
+MARGINS = [None, 0.02, (0.01, 0.05)]
 
 
 @pytest.mark.parametrize("margin", MARGINS)
@@ -315,6 +317,12 @@ def test_free_space_margin_adds_the_object_rays_samples_in_front_of_their_depth(
     added = float((sigma.detach().abs() * front).sum() / rays.n_hit.clamp_min(1.0))
     assert float(with_margin[3] - paper[3]) == pytest.approx(added, rel=1e-4)
     torch.testing.assert_close(with_margin[1:3], paper[1:3], **LOSS_TOL)  # colour and depth unchanged
+    # The quadratic part: D - (0.01 + 0.05 D^2).
+    quadratic = _losses(op, rays, sigma, rgb, kernels=render_kernels, margin=(0.01, 0.05))
+    front = (rays.is_object[:, None] > 0) & (rays.depth[:, None] > 0) & rays.hit[:, None]
+    front = front & (rays.t < (rays.depth - 0.01 - 0.05 * rays.depth**2)[:, None])
+    added = float((sigma.detach().abs() * front).sum() / rays.n_hit.clamp_min(1.0))
+    assert float(quadratic[3] - paper[3]) == pytest.approx(added, rel=1e-4)
     # A margin beyond every depth puts no object-ray sample in the term.
     torch.testing.assert_close(_losses(op, rays, sigma, rgb, kernels=render_kernels, margin=1e6), paper, **LOSS_TOL)
 

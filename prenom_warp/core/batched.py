@@ -275,7 +275,8 @@ class BatchedTrainer:
         render_loss = training_ops(self.fields.use_reference).render_loss
         losses = torch.stack([
             render_loss(r.t, r.delta, sigmas[k], rgbs[k], r.background, r.rgb, r.depth, r.is_object, r.hit, r.n_hit,
-                        trainer.lambda_depth, trainer.lambda_density, trainer.config.free_space_margin)
+                        trainer.lambda_depth, trainer.lambda_density, trainer.config.free_space_margin,
+                        trainer.config.free_space_margin_per_m2)
             for k, (r, trainer) in enumerate(zip(rays, self.trainers))
         ])  # fmt: skip
         self.optimizer.zero_grad(set_to_none=True)

@@ -147,7 +147,8 @@ def with_legacy_trainer_settings(saved: Optional[dict]) -> Optional[dict]:
 @dataclasses.dataclass(frozen=True)
 class TrainerConfig:
     """Training settings of one object NeRF; defaults are the paper's (IV-A),
-    except ``cdf_uniform_mix`` (the paper's pure prior CDF is 0; see there).
+    except ``cdf_uniform_mix`` (the paper's pure prior CDF is 0; see there)
+    and the line-of-sight term ``free_space_margin`` (the paper has none).
 
     Attributes:
         n_rays: rays per iteration (paper: 4096).
@@ -172,12 +173,22 @@ class TrainerConfig:
         adam_betas, adam_eps: Adam's (authors' code: (0.9, 0.99), 1e-15).
         learning_rate, lambda_depth, lambda_density: None takes the value of
             the field's NeRFArchitecture (the searched hyper-parameters).
-        free_space_margin: the line-of-sight term: on an object ray with a
-            measured depth D (metres), the samples at camera depth t < D -
-            free_space_margin join the density term (L1 of sigma, weight
-            lambda_density) as every sample of a background ray does: the
-            camera saw empty space there. None: the paper's loss (density on
-            background rays only).
+        free_space_margin, free_space_margin_per_m2: the line-of-sight term:
+            on an object ray with a measured depth D (metres), the samples at
+            camera depth t < D - (free_space_margin + free_space_margin_per_m2
+            D^2) join the density term (L1 of sigma, weight lambda_density) as
+            every sample of a background ray does: the camera saw empty space
+            there. Without it, density left in a cavity that few rays see (a
+            mug's inside) or beside a thin part (a laptop's lid) is only
+            weakly pulled down by those rays' colour and depth, and marching
+            cubes turns it into surface. The margin grows with D^2 as depth
+            noise does. None: the paper's loss (density on background rays
+            only). Defaults: 3 mm, chosen on single-object tasks of two
+            categories (mug, laptop; docs/design.md, "Line-of-sight term"),
+            and twice the z^2 coefficient
+            of the Kinect's axial noise (Nguyen et al. 2012: 0.0019 m/m^2),
+            so that a surface measured two standard deviations too far is
+            not carved at range.
         cuda_graph: on CUDA, capture the step in a CUDA graph after a few
             eager warm-up steps and replay it (removes the launch overhead
             that dominates small batches); False (e.g. to profile the eager
@@ -199,7 +210,8 @@ class TrainerConfig:
     learning_rate: Optional[float] = None
     lambda_depth: Optional[float] = None
     lambda_density: Optional[float] = None
-    free_space_margin: Optional[float] = None
+    free_space_margin: Optional[float] = 0.003
+    free_space_margin_per_m2: float = 0.0038
     cuda_graph: bool = True
 
     def __post_init__(self):
@@ -222,7 +234,7 @@ class TrainerConfig:
         mix = self.cdf_uniform_mix
         if isinstance(mix, bool) or not isinstance(mix, (int, float)) or not 0.0 <= float(mix) < 1.0:
             raise InputValueError(f"cdf_uniform_mix: expected a fraction in [0, 1), got {mix!r}")
-        for name in ("learning_rate", "lambda_depth", "lambda_density", "free_space_margin"):
+        for name in ("learning_rate", "lambda_depth", "lambda_density", "free_space_margin", "free_space_margin_per_m2"):
             value = getattr(self, name)
             if value is not None and (not np.isfinite(value) or value < 0 or (name == "learning_rate" and value == 0)):
                 raise InputValueError(f"{name}: expected None or a finite number >= 0 (> 0 for the rate), got {value!r}")
@@ -488,6 +500,7 @@ class ObjectTrainer:
         losses = ops.render_loss(
             rays.t, rays.delta, sigma.view(n, s), rgb.view(n, s, 3), rays.background, rays.rgb, rays.depth,
             rays.is_object, rays.hit, rays.n_hit, self.lambda_depth, self.lambda_density, cfg.free_space_margin,
+            cfg.free_space_margin_per_m2,
         )  # fmt: skip
         self.optimizer.zero_grad(set_to_none=True)
         losses[0].backward()

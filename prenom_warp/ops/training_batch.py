@@ -285,6 +285,7 @@ def render_loss(
     lambda_depth: float,
     lambda_density: float,
     free_space_margin: Optional[float] = None,
+    free_space_margin_per_m2: float = 0.0,
 ) -> torch.Tensor:
     """Render the rays and return the training loss and its terms.
 
@@ -293,9 +294,10 @@ def render_loss(
     colour = mean_rgb (C - target)^2 / n, target the pixel's colour on object
     rays and ``background`` on background rays; depth = |D - target_depth| / n
     on object rays with target_depth > 0; density = sum_i |sigma_i| / n over
-    every sample of a background ray and, with ``free_space_margin`` m, over
-    the samples of an object ray with target_depth D > 0 at t < D - m (a
-    line-of-sight term: the camera saw through them). loss = colour +
+    every sample of a background ray and, with a ``free_space_margin`` m0,
+    over the samples of an object ray with target_depth D > 0 at
+    t < D - (m0 + m2 D^2), m2 = ``free_space_margin_per_m2`` (a line-of-sight
+    term: the camera saw through them). loss = colour +
     lambda_depth depth + lambda_density density, each summed over rays.
 
     Args:
@@ -307,13 +309,14 @@ def render_loss(
         free_space_margin: metres >= 0 (t and target_depth are camera-z
             metres), or None: object rays add nothing to the density term
             (the paper's loss).
+        free_space_margin_per_m2: m2 >= 0, metres per square metre.
 
     Returns:
         (4,) float32 [loss, colour, depth, density] (LOSS_NAMES),
         differentiable with respect to sigma and rgb.
     """
     return render_loss_using(None, t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit,
-                             lambda_depth, lambda_density, free_space_margin)  # fmt: skip
+                             lambda_depth, lambda_density, free_space_margin, free_space_margin_per_m2)  # fmt: skip
 
 
 def render_loss_using(
@@ -331,6 +334,7 @@ def render_loss_using(
     lambda_depth: float,
     lambda_density: float,
     free_space_margin: Optional[float] = None,
+    free_space_margin_per_m2: float = 0.0,
 ) -> torch.Tensor:
     """:func:`render_loss` on the kernel family ``kernels``: "loop", "tiled",
     or None for the device's default. For comparing the families (tests,
@@ -340,10 +344,11 @@ def render_loss_using(
     lambda_depth = check_float("lambda_depth", lambda_depth, minimum=0.0)
     lambda_density = check_float("lambda_density", lambda_density, minimum=0.0)
     margin = free_space_margin_value(free_space_margin)
+    per_m2 = check_float("free_space_margin_per_m2", free_space_margin_per_m2, minimum=0.0)
     tiled = use_tiled(kernels, t.device)
     return _RenderLoss.apply(
         t, delta, sigma, rgb, background, target_rgb, target_depth, is_object, hit, n_hit,
-        (lambda_depth, lambda_density, margin), tiled,
+        (lambda_depth, lambda_density, margin, per_m2), tiled,
     )  # fmt: skip
 
 
@@ -362,7 +367,7 @@ def _loss(target_rgb, target_depth, is_object, hit, n_hit, lambdas, ray_losses, 
     c = warp_ctype
     return bundle(_kernels().Loss, target_rgb=c(target_rgb, wp.vec3), target_depth=c(target_depth),
                   is_object=c(is_object), hit=c(hit), n_hit=c(n_hit), lambda_depth=lambdas[0],
-                  lambda_density=lambdas[1], free_space_margin=lambdas[2], ray_losses=None if ray_losses is None else c(ray_losses),
+                  lambda_density=lambdas[1], free_space_margin=lambdas[2], free_space_margin_per_m2=lambdas[3], ray_losses=None if ray_losses is None else c(ray_losses),
                   grad_losses=None if grad_losses is None else c(grad_losses))  # fmt: skip
 
 
@@ -392,7 +397,7 @@ class _RenderLoss(torch.autograd.Function):
         ctx.tiled = tiled
         launch_compositing(k.render_loss_forward, n_rays, args, device, tiled=tiled)
         ctx.save_for_backward(t, delta, sigma, rgb, background, *targets, *outputs)
-        ctx.lambdas = weights_margin  # (lambda_depth, lambda_density, free_space_margin)
+        ctx.lambdas = weights_margin  # (lambda_depth, lambda_density, free_space_margin, its per-m^2 part)
         # One reduction of the per-ray terms (a fixed order: reproducible), over
         # contiguous rows, which torch sums faster than the columns of an
         # (n_rays, 4) tensor (benchmarks/profile_train_step.py).

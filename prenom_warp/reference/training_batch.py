@@ -108,6 +108,7 @@ def render_loss(
     lambda_depth: float,
     lambda_density: float,
     free_space_margin: Optional[float] = None,
+    free_space_margin_per_m2: float = 0.0,
 ) -> torch.Tensor:
     """Twin of :func:`prenom_warp.ops.training_batch.render_loss`: (4,)
     [loss, colour, depth, density], autograd by torch."""
@@ -125,7 +126,8 @@ def render_loss(
     if free_space_margin is None:
         object_cutoff = nothing
     else:
-        object_cutoff = torch.where(target_depth > 0, target_depth - float(free_space_margin), nothing)
+        margin = float(free_space_margin) + float(free_space_margin_per_m2) * target_depth**2
+        object_cutoff = torch.where(target_depth > 0, target_depth - margin, nothing)
     cutoff = torch.where(is_object > 0, object_cutoff, everything)
     in_front = (t < cutoff[:, None]).to(sigma.dtype)
     density_loss = ((sigma.abs() * in_front).sum(dim=1) * scale).sum()
