@@ -196,8 +196,7 @@ def test_map_with_tracked_poses_end_to_end(orbit, tmp_path):
     assert run["poses"] == "track" and tracking["frames"] == n and tracking["tracked"] == n - 1
     assert [entry["frame_index"] for entry in tracking["lost"]] == [4]
     assert "too few valid depth pixels" in tracking["lost"][0]["reason"]
-    # open3d's odometry (the CPU default) at 128x96 with a frame missing: about a centimetre.
-    assert tracking["errors"]["ate"]["rmse_m"] < 0.02 and tracking["backend"] in ("open3d", "torch")
+    assert tracking["backend"] == "torch" and tracking["errors"]["ate"]["rmse_m"] < 0.01
     objects = json.loads((tmp_path / "out" / "objects.json").read_text())
     assert sorted(o["category"] for o in objects) == ["book", "mug"]
     for obj in objects:

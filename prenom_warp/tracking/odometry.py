@@ -45,7 +45,15 @@ def _open3d_available() -> bool:
 
 
 def resolve_backend(backend: str, device="cpu") -> str:
-    """The backend "auto" means: open3d on a CPU device when importable, torch otherwise (CUDA, or no open3d)."""
+    """The backend "auto" means: torch on every device.
+
+    open3d's odometry is the reference the torch twin is tested against,
+    but on the benchmark sequences the twin is the more accurate of the two
+    at a similar CPU speed (the Cube Diorama room: ATE 0.03 cm against
+    0.33 cm, the largest per-frame rotation error 0.08 degrees against
+    1.03; docs/mapping.md, "Camera tracking"), so "auto" does not prefer
+    open3d where it is installed.
+    """
     if backend not in BACKENDS:
         raise InputValueError(f"tracking backend: expected one of {BACKENDS}, got {backend!r}")
     if backend == "open3d":
@@ -54,9 +62,7 @@ def resolve_backend(backend: str, device="cpu") -> str:
         if not _open3d_available():
             raise InputValueError("tracking backend open3d: open3d is not installed (pip install open3d, or use torch)")
         return "open3d"
-    if backend == "torch" or str(device) != "cpu":
-        return "torch"
-    return "open3d" if _open3d_available() else "torch"
+    return "torch"
 
 
 def make_odometry(backend: str, intrinsics: CameraIntrinsics, config: OdometryConfig, device="cpu"):

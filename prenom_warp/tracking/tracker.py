@@ -68,8 +68,8 @@ class TrackingConfig:
     and the real Cube Diorama room (docs/mapping.md, "Camera tracking").
 
     Attributes:
-        backend: "auto" (open3d on a CPU device when it is installed, else
-            torch), "open3d" or "torch".
+        backend: "auto" (torch, :func:`.odometry.resolve_backend` says why),
+            "torch" (any device) or "open3d" (CPU; model ICP by open3d too).
         odometry: the alignment's levels, iterations and depth limits.
         keyframe_translation, keyframe_rotation_deg: motion from the
             keyframe that makes a new keyframe (0.1 m, 10 deg: the room's
