@@ -44,6 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(MODULE a module name or a .py file; docs/mapping.md)")
     parser.add_argument("--poses", choices=("dataset", "track"), default="dataset",
                         help="camera poses: the dataset's own, or tracked from the RGB-D frames (docs/mapping.md, 'Camera tracking')")
+    parser.add_argument("--tracking-backend", choices=("auto", "torch", "open3d"), default="auto",
+                        help="--poses track: the odometry's implementation (auto: torch; open3d: CPU only)")
     parser.add_argument("--score-threshold", type=float, default=0.0, help="drop detections scoring below this (0 to 1)")
     parser.add_argument("--camera", default=None, metavar="FILE|freiburg1|freiburg2|freiburg3|ros-default",
                         help="tum-rgbd: the camera (JSON/YAML fx fy cx cy [width height depth_scale]) or a TUM preset")
@@ -288,10 +290,10 @@ def run(args: argparse.Namespace) -> int:
     frames = sequence.prefetched(mapper.step_count, n_frames)  # the next frames load during this one's work
     tracker = None
     if args.poses == "track":
-        from prenom_warp.tracking import Tracker, track_frames
+        from prenom_warp.tracking import Tracker, TrackingConfig, track_frames
 
         # Tracked on a background thread beside the mapping; lost frames never reach the mapper.
-        tracker = Tracker(sequence.intrinsics, device=device)
+        tracker = Tracker(sequence.intrinsics, TrackingConfig(backend=args.tracking_backend), device=device)
         frames = track_frames(frames, tracker)
     try:
         bar = tqdm(total=n_frames, initial=mapper.step_count, desc="frames", unit="frame", file=sys.stderr)
