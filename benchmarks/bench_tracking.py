@@ -37,6 +37,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import environment, write_json  # noqa: E402
 
+from prenom_warp.base.errors import InputValueError  # noqa: E402
 from prenom_warp.tracking import Tracker, TrackingConfig  # noqa: E402
 from prenom_warp.tracking.odometry import resolve_backend  # noqa: E402
 
@@ -137,8 +138,12 @@ def _backends(choice: str, device: str) -> list:
     if choice != "auto":
         return choice.split(",")
     backends = ["torch"]
-    if device == "cpu" and resolve_backend("auto", "cpu") == "open3d":
-        backends.insert(0, "open3d")
+    if device == "cpu":
+        try:
+            resolve_backend("open3d", "cpu")  # an error where open3d is not installed
+            backends.insert(0, "open3d")
+        except InputValueError:
+            pass
     return backends
 
 
