@@ -100,6 +100,22 @@ def test_support_plane_needs_an_upward_normal():
     assert fit_support_plane(wall, mug + [0.2, 0.0, 0.0], 0.006, up=np.array(UP)) is None
 
 
+def test_support_plane_needs_no_open3d(monkeypatch):
+    """The mapper runs where open3d is absent (CUDA machines): the plane comes from scikit-image's RANSAC."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "open3d", None)  # import open3d -> ImportError
+    rng = np.random.default_rng(0)
+    table = np.c_[rng.uniform(-0.3, 0.3, (400, 2)), 0.7 + rng.normal(0.0, 0.001, 400)]
+    clutter = rng.uniform([-0.3, -0.3, 0.7], [0.3, 0.3, 0.9], (100, 3))
+    mug = np.c_[rng.uniform(-0.05, 0.05, (100, 2)), rng.uniform(0.72, 0.8, 100)]
+    plane = fit_support_plane(np.r_[table, clutter], mug, 0.005, up=np.array([0.0, 0.0, 1.0]))
+    assert plane is not None
+    assert plane[2] > 0.999 and abs(plane[3] + 0.7) < 0.002  # z = 0.7, normal up towards the mug
+    again = fit_support_plane(np.r_[table, clutter], mug, 0.005, up=np.array([0.0, 0.0, 1.0]))
+    assert np.array_equal(plane, again)  # seeded
+
+
 def test_box_reaches_down_to_its_support():
     rng = np.random.default_rng(1)
     # A 10 cm cube on a table at 0.75 m whose lowest 1.5 cm was cut as support points (noisy depth's margin).

@@ -323,6 +323,41 @@ def depth_mode_inliers(z: np.ndarray, n_mads: float, min_window: float) -> np.nd
     return np.abs(z - median) <= window
 
 
+class PlaneModel:
+    """A plane ``n . x + d = 0`` for scikit-image's ``measure.ransac``: fitted
+    to (n, 3) points by least squares (the normal is the direction of least
+    spread, from an SVD), residuals the points' distances. ``params`` is
+    (4,) ``(nx, ny, nz, d)`` with a unit normal. Both of scikit-image's model
+    protocols (``from_estimate``, and the older ``estimate``) are provided."""
+
+    def __init__(self):
+        self.params = None
+
+    def estimate(self, points: np.ndarray) -> bool:
+        points = np.asarray(points, dtype=np.float64)
+        if len(points) < 3:
+            return False
+        centre = points.mean(axis=0)
+        _, singular, vt = np.linalg.svd(points - centre, full_matrices=False)
+        if len(singular) < 2 or not singular[1] > 1e-12:  # collinear: no plane
+            return False
+        normal = vt[-1]
+        self.params = np.concatenate([normal, [-float(normal @ centre)]])
+        return True
+
+    @classmethod
+    def from_estimate(cls, points: np.ndarray) -> "PlaneModel":
+        model = cls()
+        model.estimate(points)
+        return model
+
+    def __bool__(self) -> bool:
+        return self.params is not None
+
+    def residuals(self, points: np.ndarray) -> np.ndarray:
+        return np.abs(np.asarray(points, dtype=np.float64) @ self.params[:3] + self.params[3])
+
+
 def fit_support_plane(
     surround: np.ndarray,
     object_points: np.ndarray,
@@ -334,7 +369,9 @@ def fit_support_plane(
 ) -> Optional[np.ndarray]:
     """The plane an object stands on, from the points around it; None when there is none.
 
-    RANSAC (open3d's ``segment_plane``, ``threshold`` metres, seeded) on
+    RANSAC (scikit-image's ``measure.ransac`` with :class:`PlaneModel`,
+    ``threshold`` metres, 100 trials, seeded; scikit-image rather than
+    open3d so that it runs where open3d is absent, as on CUDA machines) on
     ``surround`` (points next to the object: its support shows there). The
     plane counts when it holds ``min_inlier_fraction`` of them (and
     ``min_inliers``) and its normal towards the object is within
@@ -352,14 +389,14 @@ def fit_support_plane(
     """
     if len(surround) < max(min_inliers, 3) or len(object_points) == 0:
         return None
-    import open3d as o3d
+    from skimage.measure import ransac
 
-    o3d.utility.random.seed(0)  # RANSAC's samples: the same plane for the same points
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(surround, dtype=np.float64)))
-    model, inliers = cloud.segment_plane(float(threshold), 3, 100)
-    if len(inliers) < max(min_inliers, min_inlier_fraction * len(surround)):
+    points = np.ascontiguousarray(surround, dtype=np.float64)
+    # rng 0: the same plane for the same points
+    model, inliers = ransac(points, PlaneModel, min_samples=3, residual_threshold=float(threshold), max_trials=100, rng=0)
+    if model is None or inliers is None or int(inliers.sum()) < max(min_inliers, min_inlier_fraction * len(surround)):
         return None
-    plane = np.asarray(model, dtype=np.float64)
+    plane = np.asarray(model.params, dtype=np.float64)
     norm = np.linalg.norm(plane[:3])
     if not norm > 0:
         return None
