@@ -185,6 +185,13 @@ BENCHMARKS = [
                                   "--repeats", *((1, "--max-frames", 6) if c.quick else (2,)))], needs_room=True),
     _script("recon_single_object", "one synthetic object from 30 RGB-D views: Chamfer distance per iteration count",
             "recon_single_object.py", ["--small"]),
+    _script("line_of_sight", "one object at a time: the line-of-sight term against the paper's loss",
+            "line_of_sight.py", ["--categories", "mug", "--sensors", "ideal", "--iterations", 20, "--rays", 256,
+                                 "--width", 64, "--height", 48],
+            ("--categories", "mug,laptop,book,display,chair", "--margins", "paper,default")),  # fmt: skip
+    _script("tracking", "camera tracking (torch backend): frames per second, ATE and RPE", "bench_tracking.py",
+            ["--sequences", "orbit", "--scale", 0.25, "--orbit-frames", 12, "--backends", "torch"],
+            ("--sequences", "suite,orbit", "--backends", "torch")),  # fmt: skip
     Benchmark("eval_priors", "the shipped priors vs random initialisation on held-out shapes",
               _eval_priors, collect=_files_collect("eval_priors", ["eval_priors.json"])),
     Benchmark("eval_canonicalisation", "canonical-yaw accuracy of the prior sweep + ICP on held-out shapes",
