@@ -18,7 +18,7 @@ from prenom_warp.core.rays import ObjectState
 from prenom_warp.data.datasets.fusion import depth_mode_inliers, erode_at_depth_edges, fit_support_plane
 from prenom_warp.data.scenes import SceneConfig, generate_scene
 from prenom_warp.data.sensors import MaskNoise, SensorNoise
-from prenom_warp.mapping.association import AssociationConfig, Associator, observe
+from prenom_warp.mapping.association import AssociationConfig, Associator, dilate_within_reach, observe
 from prenom_warp.mapping.object_state import StateConfig, box_from_points, snap_to_support
 
 UP = (0.0, 0.0, 1.0)
@@ -98,6 +98,21 @@ def test_support_plane_needs_an_upward_normal():
     assert plane is not None and plane[2] > 0.99 and abs(plane[3]) < 0.003
     wall = np.c_[rng.normal(0.0, 0.002, 400), rng.uniform(-0.3, 0.3, (400, 2))]
     assert fit_support_plane(wall, mug + [0.2, 0.0, 0.0], 0.006, up=np.array(UP)) is None
+
+
+@pytest.mark.parametrize("radius", [1, 7, 40])
+def test_support_ring_is_every_pixel_within_its_radius(radius):
+    """The ring's dilation on the mask's neighbourhood only equals the exact Euclidean distance test
+    on the whole image (scipy), image edges included."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(radius)
+    mask = np.zeros((60, 80), bool)
+    mask[5:20, 60:80] = True  # touches the right edge
+    mask[rng.integers(0, 60, 6), rng.integers(0, 80, 6)] = True  # scattered pixels
+    want = ndimage.distance_transform_edt(~mask) <= radius
+    assert np.array_equal(dilate_within_reach(mask, radius), want)
+    assert not dilate_within_reach(np.zeros((60, 80), bool), radius).any()
 
 
 def test_support_plane_needs_no_open3d(monkeypatch):

@@ -332,6 +332,26 @@ def _erode(mask: np.ndarray, radius: int) -> np.ndarray:
     return cv2.erode(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
 
 
+def dilate_within_reach(mask: np.ndarray, radius: int) -> np.ndarray:
+    """(H, W) bool: the pixels within ``radius`` pixels (Euclidean) of a pixel of ``mask`` (H, W)
+    bool. From OpenCV's exact distance transform on the mask's bounding box grown by the radius,
+    so the cost follows the object's size and not the radius: a dilation by a disc kernel of the
+    support ring's radius (tens of pixels) took 3-5 ms per detection on a 640x480 frame."""
+    import cv2
+
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    out = np.zeros(mask.shape, dtype=bool)
+    if len(rows) == 0:
+        return out
+    h, w = mask.shape
+    y0, y1 = max(0, rows[0] - radius), min(h, rows[-1] + radius + 1)
+    x0, x1 = max(0, cols[0] - radius), min(w, cols[-1] + radius + 1)
+    outside = (~mask[y0:y1, x0:x1]).astype(np.uint8)
+    distance = cv2.distanceTransform(outside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    out[y0:y1, x0:x1] = distance <= radius
+    return out
+
+
 def _remove_support(points: np.ndarray, band: np.ndarray, mask: np.ndarray, frame: RGBDFrame, detection: Detection,
                     config: AssociationConfig, up):
     """Camera-frame object ``points`` less those of the mask's boundary ``band`` ((n,) bool per point) on
@@ -341,8 +361,7 @@ def _remove_support(points: np.ndarray, band: np.ndarray, mask: np.ndarray, fram
 
     x0, y0, x1, y1 = detection.box
     radius = max(5, int(round(config.support_ring_fraction * min(x1 - x0, y1 - y0))))
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
-    ring = (cv2.dilate(mask.astype(np.uint8), kernel) > 0) & (frame.instance_mask != detection.instance_id)
+    ring = dilate_within_reach(mask, radius) & (frame.instance_mask != detection.instance_id)
     z = float(np.median(points[:, 2]))
     margin = config.support_distance + config.support_distance_quadratic * z * z
     surround = backproject(frame.depth, frame.intrinsics, None, ring)
