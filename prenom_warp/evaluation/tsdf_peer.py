@@ -41,6 +41,7 @@ from typing import Any, Iterable, Optional
 import numpy as np
 
 from prenom_warp.base.errors import InputTypeError, InputValueError, PrenomError
+from prenom_warp.data.datasets.fusion import backproject
 
 __all__ = [
     "TSDFConfig",
@@ -165,12 +166,7 @@ def _check_frame(frame, where: str):
 
 def _world_points(depth: np.ndarray, frame, max_depth: float) -> np.ndarray:
     """(n, 3) world points (metres) of the pixels with depth in (0, max_depth] of ``depth`` (H, W)."""
-    v, u = np.nonzero((depth > 0) & (depth <= max_depth))
-    z = depth[v, u].astype(np.float64)
-    intr = frame.intrinsics
-    camera = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], axis=1)
-    T = np.asarray(frame.T_world_camera, dtype=np.float64)
-    return camera @ T[:3, :3].T + T[:3, 3]
+    return backproject(depth, frame.intrinsics, np.asarray(frame.T_world_camera, dtype=np.float64), depth <= max_depth)
 
 
 def _grid(o3d, config: TSDFConfig):
